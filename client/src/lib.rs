@@ -1,0 +1,1 @@
+//! Scout client library.

@@ -1,0 +1,142 @@
+//! Conversions between proto messages and engine types.
+
+use nalgebra::{Isometry3, Quaternion as NaQuaternion, Translation3, UnitQuaternion};
+use scout_slam::geom::{Distortion as EngineDistortion, PinholeCamera};
+use scout_slam::image::{ColorEncoding as EngineColor, DepthEncoding as EngineDepth};
+use thiserror::Error;
+
+use crate::v1;
+
+/// A proto message that cannot become an engine value.
+#[derive(Debug, Error, PartialEq)]
+pub enum ConversionError {
+    /// A required field was absent.
+    #[error("missing field `{0}`")]
+    MissingField(&'static str),
+    /// A field had a value the engine cannot use.
+    #[error("invalid field `{field}`: {reason}")]
+    InvalidField {
+        /// The field name.
+        field: &'static str,
+        /// What was wrong.
+        reason: String,
+    },
+}
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> ConversionError {
+    ConversionError::InvalidField { field, reason: reason.into() }
+}
+
+impl From<&Isometry3<f64>> for v1::Pose {
+    fn from(pose: &Isometry3<f64>) -> Self {
+        let t = pose.translation.vector;
+        let q = pose.rotation.quaternion();
+        v1::Pose {
+            translation: Some(v1::Vector3 { x: t.x, y: t.y, z: t.z }),
+            rotation: Some(v1::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+        }
+    }
+}
+
+impl TryFrom<&v1::Pose> for Isometry3<f64> {
+    type Error = ConversionError;
+
+    fn try_from(pose: &v1::Pose) -> Result<Self, Self::Error> {
+        let t = pose.translation.as_ref().ok_or(ConversionError::MissingField("pose.translation"))?;
+        let q = pose.rotation.as_ref().ok_or(ConversionError::MissingField("pose.rotation"))?;
+        if ![t.x, t.y, t.z].iter().all(|v| v.is_finite()) {
+            return Err(invalid("pose.translation", "must be finite"));
+        }
+        let raw = NaQuaternion::new(q.w, q.x, q.y, q.z);
+        let norm = raw.norm();
+        if !norm.is_finite() || norm < 1e-9 {
+            return Err(invalid("pose.rotation", format!("quaternion norm is {norm}, must be finite and non-zero")));
+        }
+        Ok(Isometry3::from_parts(Translation3::new(t.x, t.y, t.z), UnitQuaternion::from_quaternion(raw)))
+    }
+}
+
+/// Builds and validates an engine camera from proto intrinsics and an image size.
+pub fn camera_from_proto(
+    intrinsics: Option<&v1::CameraIntrinsics>,
+    width: u32,
+    height: u32,
+) -> Result<PinholeCamera, ConversionError> {
+    let k = intrinsics.ok_or(ConversionError::MissingField("intrinsics"))?;
+    let camera = PinholeCamera {
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        width,
+        height,
+        distortion: k
+            .distortion
+            .as_ref()
+            .map(|d| EngineDistortion { k1: d.k1, k2: d.k2, p1: d.p1, p2: d.p2, k3: d.k3 })
+            .filter(|d| !d.is_zero()),
+    };
+    camera.validate().map_err(|e| invalid("intrinsics", e.to_string()))?;
+    Ok(camera)
+}
+
+/// Proto intrinsics of an engine camera.
+pub fn camera_to_proto(camera: &PinholeCamera) -> v1::CameraIntrinsics {
+    v1::CameraIntrinsics {
+        fx: camera.fx,
+        fy: camera.fy,
+        cx: camera.cx,
+        cy: camera.cy,
+        distortion: camera.distortion.map(|d| v1::Distortion { k1: d.k1, k2: d.k2, p1: d.p1, p2: d.p2, k3: d.k3 }),
+    }
+}
+
+/// The engine decoder for a proto colour encoding.
+pub fn color_encoding(encoding: i32) -> Result<EngineColor, ConversionError> {
+    match v1::ColorEncoding::try_from(encoding) {
+        Ok(v1::ColorEncoding::Png) => Ok(EngineColor::Png),
+        Ok(v1::ColorEncoding::Jpeg) => Ok(EngineColor::Jpeg),
+        Ok(v1::ColorEncoding::RawRgb8) => Ok(EngineColor::RawRgb8),
+        Ok(v1::ColorEncoding::Unspecified) => Err(invalid("frame.color_encoding", "must be set (PNG, JPEG or RAW_RGB8)")),
+        Err(_) => Err(invalid("frame.color_encoding", format!("unknown value {encoding}"))),
+    }
+}
+
+/// The engine decoder for a proto depth encoding.
+pub fn depth_encoding(encoding: i32) -> Result<EngineDepth, ConversionError> {
+    match v1::DepthEncoding::try_from(encoding) {
+        Ok(v1::DepthEncoding::Png16) => Ok(EngineDepth::Png16),
+        Ok(v1::DepthEncoding::RawU16) => Ok(EngineDepth::RawU16),
+        Ok(v1::DepthEncoding::Unspecified) => Err(invalid("frame.depth_encoding", "must be set (PNG16 or RAW_U16)")),
+        Err(_) => Err(invalid("frame.depth_encoding", format!("unknown value {encoding}"))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn pose_round_trip() {
+        let pose = Isometry3::new(Vector3::new(1.0, -2.0, 0.5), Vector3::new(0.1, 0.2, -0.3));
+        let back = Isometry3::try_from(&v1::Pose::from(&pose)).unwrap();
+        assert!((back.to_homogeneous() - pose.to_homogeneous()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn zero_quaternion_is_rejected() {
+        let pose = v1::Pose {
+            translation: Some(v1::Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+            rotation: Some(v1::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 0.0 }),
+        };
+        assert!(Isometry3::try_from(&pose).is_err());
+    }
+
+    #[test]
+    fn nan_intrinsics_are_rejected() {
+        let k = v1::CameraIntrinsics { fx: f64::NAN, fy: 500.0, cx: 320.0, cy: 240.0, distortion: None };
+        let err = camera_from_proto(Some(&k), 640, 480).unwrap_err();
+        assert!(err.to_string().contains("fx"));
+    }
+}

@@ -1,0 +1,1 @@
+//! Scout server library (filled in below).

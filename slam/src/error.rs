@@ -1,0 +1,37 @@
+//! The engine's error type: every fallible engine call returns [`EngineError`].
+
+use thiserror::Error;
+
+/// Errors produced by the engine. Each variant says what was wrong with the input, so a caller
+/// can map it to a user-facing status without string matching.
+#[derive(Debug, Error)]
+pub enum EngineError {
+    /// A frame or request carried data the engine cannot use (wrong size, undecodable bytes).
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    /// Camera intrinsics or distortion were not usable (NaN, non-positive focal length, ...).
+    #[error("invalid camera: {0}")]
+    InvalidCamera(String),
+    /// A dataset on disk could not be read or parsed.
+    #[error("dataset error: {0}")]
+    Dataset(String),
+    /// An I/O error while reading or writing a file.
+    #[error("i/o error on {path}: {source}")]
+    Io {
+        /// The file that was being read or written.
+        path: String,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A numerical routine failed (singular system, no convergence) in a way the caller should see.
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+}
+
+impl EngineError {
+    /// Wraps an I/O error with the path it happened on.
+    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
+        Self::Io { path: path.as_ref().display().to_string(), source }
+    }
+}

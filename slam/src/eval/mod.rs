@@ -1,0 +1,1 @@
+//! Evaluation: absolute trajectory error with evo-compatible association and Umeyama alignment.

@@ -1,0 +1,1 @@
+//! Image pyramids for coarse-to-fine alignment.

@@ -1,0 +1,21 @@
+//! `scout-slam`: the SCOUT-SLAM engine.
+//!
+//! A synchronous library with no gRPC and no async runtime: the server wraps it in a session
+//! actor, and `scout run` drives it offline over a dataset. The main entry point is
+//! [`pipeline::Pipeline`], which owns one session's tracking state and turns decoded frames into
+//! poses.
+//!
+//! Conventions (see `ARCHITECTURE.md`): column vectors; a pose is named `world_from_camera`
+//! and maps camera coordinates to world coordinates; units in names (`depth_m`, `latency_ms`);
+//! images are row-major with pixel centres at integer coordinates, (0, 0) top-left.
+
+pub mod error;
+pub mod eval;
+pub mod geom;
+pub mod image;
+pub mod io;
+pub mod pipeline;
+pub mod synth;
+pub mod track;
+
+pub use error::EngineError;

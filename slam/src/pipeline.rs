@@ -1,0 +1,1 @@
+//! One session's engine state: decoded frames in, poses out.

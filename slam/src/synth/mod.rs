@@ -1,0 +1,1 @@
+//! Deterministic synthetic RGB-D scenes with exact ground truth.

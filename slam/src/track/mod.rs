@@ -1,0 +1,1 @@
+//! Tracking: camera pose estimation from RGB-D frames.
