@@ -1,1 +1,23 @@
-//! Scout server library (filled in below).
+//! `scout-server`: the Scout gRPC service.
+//!
+//! [`server::start`] binds and runs everything; the pieces, each in its own module:
+//! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides,
+//! - [`auth`]: bearer tokens to tenants,
+//! - [`manager`] and [`session`]: the session manager and one actor per session,
+//! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
+//! - [`service`]: the `scout.v1.ScoutService` handlers, including the Track stream,
+//! - [`error`]: engine and server errors mapped to `tonic::Status` in one place,
+//! - [`metrics`]: Prometheus metrics and their endpoint.
+
+pub mod auth;
+pub mod config;
+pub mod error;
+pub mod manager;
+pub mod metrics;
+pub mod scheduler;
+pub mod server;
+pub mod service;
+pub mod session;
+
+pub use config::Config;
+pub use server::{RunningServer, ServeError, start};

@@ -1,0 +1,378 @@
+//! Server configuration: one TOML file, `SCOUT_*` environment overrides, then CLI flags.
+//!
+//! Precedence, lowest to highest: built-in defaults, the TOML file, environment variables,
+//! `--set key=value` and dedicated flags. Every key of the file can be overridden by an
+//! environment variable named `SCOUT_` + the dotted key upper-cased with dots as underscores:
+//! `sessions.idle_timeout_s` ← `SCOUT_SESSIONS_IDLE_TIMEOUT_S`.
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A configuration that could not be loaded.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TOML did not parse or did not match the schema.
+    #[error("invalid config: {0}")]
+    Invalid(String),
+    /// An override named a key that does not exist.
+    #[error("unknown config key `{0}` (see `scout-server --print-config` for every key)")]
+    UnknownKey(String),
+}
+
+/// What happens when a client sends frames faster than its session's engine tracks them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackpressurePolicy {
+    /// Stop reading the stream until the queue has room: HTTP/2 flow control slows the sender.
+    Block,
+    /// End the stream with RESOURCE_EXHAUSTED when the queue is full.
+    Reject,
+}
+
+/// The whole server configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// gRPC (and gRPC-Web) listen address.
+    pub listen: String,
+    /// Prometheus `/metrics` listen address; empty disables the metrics endpoint.
+    pub metrics_listen: String,
+    /// Session limits and stream behaviour.
+    pub sessions: SessionsConfig,
+    /// The shared compute scheduler.
+    pub scheduler: SchedulerConfig,
+    /// Default tracker settings (sessions may override some of them).
+    pub tracker: TrackerConfig,
+    /// Authentication.
+    pub auth: AuthConfig,
+    /// Shutdown behaviour.
+    pub shutdown: ShutdownConfig,
+}
+
+/// Session limits and stream behaviour.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SessionsConfig {
+    /// Sessions open at once across all tenants; more are refused with RESOURCE_EXHAUSTED.
+    pub max_sessions: usize,
+    /// A session with no stream and no request for this long is closed.
+    pub idle_timeout_s: u64,
+    /// Frames buffered per session between the stream and the engine.
+    pub frame_queue: usize,
+    /// What to do when that queue is full.
+    pub backpressure: BackpressurePolicy,
+    /// Largest accepted gRPC message, bytes (one frame must fit).
+    pub max_message_bytes: usize,
+}
+
+/// The shared compute scheduler.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SchedulerConfig {
+    /// Engine jobs that run at the same time (one worker thread each).
+    pub max_concurrent: usize,
+    /// Deficit round-robin quantum, milliseconds of compute a session may use per round.
+    pub quantum_ms: f64,
+}
+
+/// Default tracker settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackerConfig {
+    /// Mean induced flow (pixels) above which a frame becomes a keyframe.
+    pub keyframe_flow_px: f64,
+    /// Depth beyond this range (metres) is ignored.
+    pub max_depth_m: f64,
+    /// Coarse-to-fine pyramid levels.
+    pub pyramid_levels: u32,
+    /// Gauss–Newton iterations per level.
+    pub iterations_per_level: u32,
+}
+
+/// Authentication: bearer tokens mapped to tenants.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuthConfig {
+    /// When false every caller is the tenant `default_tenant`.
+    pub enabled: bool,
+    /// The tenant of every caller when auth is off.
+    pub default_tenant: String,
+    /// `token = "tenant"` pairs, sent by clients as `authorization: Bearer <token>`.
+    pub tokens: BTreeMap<String, String>,
+}
+
+/// Shutdown behaviour.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShutdownConfig {
+    /// How long open streams may take to finish their queued frames after SIGTERM.
+    pub grace_s: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            metrics_listen: "127.0.0.1:9464".into(),
+            sessions: SessionsConfig::default(),
+            scheduler: SchedulerConfig::default(),
+            tracker: TrackerConfig::default(),
+            auth: AuthConfig::default(),
+            shutdown: ShutdownConfig::default(),
+        }
+    }
+}
+
+impl Default for SessionsConfig {
+    fn default() -> Self {
+        Self {
+            max_sessions: 64,
+            idle_timeout_s: 600,
+            frame_queue: 8,
+            backpressure: BackpressurePolicy::Block,
+            max_message_bytes: 16 * 1024 * 1024,
+        }
+    }
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2);
+        Self { max_concurrent: cores.max(1), quantum_ms: 20.0 }
+    }
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        let odometry = scout_slam::track::OdometryConfig::default();
+        Self {
+            keyframe_flow_px: odometry.keyframe_flow_px,
+            max_depth_m: odometry.max_depth_m,
+            pyramid_levels: odometry.pyramid_levels,
+            iterations_per_level: odometry.iterations_per_level,
+        }
+    }
+}
+
+impl Default for AuthConfig {
+    fn default() -> Self {
+        Self { enabled: false, default_tenant: "default".into(), tokens: BTreeMap::new() }
+    }
+}
+
+impl Default for ShutdownConfig {
+    fn default() -> Self {
+        Self { grace_s: 10 }
+    }
+}
+
+impl Config {
+    /// Loads the configuration: defaults, then `file` (if any), then `SCOUT_*` variables from
+    /// `env`, then `overrides` (`key=value` pairs, as given to `--set`).
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: &[(String, String)],
+    ) -> Result<Self, ConfigError> {
+        let mut value = toml::Value::try_from(Config::default()).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+            let from_file: toml::Value =
+                toml::from_str(&text).map_err(|e| ConfigError::Invalid(format!("{}: {e}", path.display())))?;
+            merge(&mut value, from_file);
+        }
+        let keys = leaf_keys(&value);
+        let by_env_name: BTreeMap<String, String> =
+            keys.iter().map(|k| (format!("SCOUT_{}", k.replace('.', "_").to_uppercase()), k.clone())).collect();
+        for (name, raw) in env {
+            if let Some(key) = by_env_name.get(&name) {
+                set_key(&mut value, key, &raw)?;
+            }
+        }
+        for (key, raw) in overrides {
+            if key.starts_with("auth.tokens.") {
+                set_key(&mut value, key, raw)?;
+            } else if !keys.contains(key) {
+                return Err(ConfigError::UnknownKey(key.clone()));
+            } else {
+                set_key(&mut value, key, raw)?;
+            }
+        }
+        let config: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Invalid(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks values that the schema cannot express.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.listen_addr()?;
+        if !self.metrics_listen.is_empty() {
+            parse_addr("metrics_listen", &self.metrics_listen)?;
+        }
+        let positive = [
+            ("sessions.max_sessions", self.sessions.max_sessions),
+            ("sessions.frame_queue", self.sessions.frame_queue),
+            ("scheduler.max_concurrent", self.scheduler.max_concurrent),
+            ("sessions.max_message_bytes", self.sessions.max_message_bytes),
+        ];
+        for (key, value) in positive {
+            if value == 0 {
+                return Err(ConfigError::Invalid(format!("{key} must be at least 1")));
+            }
+        }
+        if !(self.scheduler.quantum_ms.is_finite() && self.scheduler.quantum_ms > 0.0) {
+            return Err(ConfigError::Invalid("scheduler.quantum_ms must be positive".into()));
+        }
+        if self.auth.enabled && self.auth.tokens.is_empty() {
+            return Err(ConfigError::Invalid("auth.enabled is true but auth.tokens is empty".into()));
+        }
+        Ok(())
+    }
+
+    /// The parsed gRPC listen address.
+    pub fn listen_addr(&self) -> Result<SocketAddr, ConfigError> {
+        parse_addr("listen", &self.listen)
+    }
+
+    /// The parsed metrics address, `None` when disabled.
+    pub fn metrics_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
+        if self.metrics_listen.is_empty() { Ok(None) } else { parse_addr("metrics_listen", &self.metrics_listen).map(Some) }
+    }
+
+    /// The configuration as TOML, every key spelled out.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot render config: {e}"))
+    }
+}
+
+fn parse_addr(key: &str, text: &str) -> Result<SocketAddr, ConfigError> {
+    text.parse().map_err(|e| ConfigError::Invalid(format!("{key} = {text:?} is not an address like 127.0.0.1:50051: {e}")))
+}
+
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(base), toml::Value::Table(over)) => {
+            for (key, value) in over {
+                match base.get_mut(&key) {
+                    Some(slot) if slot.is_table() && value.is_table() => merge(slot, value),
+                    _ => {
+                        base.insert(key, value);
+                    }
+                }
+            }
+        }
+        (base, over) => *base = over,
+    }
+}
+
+fn leaf_keys(value: &toml::Value) -> Vec<String> {
+    fn walk(prefix: &str, value: &toml::Value, out: &mut Vec<String>) {
+        match value {
+            toml::Value::Table(table) if prefix != "auth.tokens" => {
+                for (key, child) in table {
+                    let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                    walk(&path, child, out);
+                }
+            }
+            _ => out.push(prefix.to_string()),
+        }
+    }
+    let mut out = Vec::new();
+    walk("", value, &mut out);
+    out
+}
+
+fn set_key(value: &mut toml::Value, key: &str, raw: &str) -> Result<(), ConfigError> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().ok_or_else(|| ConfigError::UnknownKey(key.into()))?;
+    let mut node = value;
+    for part in parts {
+        let table = node.as_table_mut().ok_or_else(|| ConfigError::UnknownKey(key.into()))?;
+        node = table.entry(part).or_insert_with(|| toml::Value::Table(Default::default()));
+    }
+    let table = node.as_table_mut().ok_or_else(|| ConfigError::UnknownKey(key.into()))?;
+    // A value that parses as a TOML scalar keeps its type (numbers, booleans); anything else is a string.
+    let parsed = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let parsed = match (table.get(last), parsed) {
+        (Some(toml::Value::String(_)), other) if !other.is_str() => toml::Value::String(raw.to_string()),
+        (Some(toml::Value::Float(_)), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+        (_, other) => other,
+    };
+    table.insert(last.to_string(), parsed);
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        Config::default().validate().unwrap();
+    }
+
+    #[test]
+    fn file_then_env_then_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("scout.toml");
+        std::fs::write(&path, "listen = \"127.0.0.1:6000\"\n[sessions]\nframe_queue = 3\nidle_timeout_s = 5\n").unwrap();
+        let env = vec![
+            ("SCOUT_SESSIONS_FRAME_QUEUE".to_string(), "4".to_string()),
+            ("SCOUT_SESSIONS_BACKPRESSURE".to_string(), "reject".to_string()),
+            ("UNRELATED".to_string(), "x".to_string()),
+        ];
+        let flags = vec![("sessions.idle_timeout_s".to_string(), "9".to_string())];
+        let config = Config::load(Some(&path), env, &flags).unwrap();
+        assert_eq!(config.listen, "127.0.0.1:6000");
+        assert_eq!(config.sessions.frame_queue, 4);
+        assert_eq!(config.sessions.backpressure, BackpressurePolicy::Reject);
+        assert_eq!(config.sessions.idle_timeout_s, 9);
+    }
+
+    #[test]
+    fn float_keys_accept_integers_and_tokens_accept_new_keys() {
+        let flags = vec![
+            ("tracker.keyframe_flow_px".to_string(), "4".to_string()),
+            ("auth.enabled".to_string(), "true".to_string()),
+            ("auth.tokens.s3cret".to_string(), "tenant-a".to_string()),
+        ];
+        let config = Config::load(None, Vec::new(), &flags).unwrap();
+        assert_eq!(config.tracker.keyframe_flow_px, 4.0);
+        assert_eq!(config.auth.tokens.get("s3cret").map(String::as_str), Some("tenant-a"));
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_reported() {
+        let err = Config::load(None, Vec::new(), &[("sessions.nope".into(), "1".into())]).unwrap_err();
+        assert!(matches!(err, ConfigError::UnknownKey(_)));
+        let err = Config::load(None, Vec::new(), &[("sessions.frame_queue".into(), "0".into())]).unwrap_err();
+        assert!(err.to_string().contains("frame_queue"));
+        let err = Config::load(None, Vec::new(), &[("listen".into(), "nowhere".into())]).unwrap_err();
+        assert!(err.to_string().contains("listen"));
+    }
+
+    #[test]
+    fn printed_config_parses_back() {
+        let text = Config::default().to_toml();
+        let back: Config = toml::from_str(&text).unwrap();
+        assert_eq!(back, Config::default());
+    }
+}

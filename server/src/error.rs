@@ -1,0 +1,104 @@
+//! Server errors and their one mapping to `tonic::Status`.
+//!
+//! Every handler returns [`ServerError`]; the `From<ServerError> for Status` impl below is the
+//! only place that picks gRPC codes, so the error model in `ARCHITECTURE.md` is this table.
+
+use scout_proto::ConversionError;
+use scout_slam::EngineError;
+use thiserror::Error;
+use tonic::{Code, Status};
+
+use crate::scheduler::SchedulerError;
+
+/// Why a request failed.
+#[derive(Debug, Error)]
+pub enum ServerError {
+    /// The engine rejected the input or failed.
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    /// A proto message could not become an engine value.
+    #[error(transparent)]
+    Conversion(#[from] ConversionError),
+    /// A request that is malformed at the protocol level.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// No such session for this tenant (another tenant's sessions are not found either).
+    #[error("session {0:?} not found")]
+    SessionNotFound(String),
+    /// A limit or admission control refused the request; the message names the limit.
+    #[error("{0}")]
+    ResourceExhausted(String),
+    /// The capability is not built yet; the message says which part is missing.
+    #[error("{0}")]
+    Unimplemented(String),
+    /// Missing or bad credentials.
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// The request was superseded or cancelled by a newer one.
+    #[error("{0}")]
+    Aborted(String),
+    /// The server is shutting down or the session is closing.
+    #[error("{0}")]
+    Unavailable(String),
+    /// An engine job panicked or another internal invariant broke.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<SchedulerError> for ServerError {
+    fn from(error: SchedulerError) -> Self {
+        match error {
+            SchedulerError::ShuttingDown => ServerError::Unavailable(error.to_string()),
+            SchedulerError::Panicked(_) => ServerError::Internal(error.to_string()),
+        }
+    }
+}
+
+impl ServerError {
+    /// The gRPC code of this error.
+    pub fn code(&self) -> Code {
+        match self {
+            ServerError::Engine(EngineError::InvalidInput(_) | EngineError::InvalidCamera(_)) => Code::InvalidArgument,
+            ServerError::Engine(EngineError::Numerical(_)) => Code::Internal,
+            ServerError::Engine(EngineError::Dataset(_) | EngineError::Io { .. }) => Code::Internal,
+            ServerError::Conversion(_) | ServerError::InvalidArgument(_) => Code::InvalidArgument,
+            ServerError::SessionNotFound(_) => Code::NotFound,
+            ServerError::ResourceExhausted(_) => Code::ResourceExhausted,
+            ServerError::Unimplemented(_) => Code::Unimplemented,
+            ServerError::Unauthenticated(_) => Code::Unauthenticated,
+            ServerError::Aborted(_) => Code::Aborted,
+            ServerError::Unavailable(_) => Code::Unavailable,
+            ServerError::Internal(_) => Code::Internal,
+        }
+    }
+}
+
+impl From<ServerError> for Status {
+    fn from(error: ServerError) -> Self {
+        if error.code() == Code::Internal {
+            tracing::error!(%error, "request failed");
+        }
+        Status::new(error.code(), error.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn codes() {
+        let cases = [
+            (ServerError::Engine(EngineError::InvalidInput("x".into())), Code::InvalidArgument),
+            (ServerError::Conversion(ConversionError::MissingField("pose")), Code::InvalidArgument),
+            (ServerError::SessionNotFound("s".into()), Code::NotFound),
+            (ServerError::ResourceExhausted("limit".into()), Code::ResourceExhausted),
+            (ServerError::Unimplemented("later".into()), Code::Unimplemented),
+            (ServerError::from(SchedulerError::ShuttingDown), Code::Unavailable),
+            (ServerError::from(SchedulerError::Panicked("p".into())), Code::Internal),
+        ];
+        for (error, code) in cases {
+            assert_eq!(Status::from(error).code(), code);
+        }
+    }
+}

@@ -1,0 +1,195 @@
+//! The session manager: creates, finds, lists and closes sessions, enforcing ownership and
+//! the session limit.
+
+use std::collections::HashMap;
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
+
+use scout_proto::v1;
+use scout_slam::pipeline::PipelineConfig;
+use tokio::sync::broadcast;
+
+use crate::config::Config;
+use crate::error::ServerError;
+use crate::metrics::Metrics;
+use crate::scheduler::Scheduler;
+use crate::session::{ActorContext, OwnedEvent, SessionHandle, SessionInfo, SessionSpec, unix_ms};
+
+/// Depth units per metre when a request leaves `depth_scale` at 0 (the TUM convention).
+pub const DEFAULT_DEPTH_SCALE: f64 = 5000.0;
+
+/// Capacity of the event broadcast; a watcher that falls further behind skips events.
+const EVENT_BUFFER: usize = 1024;
+
+type SessionMap = Arc<RwLock<HashMap<String, SessionHandle>>>;
+
+/// All open sessions of the server.
+pub struct SessionManager {
+    sessions: SessionMap,
+    config: Config,
+    context: ActorContext,
+    events: broadcast::Sender<OwnedEvent>,
+}
+
+impl SessionManager {
+    /// A manager whose sessions run their engine work on `scheduler`.
+    pub fn new(config: Config, scheduler: Scheduler, metrics: Metrics) -> Self {
+        let sessions: SessionMap = Arc::default();
+        let (events, _) = broadcast::channel(EVENT_BUFFER);
+        let on_exit = {
+            let sessions = Arc::clone(&sessions);
+            let metrics = metrics.clone();
+            let scheduler = scheduler.clone();
+            Arc::new(move |id: &str| {
+                let removed = write(&sessions).remove(id).is_some();
+                if removed {
+                    metrics.sessions_active.dec();
+                }
+                metrics.forget_session(id);
+                scheduler.forget_session(id);
+            })
+        };
+        let context = ActorContext {
+            scheduler,
+            metrics,
+            events: events.clone(),
+            idle_timeout: Duration::from_secs(config.sessions.idle_timeout_s),
+            frame_queue: config.sessions.frame_queue,
+            on_exit,
+        };
+        Self { sessions, config, context, events }
+    }
+
+    /// Opens a session owned by `owner`.
+    pub fn create(&self, owner: &str, request: v1::CreateSessionRequest) -> Result<SessionInfo, ServerError> {
+        let spec = self.spec_from_request(request)?;
+        let mut sessions = write(&self.sessions);
+        if sessions.len() >= self.config.sessions.max_sessions {
+            self.context.metrics.sessions_created.with_label_values(&["refused"]).inc();
+            return Err(ServerError::ResourceExhausted(format!(
+                "session limit reached: {} sessions are open (sessions.max_sessions = {})",
+                sessions.len(),
+                self.config.sessions.max_sessions
+            )));
+        }
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let handle = SessionHandle::spawn(id.clone(), owner.to_string(), spec, self.context.clone())?;
+        let info = handle.info();
+        sessions.insert(id, handle);
+        drop(sessions);
+        self.context.metrics.sessions_active.inc();
+        self.context.metrics.sessions_created.with_label_values(&["created"]).inc();
+        let event = v1::SessionEvent {
+            session_id: info.id.clone(),
+            unix_ms: unix_ms(),
+            kind: Some(v1::session_event::Kind::Created(v1::SessionCreated { session: Some(info.to_proto()) })),
+        };
+        let _ = self.events.send(OwnedEvent { owner: owner.to_string(), event });
+        Ok(info)
+    }
+
+    fn spec_from_request(&self, request: v1::CreateSessionRequest) -> Result<SessionSpec, ServerError> {
+        let camera = scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+        let input_kind = match v1::InputKind::try_from(request.input_kind) {
+            Ok(v1::InputKind::Rgbd) => v1::InputKind::Rgbd,
+            Ok(v1::InputKind::Rgb) => {
+                return Err(ServerError::Unimplemented(
+                    "monocular (RGB) sessions are not built yet: they come with the dense bundle adjustment \
+                     tracker; create an RGBD session"
+                        .into(),
+                ));
+            }
+            _ => return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into())),
+        };
+        let depth_scale = if request.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { request.depth_scale };
+        if !(depth_scale.is_finite() && depth_scale > 0.0) {
+            return Err(ServerError::InvalidArgument(format!("depth_scale must be positive, got {depth_scale}")));
+        }
+        let uncertainty_encoding = match v1::MapEncoding::try_from(request.uncertainty_encoding) {
+            Ok(v1::MapEncoding::Unspecified) => v1::MapEncoding::Png8,
+            Ok(encoding) => encoding,
+            Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
+        };
+        let mut pipeline = PipelineConfig::default();
+        let tracker = &self.config.tracker;
+        let odometry = &mut pipeline.odometry;
+        odometry.keyframe_flow_px = tracker.keyframe_flow_px;
+        odometry.max_depth_m = tracker.max_depth_m;
+        odometry.pyramid_levels = tracker.pyramid_levels;
+        odometry.iterations_per_level = tracker.iterations_per_level;
+        if let Some(overrides) = request.tracker {
+            if let Some(v) = overrides.keyframe_flow_px {
+                odometry.keyframe_flow_px = v;
+            }
+            if let Some(v) = overrides.max_depth_m {
+                odometry.max_depth_m = v;
+            }
+            if let Some(v) = overrides.pyramid_levels {
+                odometry.pyramid_levels = v;
+            }
+            if let Some(v) = overrides.iterations_per_level {
+                odometry.iterations_per_level = v;
+            }
+        }
+        Ok(SessionSpec { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding, pipeline })
+    }
+
+    /// The session `id` if `owner` owns it; another tenant's session is not found.
+    pub fn get(&self, owner: &str, id: &str) -> Result<SessionHandle, ServerError> {
+        read(&self.sessions)
+            .get(id)
+            .filter(|handle| handle.owner == owner)
+            .cloned()
+            .ok_or_else(|| ServerError::SessionNotFound(id.to_string()))
+    }
+
+    /// The sessions of `owner`, oldest first.
+    pub fn list(&self, owner: &str) -> Vec<SessionInfo> {
+        let mut infos: Vec<SessionInfo> =
+            read(&self.sessions).values().filter(|h| h.owner == owner).map(SessionHandle::info).collect();
+        infos.sort_by(|a, b| a.created_unix_ms.cmp(&b.created_unix_ms).then_with(|| a.id.cmp(&b.id)));
+        infos
+    }
+
+    /// Closes a session after its queued frames.
+    pub async fn close(&self, owner: &str, id: &str, reason: &str) -> Result<SessionInfo, ServerError> {
+        let handle = self.get(owner, id)?;
+        handle.close(reason).await
+    }
+
+    /// Closes every session (server shutdown).
+    pub async fn close_all(&self, reason: &str) {
+        let handles: Vec<SessionHandle> = read(&self.sessions).values().cloned().collect();
+        for handle in handles {
+            let _ = handle.close(reason).await;
+        }
+    }
+
+    /// Number of open sessions.
+    pub fn len(&self) -> usize {
+        read(&self.sessions).len()
+    }
+
+    /// True when no session is open.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Subscribes to session events.
+    pub fn subscribe(&self) -> broadcast::Receiver<OwnedEvent> {
+        self.events.subscribe()
+    }
+
+    /// The configuration the manager runs with.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+}
+
+fn read(map: &SessionMap) -> std::sync::RwLockReadGuard<'_, HashMap<String, SessionHandle>> {
+    map.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn write(map: &SessionMap) -> std::sync::RwLockWriteGuard<'_, HashMap<String, SessionHandle>> {
+    map.write().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

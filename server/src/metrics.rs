@@ -1,0 +1,122 @@
+//! Prometheus metrics of the server and the `/metrics` HTTP endpoint.
+
+use std::net::SocketAddr;
+
+use prometheus::{
+    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
+};
+
+/// Every metric the server exports, registered in one registry.
+#[derive(Clone)]
+pub struct Metrics {
+    registry: Registry,
+    /// Frames handled, by result (`tracked`, `rejected`).
+    pub frames: IntCounterVec,
+    /// Time from a frame's arrival at its session to its pose, seconds.
+    pub frame_latency: HistogramVec,
+    /// Open sessions.
+    pub sessions_active: IntGauge,
+    /// Sessions opened, by outcome (`created`, `refused`).
+    pub sessions_created: IntCounterVec,
+    /// Open Track streams.
+    pub streams_active: IntGauge,
+    /// Jobs waiting in the compute scheduler, by priority class.
+    pub scheduler_queue_depth: IntGaugeVec,
+    /// Time jobs waited in the scheduler before running, seconds, by class.
+    pub scheduler_wait: HistogramVec,
+    /// Compute time of finished jobs, seconds, by class.
+    pub scheduler_run: HistogramVec,
+    /// Compute time per session, microseconds, by class.
+    pub session_compute_us: IntCounterVec,
+}
+
+impl Metrics {
+    /// Creates and registers all metrics.
+    pub fn new() -> Result<Self, prometheus::Error> {
+        let registry = Registry::new_custom(Some("scout".into()), None)?;
+        let latency_buckets = vec![0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+        let frames = IntCounterVec::new(Opts::new("frames_total", "Frames handled, by result"), &["result"])?;
+        let frame_latency = HistogramVec::new(
+            HistogramOpts::new("frame_latency_seconds", "Frame arrival to pose").buckets(latency_buckets.clone()),
+            &["input"],
+        )?;
+        let sessions_active = IntGauge::new("sessions_active", "Open sessions")?;
+        let sessions_created =
+            IntCounterVec::new(Opts::new("sessions_created_total", "Session creations, by outcome"), &["outcome"])?;
+        let streams_active = IntGauge::new("track_streams_active", "Open Track streams")?;
+        let scheduler_queue_depth =
+            IntGaugeVec::new(Opts::new("scheduler_queue_depth", "Jobs waiting, by priority class"), &["class"])?;
+        let scheduler_wait = HistogramVec::new(
+            HistogramOpts::new("scheduler_wait_seconds", "Queue wait before a job runs").buckets(latency_buckets.clone()),
+            &["class"],
+        )?;
+        let scheduler_run = HistogramVec::new(
+            HistogramOpts::new("scheduler_run_seconds", "Compute time of a job").buckets(latency_buckets),
+            &["class"],
+        )?;
+        let session_compute_us = IntCounterVec::new(
+            Opts::new("session_compute_microseconds_total", "Compute time per session and class"),
+            &["session", "class"],
+        )?;
+        registry.register(Box::new(frames.clone()))?;
+        registry.register(Box::new(frame_latency.clone()))?;
+        registry.register(Box::new(sessions_active.clone()))?;
+        registry.register(Box::new(sessions_created.clone()))?;
+        registry.register(Box::new(streams_active.clone()))?;
+        registry.register(Box::new(scheduler_queue_depth.clone()))?;
+        registry.register(Box::new(scheduler_wait.clone()))?;
+        registry.register(Box::new(scheduler_run.clone()))?;
+        registry.register(Box::new(session_compute_us.clone()))?;
+        Ok(Self {
+            registry,
+            frames,
+            frame_latency,
+            sessions_active,
+            sessions_created,
+            streams_active,
+            scheduler_queue_depth,
+            scheduler_wait,
+            scheduler_run,
+            session_compute_us,
+        })
+    }
+
+    /// The metrics in Prometheus text exposition format.
+    pub fn render(&self) -> String {
+        let mut buffer = Vec::new();
+        if let Err(e) = TextEncoder::new().encode(&self.registry.gather(), &mut buffer) {
+            return format!("# error encoding metrics: {e}\n");
+        }
+        String::from_utf8_lossy(&buffer).into_owned()
+    }
+
+    /// Drops the per-session series of a closed session so label cardinality stays bounded.
+    pub fn forget_session(&self, session_id: &str) {
+        for class in crate::scheduler::Priority::ALL {
+            let _ = self.session_compute_us.remove_label_values(&[session_id, class.label()]);
+        }
+    }
+}
+
+/// Serves `GET /metrics` on `addr` until `shutdown` resolves.
+pub async fn serve(
+    metrics: Metrics,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let app = axum::Router::new().route(
+        "/metrics",
+        axum::routing::get(move || {
+            let metrics = metrics.clone();
+            async move {
+                ([(http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], metrics.render())
+            }
+        }),
+    );
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// Binds the metrics listener (separate from [`serve`] so bind errors surface at start-up).
+pub async fn bind(addr: SocketAddr) -> std::io::Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr).await
+}

@@ -1,0 +1,183 @@
+//! Assembles and runs the server: the Scout service behind authentication, health, reflection,
+//! gRPC-Web with CORS, the metrics endpoint, and graceful shutdown.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use scout_proto::v1::scout_service_server::ScoutServiceServer;
+use thiserror::Error;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
+use tower_http::cors::{AllowOrigin, CorsLayer};
+
+use crate::auth::Authenticator;
+use crate::config::{Config, ConfigError};
+use crate::manager::SessionManager;
+use crate::metrics::Metrics;
+use crate::scheduler::Scheduler;
+use crate::service::ScoutApi;
+
+/// The server could not start or failed while running.
+#[derive(Debug, Error)]
+pub enum ServeError {
+    /// The configuration was invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// A listener could not be bound.
+    #[error("cannot listen on {addr}: {source} (is another scout-server running? choose another port with --listen)")]
+    Bind {
+        /// The address.
+        addr: SocketAddr,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Metrics or reflection setup failed.
+    #[error("setup failed: {0}")]
+    Setup(String),
+    /// The transport failed while serving.
+    #[error("transport error: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// A server running in the background of the current tokio runtime.
+pub struct RunningServer {
+    /// The bound gRPC address (useful with port 0).
+    pub addr: SocketAddr,
+    /// The bound metrics address, when enabled.
+    pub metrics_addr: Option<SocketAddr>,
+    shutdown: watch::Sender<bool>,
+    task: JoinHandle<Result<(), ServeError>>,
+    manager: Arc<SessionManager>,
+    scheduler: Scheduler,
+    grace: Duration,
+}
+
+impl RunningServer {
+    /// The session manager (for in-process inspection, e.g. by tests and the demo).
+    pub fn manager(&self) -> &Arc<SessionManager> {
+        &self.manager
+    }
+
+    /// The compute scheduler.
+    pub fn scheduler(&self) -> &Scheduler {
+        &self.scheduler
+    }
+
+    /// Drains streams (queued frames still get their updates), closes every session, stops the
+    /// scheduler and waits for the transport to finish, at most the configured grace period.
+    pub async fn shutdown(self) -> Result<(), ServeError> {
+        tracing::info!("shutting down: draining streams");
+        let _ = self.shutdown.send(true);
+        let served = tokio::time::timeout(self.grace, self.task).await;
+        self.manager.close_all("server shutdown").await;
+        self.scheduler.shutdown();
+        match served {
+            Ok(Ok(result)) => result,
+            Ok(Err(join)) => Err(ServeError::Setup(format!("server task failed: {join}"))),
+            Err(_) => {
+                tracing::warn!(grace_s = self.grace.as_secs(), "streams did not drain within the grace period");
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Binds the listeners and starts serving in the background.
+pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
+    config.validate()?;
+    let addr = config.listen_addr()?;
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| ServeError::Bind { addr, source })?;
+    let addr = listener.local_addr().map_err(|source| ServeError::Bind { addr, source })?;
+    let metrics = Metrics::new().map_err(|e| ServeError::Setup(e.to_string()))?;
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+
+    let metrics_addr = match config.metrics_addr()? {
+        Some(metrics_addr) => {
+            let listener = crate::metrics::bind(metrics_addr)
+                .await
+                .map_err(|source| ServeError::Bind { addr: metrics_addr, source })?;
+            let bound = listener.local_addr().map_err(|source| ServeError::Bind { addr: metrics_addr, source })?;
+            let mut signal = shutdown_rx.clone();
+            let metrics = metrics.clone();
+            tokio::spawn(async move {
+                let stop = async move {
+                    let _ = signal.wait_for(|down| *down).await;
+                };
+                if let Err(error) = crate::metrics::serve(metrics, listener, stop).await {
+                    tracing::error!(%error, "metrics endpoint failed");
+                }
+            });
+            Some(bound)
+        }
+        None => None,
+    };
+
+    let scheduler = Scheduler::new(config.scheduler.max_concurrent, config.scheduler.quantum_ms, metrics.clone())
+        .map_err(|e| ServeError::Setup(format!("cannot start engine threads: {e}")))?;
+    let manager = Arc::new(SessionManager::new(config.clone(), scheduler.clone(), metrics.clone()));
+    let api = ScoutApi::new(Arc::clone(&manager), metrics, shutdown_rx.clone());
+    let max_message_bytes = config.sessions.max_message_bytes;
+    let scout = ScoutServiceServer::new(api)
+        .max_decoding_message_size(max_message_bytes)
+        .max_encoding_message_size(max_message_bytes.max(64 * 1024 * 1024));
+    let authenticated = InterceptedService::new(scout, Authenticator::new(&config.auth));
+
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<ScoutServiceServer<ScoutApi>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(scout_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServeError::Setup(e.to_string()))?;
+    // grpcurl and older tools only speak the v1alpha reflection protocol.
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(scout_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| ServeError::Setup(e.to_string()))?;
+
+    // Browsers call through gRPC-Web; CORS must expose the gRPC status trailers to them.
+    let cors = CorsLayer::new()
+        .allow_origin(AllowOrigin::mirror_request())
+        .allow_methods([http::Method::POST, http::Method::OPTIONS])
+        .allow_headers(tower_http::cors::Any)
+        .expose_headers([
+            http::HeaderName::from_static("grpc-status"),
+            http::HeaderName::from_static("grpc-message"),
+            http::HeaderName::from_static("grpc-status-details-bin"),
+        ])
+        .max_age(Duration::from_secs(24 * 3600));
+
+    let mut signal = shutdown_rx;
+    let router = tonic::transport::Server::builder()
+        .accept_http1(true)
+        .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
+        .layer(cors)
+        .layer(tonic_web::GrpcWebLayer::new())
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(authenticated);
+    let health_on_stop = health_reporter.clone();
+    let task = tokio::spawn(async move {
+        let stop = async move {
+            let _ = signal.wait_for(|down| *down).await;
+            health_on_stop.set_not_serving::<ScoutServiceServer<ScoutApi>>().await;
+        };
+        router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop).await.map_err(ServeError::from)
+    });
+    tracing::info!(%addr, metrics = ?metrics_addr, "scout-server listening");
+    Ok(RunningServer {
+        addr,
+        metrics_addr,
+        shutdown: shutdown_tx,
+        task,
+        manager,
+        scheduler,
+        grace: Duration::from_secs(config.shutdown.grace_s),
+    })
+}

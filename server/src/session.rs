@@ -1,0 +1,419 @@
+//! The session actor: one task per session that owns its engine state.
+//!
+//! Frames arrive through a bounded inbox and are tracked strictly in order; each reply goes
+//! back on a oneshot. The engine work itself runs on the compute scheduler. Descriptions and the
+//! trajectory are mirrored into [`SessionShared`] so reads never wait behind a frame.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use scout_proto::v1;
+use scout_slam::geom::PinholeCamera;
+use scout_slam::image::{decode_color, decode_depth};
+use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineConfig};
+use tokio::sync::{broadcast, mpsc, oneshot};
+use tracing::Instrument;
+
+use crate::error::ServerError;
+use crate::metrics::Metrics;
+use crate::scheduler::{Priority, Scheduler};
+
+/// What a session was created with.
+#[derive(Debug, Clone)]
+pub struct SessionSpec {
+    /// Free-form label.
+    pub name: String,
+    /// The camera of the incoming frames.
+    pub camera: PinholeCamera,
+    /// RGB or RGB-D.
+    pub input_kind: v1::InputKind,
+    /// Raw depth units per metre.
+    pub depth_scale: f64,
+    /// Encoding of per-pixel maps in updates.
+    pub uncertainty_encoding: v1::MapEncoding,
+    /// Engine configuration after overrides.
+    pub pipeline: PipelineConfig,
+}
+
+/// A session's description and progress, readable without waiting for the actor.
+#[derive(Debug, Clone)]
+pub struct SessionInfo {
+    /// Session id.
+    pub id: String,
+    /// Owning tenant.
+    pub owner: String,
+    /// Creation parameters.
+    pub spec: SessionSpec,
+    /// Lifecycle state.
+    pub state: v1::SessionState,
+    /// Frames tracked so far.
+    pub frames_tracked: u64,
+    /// Keyframes so far.
+    pub keyframes: u64,
+    /// Last sequence whose effect is durable.
+    pub last_durable_sequence: Option<u64>,
+    /// Unix ms at creation.
+    pub created_unix_ms: i64,
+    /// Unix ms of the last frame or request.
+    pub last_activity_unix_ms: i64,
+    /// Whether a Track stream is attached.
+    pub streaming: bool,
+}
+
+impl SessionInfo {
+    /// The proto description.
+    pub fn to_proto(&self) -> v1::Session {
+        v1::Session {
+            id: self.id.clone(),
+            name: self.spec.name.clone(),
+            intrinsics: Some(scout_proto::convert::camera_to_proto(&self.spec.camera)),
+            width: self.spec.camera.width,
+            height: self.spec.camera.height,
+            input_kind: self.spec.input_kind as i32,
+            depth_scale: self.spec.depth_scale,
+            state: self.state as i32,
+            frames_tracked: self.frames_tracked,
+            keyframes: self.keyframes,
+            last_durable_sequence: self.last_durable_sequence,
+            created_unix_ms: self.created_unix_ms,
+            last_activity_unix_ms: self.last_activity_unix_ms,
+            streaming: self.streaming,
+            uncertainty_encoding: self.spec.uncertainty_encoding as i32,
+        }
+    }
+}
+
+/// State shared between the actor and request handlers.
+#[derive(Debug)]
+pub struct SessionShared {
+    /// Description and progress.
+    pub info: SessionInfo,
+    /// Every tracked frame's result, in order.
+    pub trajectory: Vec<FrameResult>,
+}
+
+/// A frame as it arrived on a stream, not yet decoded.
+#[derive(Debug)]
+pub struct RawFrame {
+    /// The proto frame.
+    pub frame: v1::Frame,
+    /// When it arrived at the server.
+    pub received: Instant,
+}
+
+/// A session event with the tenant it belongs to (the owner never goes on the wire).
+#[derive(Debug, Clone)]
+pub struct OwnedEvent {
+    /// The tenant owning the session.
+    pub owner: String,
+    /// The event.
+    pub event: v1::SessionEvent,
+}
+
+/// Messages to the actor.
+pub(crate) enum Command {
+    Frame { frame: RawFrame, stream_epoch: u64, reply: oneshot::Sender<Result<v1::TrackUpdate, ServerError>> },
+    Close { reason: String, reply: oneshot::Sender<SessionInfo> },
+}
+
+/// Cloneable handle to a running session.
+#[derive(Clone)]
+pub struct SessionHandle {
+    /// Session id.
+    pub id: String,
+    /// Owning tenant.
+    pub owner: String,
+    inbox: mpsc::Sender<Command>,
+    shared: Arc<Mutex<SessionShared>>,
+    stream_epoch: Arc<AtomicU64>,
+}
+
+/// Everything an actor needs besides its own state.
+#[derive(Clone)]
+pub(crate) struct ActorContext {
+    pub(crate) scheduler: Scheduler,
+    pub(crate) metrics: Metrics,
+    pub(crate) events: broadcast::Sender<OwnedEvent>,
+    pub(crate) idle_timeout: Duration,
+    pub(crate) frame_queue: usize,
+    /// Called with the session id when the actor ends, so the manager forgets it.
+    pub(crate) on_exit: Arc<dyn Fn(&str) + Send + Sync>,
+}
+
+pub(crate) fn unix_ms() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
+}
+
+fn lock(shared: &Mutex<SessionShared>) -> MutexGuard<'_, SessionShared> {
+    // Writers update plain fields under the lock and never panic mid-update.
+    shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+impl SessionHandle {
+    /// Starts the actor of a new session.
+    pub(crate) fn spawn(id: String, owner: String, spec: SessionSpec, context: ActorContext) -> Result<Self, ServerError> {
+        let pipeline = Pipeline::new(spec.camera, spec.pipeline.clone())?;
+        let now = unix_ms();
+        let info = SessionInfo {
+            id: id.clone(),
+            owner: owner.clone(),
+            spec,
+            state: v1::SessionState::Active,
+            frames_tracked: 0,
+            keyframes: 0,
+            last_durable_sequence: None,
+            created_unix_ms: now,
+            last_activity_unix_ms: now,
+            streaming: false,
+        };
+        let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: Vec::new() }));
+        let (inbox, commands) = mpsc::channel(context.frame_queue);
+        let handle = Self { id: id.clone(), owner: owner.clone(), inbox, shared, stream_epoch: Arc::new(AtomicU64::new(0)) };
+        let actor = Actor {
+            handle: handle.clone(),
+            pipeline: Arc::new(Mutex::new(pipeline)),
+            context,
+            failed_epoch: None,
+        };
+        let span = tracing::info_span!("session", id = %id, tenant = %owner);
+        tokio::spawn(actor.run(commands).instrument(span));
+        Ok(handle)
+    }
+
+    /// A snapshot of the description and progress.
+    pub fn info(&self) -> SessionInfo {
+        lock(&self.shared).info.clone()
+    }
+
+    /// A copy of the trajectory so far.
+    pub fn trajectory(&self) -> Vec<FrameResult> {
+        lock(&self.shared).trajectory.clone()
+    }
+
+    /// Attaches a new Track stream; any older stream of this session is superseded.
+    pub fn attach_stream(&self) -> u64 {
+        let epoch = self.stream_epoch.fetch_add(1, Ordering::SeqCst) + 1;
+        let mut shared = lock(&self.shared);
+        shared.info.streaming = true;
+        shared.info.last_activity_unix_ms = unix_ms();
+        epoch
+    }
+
+    /// Detaches the stream `epoch` if it is still the current one.
+    pub fn detach_stream(&self, epoch: u64) {
+        if self.stream_epoch.load(Ordering::SeqCst) == epoch {
+            let mut shared = lock(&self.shared);
+            shared.info.streaming = false;
+            shared.info.last_activity_unix_ms = unix_ms();
+        }
+    }
+
+    /// Queues a frame, waiting while the inbox is full (backpressure).
+    pub async fn send_frame(
+        &self,
+        frame: RawFrame,
+        stream_epoch: u64,
+    ) -> Result<oneshot::Receiver<Result<v1::TrackUpdate, ServerError>>, ServerError> {
+        let (reply, result) = oneshot::channel();
+        self.inbox
+            .send(Command::Frame { frame, stream_epoch, reply })
+            .await
+            .map_err(|_| ServerError::Unavailable(format!("session {} is closed", self.id)))?;
+        Ok(result)
+    }
+
+    /// Queues a frame or fails at once with RESOURCE_EXHAUSTED when the inbox is full.
+    pub fn try_send_frame(
+        &self,
+        frame: RawFrame,
+        stream_epoch: u64,
+    ) -> Result<oneshot::Receiver<Result<v1::TrackUpdate, ServerError>>, ServerError> {
+        let (reply, result) = oneshot::channel();
+        match self.inbox.try_send(Command::Frame { frame, stream_epoch, reply }) {
+            Ok(()) => Ok(result),
+            Err(mpsc::error::TrySendError::Full(_)) => Err(ServerError::ResourceExhausted(format!(
+                "session {} frame queue is full ({} frames): send slower, or set sessions.backpressure = \"block\"",
+                self.id,
+                self.inbox.max_capacity()
+            ))),
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                Err(ServerError::Unavailable(format!("session {} is closed", self.id)))
+            }
+        }
+    }
+
+    /// Closes the session after the frames already queued; returns its final description.
+    pub async fn close(&self, reason: &str) -> Result<SessionInfo, ServerError> {
+        let (reply, result) = oneshot::channel();
+        self.inbox
+            .send(Command::Close { reason: reason.to_string(), reply })
+            .await
+            .map_err(|_| ServerError::SessionNotFound(self.id.clone()))?;
+        result.await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))
+    }
+}
+
+struct Actor {
+    handle: SessionHandle,
+    pipeline: Arc<Mutex<Pipeline>>,
+    context: ActorContext,
+    /// A stream whose frame failed: its later queued frames are dropped, not tracked.
+    failed_epoch: Option<u64>,
+}
+
+impl Actor {
+    async fn run(mut self, mut commands: mpsc::Receiver<Command>) {
+        tracing::info!("session started");
+        let mut close_reason = String::from("server shutdown");
+        loop {
+            let command = tokio::select! {
+                command = commands.recv() => command,
+                () = tokio::time::sleep(self.context.idle_timeout) => {
+                    if self.handle.info().streaming {
+                        continue;
+                    }
+                    close_reason = "idle timeout".into();
+                    tracing::info!(timeout_s = self.context.idle_timeout.as_secs(), "closing idle session");
+                    break;
+                }
+            };
+            match command {
+                None => break,
+                Some(Command::Frame { frame, stream_epoch, reply }) => {
+                    let result = self.track(frame, stream_epoch).await;
+                    // The stream may be gone; the frame's effect stays durable either way.
+                    let _ = reply.send(result);
+                }
+                Some(Command::Close { reason, reply }) => {
+                    let info = self.finish(&reason);
+                    let _ = reply.send(info);
+                    (self.context.on_exit)(&self.handle.id);
+                    return;
+                }
+            }
+        }
+        self.finish(&close_reason);
+        (self.context.on_exit)(&self.handle.id);
+    }
+
+    fn finish(&mut self, reason: &str) -> SessionInfo {
+        let info = {
+            let mut shared = lock(&self.handle.shared);
+            shared.info.state = v1::SessionState::Closed;
+            shared.info.streaming = false;
+            shared.info.clone()
+        };
+        tracing::info!(reason, frames = info.frames_tracked, "session closed");
+        let event = v1::SessionEvent {
+            session_id: info.id.clone(),
+            unix_ms: unix_ms(),
+            kind: Some(v1::session_event::Kind::Closed(v1::SessionClosed {
+                session: Some(info.to_proto()),
+                reason: reason.to_string(),
+            })),
+        };
+        let _ = self.context.events.send(OwnedEvent { owner: info.owner.clone(), event });
+        info
+    }
+
+    async fn track(&mut self, raw: RawFrame, stream_epoch: u64) -> Result<v1::TrackUpdate, ServerError> {
+        if self.failed_epoch == Some(stream_epoch) {
+            return Err(ServerError::Aborted("an earlier frame of this stream failed".into()));
+        }
+        if self.handle.stream_epoch.load(Ordering::SeqCst) != stream_epoch {
+            return Err(ServerError::Aborted("a newer Track stream took over this session".into()));
+        }
+        let result = self.track_frame(raw).await;
+        if result.is_err() {
+            self.failed_epoch = Some(stream_epoch);
+            self.context.metrics.frames.with_label_values(&["rejected"]).inc();
+        }
+        result
+    }
+
+    async fn track_frame(&mut self, raw: RawFrame) -> Result<v1::TrackUpdate, ServerError> {
+        let spec = self.handle.info().spec;
+        let pipeline = Arc::clone(&self.pipeline);
+        let received = raw.received;
+        let span = tracing::debug_span!("frame", sequence = raw.frame.sequence);
+        let result = self
+            .context
+            .scheduler
+            .run(Priority::Track, &self.handle.id, move || {
+                let _entered = span.enter();
+                let frame = decode_frame(raw.frame, &spec)?;
+                let mut pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                pipeline.process(frame).map_err(ServerError::from)
+            })
+            .await??;
+        let latency_ms = received.elapsed().as_secs_f64() * 1e3;
+        self.context.metrics.frames.with_label_values(&["tracked"]).inc();
+        self.context.metrics.frame_latency.with_label_values(&["rgbd"]).observe(latency_ms / 1e3);
+        let update = track_update(&result, latency_ms);
+        {
+            let mut shared = lock(&self.handle.shared);
+            shared.info.frames_tracked += 1;
+            if result.is_keyframe {
+                shared.info.keyframes += 1;
+            }
+            shared.info.last_durable_sequence = Some(result.sequence);
+            shared.info.last_activity_unix_ms = unix_ms();
+            shared.trajectory.push(result);
+        }
+        if self.context.events.receiver_count() > 0 {
+            let event = v1::SessionEvent {
+                session_id: self.handle.id.clone(),
+                unix_ms: unix_ms(),
+                kind: Some(v1::session_event::Kind::FrameTracked(v1::FrameTracked { update: Some(update.clone()) })),
+            };
+            let _ = self.context.events.send(OwnedEvent { owner: self.handle.owner.clone(), event });
+        }
+        Ok(update)
+    }
+}
+
+/// Decodes and validates a proto frame against the session's camera.
+fn decode_frame(frame: v1::Frame, spec: &SessionSpec) -> Result<InputFrame, ServerError> {
+    if !frame.timestamp_s.is_finite() {
+        return Err(ServerError::InvalidArgument(format!("frame {}: timestamp must be finite", frame.sequence)));
+    }
+    let (width, height) = (spec.camera.width, spec.camera.height);
+    let color_encoding = scout_proto::convert::color_encoding(frame.color_encoding)?;
+    let color = decode_color(&frame.color, color_encoding, width, height)?;
+    let depth = match spec.input_kind {
+        v1::InputKind::Rgbd => {
+            if frame.depth.is_empty() {
+                return Err(ServerError::InvalidArgument(format!(
+                    "frame {}: depth is required in an RGBD session",
+                    frame.sequence
+                )));
+            }
+            let depth_encoding = scout_proto::convert::depth_encoding(frame.depth_encoding)?;
+            Some(decode_depth(&frame.depth, depth_encoding, width, height, spec.depth_scale)?)
+        }
+        _ => None,
+    };
+    Ok(InputFrame { sequence: frame.sequence, timestamp_s: frame.timestamp_s, color, depth })
+}
+
+/// The proto update of a tracked frame.
+pub fn track_update(result: &FrameResult, latency_ms: f64) -> v1::TrackUpdate {
+    v1::TrackUpdate {
+        sequence: result.sequence,
+        timestamp_s: result.timestamp_s,
+        world_from_camera: Some(v1::Pose::from(&result.world_from_camera)),
+        is_keyframe: result.is_keyframe,
+        keyframe_index: result.keyframe_index,
+        last_durable_sequence: Some(result.sequence),
+        stats: Some(v1::TrackStats {
+            latency_ms,
+            compute_ms: result.compute_ms,
+            iterations: result.iterations,
+            inlier_ratio: result.inlier_ratio,
+            mean_flow_px: result.mean_flow_px,
+        }),
+        u_track: None,
+        u_map: None,
+    }
+}
