@@ -6,7 +6,14 @@
 
 pub mod camera;
 pub mod se3;
+pub mod sim3;
 pub mod so3;
+pub mod umeyama;
+
+#[cfg(test)]
+pub(crate) mod test_rng;
 
 pub use camera::{Distortion, PinholeCamera};
 pub use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
+pub use sim3::Sim3;
+pub use umeyama::umeyama;
