@@ -1,1 +1,5 @@
 //! Evaluation: absolute trajectory error with evo-compatible association and Umeyama alignment.
+
+pub mod ate;
+
+pub use ate::{Alignment, AteResult, DEFAULT_MAX_DT_S, absolute_trajectory_error, associate};
