@@ -2,7 +2,7 @@
 //!
 //! A synchronous library with no gRPC and no async runtime: the server wraps it in a session
 //! actor, and `scout run` drives it offline over a dataset. The main entry point is
-//! [`pipeline::Pipeline`], which owns one session's tracking state and turns decoded frames into
+//! `pipeline::Pipeline`, which owns one session's tracking state and turns decoded frames into
 //! poses.
 //!
 //! Conventions (see `ARCHITECTURE.md`): column vectors; a pose is named `world_from_camera`

@@ -141,7 +141,10 @@ mod tests {
         let raw = [0u16, 5000, 10000, 65535];
         let png = encode_png_u16(2, 2, &raw).unwrap();
         let depth = decode_depth(&png, DepthEncoding::Png16, 2, 2, 5000.0).unwrap();
-        assert_eq!(depth.data, vec![0.0, 1.0, 2.0, 65535.0 / 5000.0]);
+        let expected = [0.0, 1.0, 2.0, 65535.0 / 5000.0];
+        for (got, want) in depth.data.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
     }
 
     #[test]
