@@ -11,9 +11,9 @@ use super::rng::{SplitMix64, stream_seed};
 use crate::geom::se3;
 
 /// Where the `Xyz`, `Rpy` and `Static` camera stands (world, metres).
-const HOME_EYE: [f64; 3] = [-0.3, -1.3, 1.45];
+const HOME_EYE: [f64; 3] = [-0.8, -1.6, 1.45];
 /// What it looks at: past the table towards the far wall.
-const HOME_TARGET: [f64; 3] = [0.3, 1.5, 0.85];
+const HOME_TARGET: [f64; 3] = [0.5, 1.5, 0.85];
 /// Centre and radius of the `Halfsphere` path: the table.
 const SPHERE_CENTRE: [f64; 3] = [0.0, 1.2, 0.8];
 const SPHERE_RADIUS_M: f64 = 1.2;
@@ -51,7 +51,10 @@ fn smooth_noise(seed: u64, channel: u64, knot_s: f64, t_s: f64) -> f64 {
     };
     let (p0, p1, p2, p3) = (knot(-1.0), knot(0.0), knot(1.0), knot(2.0));
     let f2 = f * f;
-    0.5 * (2.0 * p1 + (p2 - p0) * f + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * f2 + (3.0 * p1 - p0 - 3.0 * p2 + p3) * f2 * f)
+    0.5 * (2.0 * p1
+        + (p2 - p0) * f
+        + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * f2
+        + (3.0 * p1 - p0 - 3.0 * p2 + p3) * f2 * f)
 }
 
 /// Hand jitter as a camera-frame tangent `[ρ; ω]`: `translation_m` and `rotation_rad` amplitudes
@@ -74,11 +77,8 @@ pub(crate) fn world_from_camera(motion: CameraMotion, seed: u64, t_s: f64) -> Is
     let (eye, rotation, shake) = match motion {
         CameraMotion::Xyz => {
             // Along the camera's own axes, as a person sliding the camera sideways, up and in.
-            let offset_in_camera = Vector3::new(
-                wave(0.28, 6.3, 0.0, t_s),
-                wave(0.12, 5.3, 2.0, t_s),
-                wave(0.16, 7.9, 1.0, t_s),
-            );
+            let offset_in_camera =
+                Vector3::new(wave(0.28, 6.3, 0.0, t_s), wave(0.12, 5.3, 2.0, t_s), wave(0.16, 7.9, 1.0, t_s));
             let wobble = about(y, wave(2.5 * deg, 8.1, 0.5, t_s))
                 * about(x, wave(2.0 * deg, 6.7, 1.3, t_s))
                 * about(z, wave(1.5 * deg, 9.3, 2.2, t_s));
@@ -88,11 +88,8 @@ pub(crate) fn world_from_camera(motion: CameraMotion, seed: u64, t_s: f64) -> Is
             let azimuth = wave(40.0 * deg, 16.0, 0.0, t_s);
             let elevation = 25.0 * deg + wave(12.0 * deg, 11.0, 0.7, t_s);
             let centre = Vector3::from(SPHERE_CENTRE);
-            let direction = Vector3::new(
-                azimuth.sin() * elevation.cos(),
-                -azimuth.cos() * elevation.cos(),
-                elevation.sin(),
-            );
+            let direction =
+                Vector3::new(azimuth.sin() * elevation.cos(), -azimuth.cos() * elevation.cos(), elevation.sin());
             let eye = centre + direction * SPHERE_RADIUS_M;
             (eye, look_at(&eye, &centre), jitter(seed, 0.008, 0.5 * deg, t_s))
         }

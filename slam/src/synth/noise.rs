@@ -20,15 +20,22 @@ fn smooth(t: f32) -> f32 {
 }
 
 /// Value noise in `[0, 1]` on the unit lattice: hashed lattice values, smoothly interpolated.
+/// `floor` as an integer, without the libm call `f32::floor` becomes in the opt-level-1 build.
+#[inline]
+fn floor_i32(x: f32) -> i32 {
+    let i = x as i32;
+    if (i as f32) > x { i - 1 } else { i }
+}
+
+/// Value noise in `[0, 1]` on the unit lattice: hashed lattice values, smoothly interpolated.
 #[inline]
 pub(crate) fn value_noise(seed: u32, x: f32, y: f32) -> f32 {
-    let xf = x.floor();
-    let yf = y.floor();
-    // Wrapping casts: only the lattice identity matters, and the coordinates stay small.
-    let xi = xf as i32 as u32;
-    let yi = yf as i32 as u32;
-    let tx = smooth(x - xf);
-    let ty = smooth(y - yf);
+    let xi = floor_i32(x);
+    let yi = floor_i32(y);
+    let tx = smooth(x - xi as f32);
+    let ty = smooth(y - yi as f32);
+    // Wrapping casts: only the lattice identity matters.
+    let (xi, yi) = (xi as u32, yi as u32);
     let h00 = unit_f32(hash3(xi, yi, seed));
     let h10 = unit_f32(hash3(xi.wrapping_add(1), yi, seed));
     let h01 = unit_f32(hash3(xi, yi.wrapping_add(1), seed));
@@ -55,9 +62,12 @@ pub(crate) fn fbm(seed: u32, u: f32, v: f32, base_cycles_per_m: f32, octaves: u3
     let mut norm = 0.0;
     for k in 0..octaves {
         let weight = band_weight(cycles_per_pixel);
-        if weight > 0.0 {
-            sum += amplitude * weight * (value_noise(seed.wrapping_add(k.wrapping_mul(0x9e37)), x, y) - 0.5);
+        if weight <= 0.0 {
+            // Every finer octave is filtered out too: only their share of the norm remains.
+            norm += amplitude * (1.0 - gain.powi((octaves - k) as i32)) / (1.0 - gain);
+            break;
         }
+        sum += amplitude * weight * (value_noise(seed.wrapping_add(k.wrapping_mul(0x9e37)), x, y) - 0.5);
         norm += amplitude;
         amplitude *= gain;
         cycles_per_pixel *= 2.0;

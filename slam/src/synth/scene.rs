@@ -341,7 +341,7 @@ fn walkers_for(motion: CameraMotion) -> Vec<Walker> {
     match motion {
         CameraMotion::Xyz | CameraMotion::Rpy | CameraMotion::Static => vec![
             // Across the room in front of the table, back behind it.
-            person(vec![(-2.2, -0.1), (2.1, -0.1), (2.1, 1.78), (-0.3, 1.78), (-2.2, 1.2)], 1.0, 1.0, 0),
+            person(vec![(-2.2, -0.45), (2.1, -0.45), (2.1, 1.78), (-0.3, 1.78), (-2.2, 1.2)], 1.0, 1.0, 0),
             // Towards the camera and away again, on the right of the table.
             person(vec![(0.95, 1.75), (0.95, -0.6), (1.8, -0.9), (1.8, 1.3)], 0.7, 0.5, 1),
         ],
@@ -368,7 +368,8 @@ impl Scene {
                 (min.y - p.y).max(p.y - max.y).max(0.0),
                 (min.z - p.z).max(p.z - max.z).max(0.0),
             );
-            let inside = (min.x - p.x).max(p.x - max.x).max((min.y - p.y).max(p.y - max.y)).max((min.z - p.z).max(p.z - max.z));
+            let inside =
+                (min.x - p.x).max(p.x - max.x).max((min.y - p.y).max(p.y - max.y)).max((min.z - p.z).max(p.z - max.z));
             if inside < 0.0 { inside } else { outside.norm() }
         };
         let mut best = f64::INFINITY;
@@ -382,7 +383,8 @@ impl Scene {
             let rel = point - person.centre;
             let local = V3::new(hy * rel.x - hx * rel.y, hx * rel.x + hy * rel.y, rel.z);
             let half = V3::new(0.5 * PERSON_SIZE.x, 0.5 * PERSON_SIZE.y, 0.0);
-            best = best.min(box_distance(local, V3::new(-half.x, -half.y, 0.0), V3::new(half.x, half.y, PERSON_SIZE.z)));
+            best =
+                best.min(box_distance(local, V3::new(-half.x, -half.y, 0.0), V3::new(half.x, half.y, PERSON_SIZE.z)));
         }
         best
     }

@@ -87,9 +87,12 @@ fn wall(seed: u32, paint: [f32; 3], u: f32, v: f32, fp: f32) -> [f32; 3] {
     let k = 1.0 + 0.35 * plaster;
     let mut c = [paint[0] * (k + 0.12 * blotch), paint[1] * k, paint[2] * (k - 0.12 * blotch)];
 
-    let wainscot_colour = scale(mix(paint, [0.45, 0.35, 0.28], 0.6), 0.9 + 0.3 * fbm(seed * 7 + 3, u, v, 2.0, 6, 0.6, fp));
-    let wainscot_colour = scale(wainscot_colour, 1.0 - 0.5 * line_coverage(u, 0.45, 0.012, fp));
-    c = mix(c, wainscot_colour, interval_coverage(v, -1.0, 0.9, fp));
+    let wainscot = interval_coverage(v, -1.0, 0.9, fp);
+    if wainscot > 0.0 {
+        let panel = scale(mix(paint, [0.45, 0.35, 0.28], 0.6), 0.9 + 0.3 * fbm(seed * 7 + 3, u, v, 2.0, 6, 0.6, fp));
+        let panel = scale(panel, 1.0 - 0.5 * line_coverage(u, 0.45, 0.012, fp));
+        c = mix(c, panel, wainscot);
+    }
     c = mix(c, [0.92, 0.9, 0.86], interval_coverage(v, 0.88, 0.94, fp));
     c = mix(c, [0.25, 0.2, 0.18], interval_coverage(v, -1.0, 0.1, fp));
 
@@ -203,7 +206,10 @@ fn books(u: f32, v: f32, fp: f32) -> [f32; 3] {
     let colour = scale(BOOK_COLOURS[(h % 8) as usize], 0.75 + 0.45 * unit_f32(h.rotate_left(9)));
     let colour = scale(colour, 1.0 + 0.2 * fbm(63, u, v, 12.0, 4, 0.6, fp));
     let title = interval_coverage(in_row, 0.03 + 0.55 * height_m, 0.03 + 0.65 * height_m, fp);
-    let book = scale(mix(colour, [0.9, 0.85, 0.6], 0.7 * title), 1.0 - 0.7 * line_coverage(u + 0.013 * row, book_m, 0.004, fp));
+    let book = scale(
+        mix(colour, [0.9, 0.85, 0.6], 0.7 * title),
+        1.0 - 0.7 * line_coverage(u + 0.013 * row, book_m, 0.004, fp),
+    );
     let back = [0.12, 0.1, 0.08];
     let c = mix(back, book, interval_coverage(in_row, 0.03, 0.03 + height_m, fp));
     let board = wood(0, 0.0, 1, u, v, fp);
@@ -224,7 +230,7 @@ fn person(look: u32, axis: usize, x: f32, y: f32, z: f32, fp: f32) -> [f32; 3] {
     let [shirt, stripe, trousers, skin, hair] = OUTFITS[look as usize % OUTFITS.len()];
     let seed = 81 + look * 13;
     let u = if axis == 0 { y } else { x };
-    let noise = fbm(seed, u, z, 4.0, 5, 0.6, fp);
+    let noise = fbm(seed, u, z, 4.0, 7, 0.6, fp);
     let lower = scale(trousers, 1.0 + 0.4 * noise - 0.3 * line_coverage(u, 0.25, 0.01, fp));
     let period = 0.06 + 0.05 * (look % 3) as f32;
     let upper = scale(mix(shirt, stripe, stripes(z, period, fp)), 1.0 + 0.3 * noise);

@@ -56,17 +56,8 @@ pub fn write_tum(synth: &Synthesizer, dir: &Path, progress: &mut dyn FnMut(usize
         // One hemisphere for the quaternion (qw ≥ 0) so consecutive lines do not flip sign;
         // `{}` prints the shortest decimal that reads back to the same f64: exact poses.
         let s = if q.w < 0.0 { -1.0 } else { 1.0 };
-        let _ = writeln!(
-            ground_truth,
-            "{stamp} {} {} {} {} {} {} {}",
-            t.x,
-            t.y,
-            t.z,
-            s * q.i,
-            s * q.j,
-            s * q.k,
-            s * q.w
-        );
+        let _ =
+            writeln!(ground_truth, "{stamp} {} {} {} {} {} {} {}", t.x, t.y, t.z, s * q.i, s * q.j, s * q.k, s * q.w);
         progress(index + 1, total);
     }
     let camera = synth.camera();
