@@ -341,6 +341,11 @@ fn preview() {
             coverage.push(f.dynamic_mask.iter().filter(|&&d| d).count() as f64 / f.dynamic_mask.len() as f64);
             let png = crate::image::decode::encode_png_rgb(&f.color).expect("png");
             std::fs::write(dir.join(format!("{name}_{i:03}.png")), png).expect("write");
+            // Depth as grey (black = missing, white = 5 m), for a look at dropouts and range.
+            let grey: Vec<u8> = f.depth.data.iter().flat_map(|&d| [(d / 5.0 * 255.0).min(255.0) as u8; 3]).collect();
+            let depth = crate::image::RgbImage { width: f.depth.width, height: f.depth.height, data: grey };
+            let png = crate::image::decode::encode_png_rgb(&depth).expect("png");
+            std::fs::write(dir.join(format!("{name}_{i:03}_depth.png")), png).expect("write");
         }
         let ms = start.elapsed().as_secs_f64() * 1000.0 / coverage.len() as f64;
         println!(
