@@ -1,1 +1,15 @@
-//! Scout client library.
+//! `scout-client`: the pieces behind the `scout` command, usable from tests and other tools.
+//!
+//! - [`connect`]: a channel to a server with an optional bearer token,
+//! - [`source`]: frame sources (TUM/Bonn folders, generated scenes),
+//! - [`stream`]: streaming a source through Track with resume after disconnects,
+//! - [`offline`]: running the engine directly over a source,
+//! - [`demo`]: the self-contained demo (in-process server + generated sequence),
+//! - [`report`]: ATE tables and progress bars.
+
+pub mod connect;
+pub mod demo;
+pub mod offline;
+pub mod report;
+pub mod source;
+pub mod stream;

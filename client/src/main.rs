@@ -1,1 +1,366 @@
-fn main() {}
+//! `scout`: stream datasets to a Scout server, run the engine offline, evaluate trajectories.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use clap::{Args, Parser, Subcommand};
+use scout_client::connect::connect;
+use scout_client::demo::{DemoOptions, run_demo};
+use scout_client::offline::run_offline;
+use scout_client::report::{format_ate, frame_progress};
+use scout_client::source::{CameraChoice, FrameSource, TumSource};
+use scout_client::stream::{StreamOptions, create_session, stream_session};
+use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
+use scout_slam::io::{read_trajectory, write_trajectory};
+use scout_slam::pipeline::PipelineConfig;
+
+/// Scout command-line client.
+///
+/// Start here:
+///   scout demo                                   # everything in-process, prints ATE
+///   scout-server &                               # then, in another shell:
+///   scout stream --tum data/rgbd_dataset_freiburg1_desk --out est.txt
+///   scout eval --gt data/rgbd_dataset_freiburg1_desk/groundtruth.txt --est est.txt
+#[derive(Debug, Parser)]
+#[command(name = "scout", version, verbatim_doc_comment)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the whole system on a generated dynamic scene: in-process server, gRPC stream, ATE.
+    Demo(DemoArgs),
+    /// Stream a TUM/Bonn dataset to a server and write the estimated trajectory (TUM format).
+    Stream(StreamArgs),
+    /// Run the engine directly on a dataset, without a server, and write the trajectory.
+    Run(RunArgs),
+    /// Absolute trajectory error of an estimate against ground truth (agrees with evo_ape).
+    Eval(EvalArgs),
+    /// List the sessions open on a server.
+    Sessions(SessionsArgs),
+    /// Write a generated scene to disk in TUM layout (with ground truth, masks, static views).
+    Synth(SynthArgs),
+}
+
+#[derive(Debug, Args)]
+struct DemoArgs {
+    /// Generated scene: static_xyz, static_halfsphere, static_rpy, dynamic_walk, dynamic_crowd, dynamic_static_cam.
+    #[arg(long, default_value = "dynamic_walk")]
+    preset: String,
+    /// Number of frames (default: the preset's).
+    #[arg(long)]
+    frames: Option<usize>,
+    /// Where to write trajectory.txt and groundtruth.txt.
+    #[arg(long, default_value = "scout-demo")]
+    out_dir: PathBuf,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Where a dataset's intrinsics come from.
+#[derive(Debug, Args)]
+struct CameraArgs {
+    /// Named intrinsics preset: tum-fr1, tum-fr2, tum-fr3, bonn (default: calib.txt in the dataset folder).
+    #[arg(long)]
+    camera: Option<String>,
+    /// Focal length x in pixels (with --fy --cx --cy, overrides calib.txt and --camera).
+    #[arg(long, requires_all = ["fy", "cx", "cy"])]
+    fx: Option<f64>,
+    /// Focal length y in pixels.
+    #[arg(long)]
+    fy: Option<f64>,
+    /// Principal point x in pixels.
+    #[arg(long)]
+    cx: Option<f64>,
+    /// Principal point y in pixels.
+    #[arg(long)]
+    cy: Option<f64>,
+    /// Raw depth units per metre.
+    #[arg(long, default_value_t = 5000.0)]
+    depth_scale: f64,
+}
+
+impl CameraArgs {
+    fn choice(&self) -> CameraChoice {
+        let intrinsics = match (self.fx, self.fy, self.cx, self.cy) {
+            (Some(fx), Some(fy), Some(cx), Some(cy)) => Some([fx, fy, cx, cy]),
+            _ => None,
+        };
+        CameraChoice { preset: self.camera.clone(), intrinsics, ignore_distortion: false }
+    }
+}
+
+#[derive(Debug, Args)]
+struct StreamArgs {
+    /// Server URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051", env = "SCOUT_SERVER")]
+    server: String,
+    /// Dataset folder in TUM layout (rgb.txt, depth.txt or associations.txt).
+    #[arg(long)]
+    tum: PathBuf,
+    /// Trajectory output (TUM format); with --sessions N > 1, session i writes FILE with `.i` before the extension.
+    #[arg(long)]
+    out: PathBuf,
+    /// Stream the dataset in N concurrent sessions (a load test).
+    #[arg(long, default_value_t = 1)]
+    sessions: usize,
+    /// Pace frames at their recorded timestamps instead of as fast as the server takes them.
+    #[arg(long)]
+    realtime: bool,
+    /// Bearer token when the server has auth enabled.
+    #[arg(long, env = "SCOUT_TOKEN")]
+    token: Option<String>,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    /// Dataset folder in TUM layout.
+    #[arg(long)]
+    tum: PathBuf,
+    /// Trajectory output (TUM format).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// Ground-truth trajectory (TUM format).
+    #[arg(long)]
+    gt: PathBuf,
+    /// Estimated trajectory (TUM format).
+    #[arg(long)]
+    est: PathBuf,
+    /// Align with scale (Sim(3), for monocular runs); default SE(3).
+    #[arg(long)]
+    sim3: bool,
+    /// Largest timestamp difference of an associated pair, seconds.
+    #[arg(long, default_value_t = DEFAULT_MAX_DT_S)]
+    max_dt: f64,
+}
+
+#[derive(Debug, Args)]
+struct SessionsArgs {
+    /// Server URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051", env = "SCOUT_SERVER")]
+    server: String,
+    /// Bearer token when the server has auth enabled.
+    #[arg(long, env = "SCOUT_TOKEN")]
+    token: Option<String>,
+}
+
+#[derive(Debug, Args)]
+struct SynthArgs {
+    /// Scene preset.
+    #[arg(long, default_value = "dynamic_walk")]
+    preset: String,
+    /// Number of frames (default: the preset's).
+    #[arg(long)]
+    frames: Option<usize>,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .init();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(runtime) => runtime,
+        Err(error) => {
+            eprintln!("scout: cannot start the async runtime: {error}");
+            return std::process::ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli.command)) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("scout: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Demo(args) => demo(args).await,
+        Command::Stream(args) => stream(args).await,
+        Command::Run(args) => offline(args),
+        Command::Eval(args) => eval(args),
+        Command::Sessions(args) => sessions(args).await,
+        Command::Synth(args) => synth(args),
+    }
+}
+
+async fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    println!("compute: CPU engine threads (this release tracks on the CPU; no GPU or ONNX Runtime is used)");
+    let options = DemoOptions { preset: args.preset, frames: args.frames, out_dir: args.out_dir, quiet: args.quiet };
+    let report = run_demo(&options).await?;
+    let s = &report.stream;
+    println!(
+        "streamed {} frames of `{}` through gRPC in {:.1} s ({:.1} frames/s, mean latency {:.1} ms), {} keyframes",
+        s.trajectory.len(),
+        options.preset,
+        s.elapsed.as_secs_f64(),
+        s.trajectory.len() as f64 / s.elapsed.as_secs_f64().max(1e-9),
+        s.mean_latency_ms,
+        s.keyframes
+    );
+    println!("ATE RMSE {:.4} m over {} frames (SE(3) alignment, exact ground truth)", report.ate.rmse_m, report.ate.matched);
+    println!("trajectory:   {}", report.trajectory_path.display());
+    println!("ground truth: {}", report.groundtruth_path.display());
+    println!(
+        "evaluate again with: scout eval --gt {} --est {}",
+        report.groundtruth_path.display(),
+        report.trajectory_path.display()
+    );
+    Ok(())
+}
+
+fn output_path(out: &Path, index: usize, total: usize) -> PathBuf {
+    if total <= 1 {
+        return out.to_path_buf();
+    }
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "trajectory".into());
+    let name = match out.extension() {
+        Some(ext) => format!("{stem}.{index}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{index}"),
+    };
+    out.with_file_name(name)
+}
+
+async fn stream(args: StreamArgs) -> anyhow::Result<()> {
+    if args.sessions == 0 {
+        bail!("--sessions must be at least 1");
+    }
+    let source: Arc<dyn FrameSource> = Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
+    let client = connect(&args.server, args.token.as_deref()).await?;
+    let total = source.len() * args.sessions;
+    let bar = frame_progress(total, "streaming", args.quiet);
+    let started = std::time::Instant::now();
+    let mut tasks = Vec::new();
+    for index in 0..args.sessions {
+        let mut client = client.clone();
+        let source = Arc::clone(&source);
+        let bar = bar.clone();
+        tasks.push(tokio::spawn(async move {
+            let name = format!("{} #{index}", source.name());
+            let session_id = create_session(&mut client, source.as_ref(), &name).await?;
+            let last = std::sync::atomic::AtomicUsize::new(0);
+            let progress = |done: usize| {
+                let before = last.swap(done, std::sync::atomic::Ordering::Relaxed);
+                bar.inc(done.saturating_sub(before) as u64);
+            };
+            let report = stream_session(&client, &session_id, source, &StreamOptions { realtime: args.realtime, ..StreamOptions::default() }, &progress).await?;
+            Ok::<_, anyhow::Error>(report)
+        }));
+    }
+    let mut reports = Vec::new();
+    for task in tasks {
+        reports.push(task.await.context("stream task failed")??);
+    }
+    bar.finish_and_clear();
+    let elapsed = started.elapsed().as_secs_f64();
+    let frames: usize = reports.iter().map(|r| r.trajectory.len()).sum();
+    for (index, report) in reports.iter().enumerate() {
+        let path = output_path(&args.out, index, args.sessions);
+        write_trajectory(&path, &report.trajectory)?;
+        println!(
+            "session {}: {} frames, {} keyframes, mean latency {:.1} ms, {} reconnects -> {}",
+            report.session_id,
+            report.trajectory.len(),
+            report.keyframes,
+            report.mean_latency_ms,
+            report.reconnects,
+            path.display()
+        );
+        if let Some(gt) = source.ground_truth() {
+            let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
+            println!("  ATE RMSE {:.4} m over {} frames (SE(3))", ate.rmse_m, ate.matched);
+        }
+    }
+    println!("{frames} frames in {elapsed:.1} s: {:.1} frames/s in total", frames as f64 / elapsed.max(1e-9));
+    Ok(())
+}
+
+fn offline(args: RunArgs) -> anyhow::Result<()> {
+    let source = TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?;
+    let bar = frame_progress(source.len(), "tracking", args.quiet);
+    let report = run_offline(&source, PipelineConfig::default(), &|done| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    write_trajectory(&args.out, &report.trajectory)?;
+    let frames = report.trajectory.len();
+    println!(
+        "{frames} frames, {} keyframes in {:.2} s; tracking {:.1} ms/frame -> {}",
+        report.keyframes,
+        report.elapsed.as_secs_f64(),
+        report.tracking_ms / frames.max(1) as f64,
+        args.out.display()
+    );
+    if let Some(gt) = source.ground_truth() {
+        let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
+        println!("ATE RMSE {:.4} m over {} frames (SE(3))", ate.rmse_m, ate.matched);
+    }
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let gt = read_trajectory(&args.gt)?;
+    let est = read_trajectory(&args.est)?;
+    let alignment = if args.sim3 { Alignment::Sim3 } else { Alignment::Se3 };
+    let result = absolute_trajectory_error(&gt, &est, alignment, args.max_dt)?;
+    print!("{}", format_ate(&result, alignment));
+    Ok(())
+}
+
+async fn sessions(args: SessionsArgs) -> anyhow::Result<()> {
+    let mut client = connect(&args.server, args.token.as_deref()).await?;
+    let sessions = client
+        .list_sessions(scout_proto::v1::ListSessionsRequest {})
+        .await
+        .context("ListSessions failed")?
+        .into_inner()
+        .sessions;
+    if sessions.is_empty() {
+        println!("no open sessions on {}", args.server);
+        return Ok(());
+    }
+    println!("{:<32}  {:<24}  {:>9}  {:>7}  {:>9}  {:>6}", "ID", "NAME", "SIZE", "FRAMES", "KEYFRAMES", "STREAM");
+    for s in sessions {
+        println!(
+            "{:<32}  {:<24}  {:>9}  {:>7}  {:>9}  {:>6}",
+            s.id,
+            s.name,
+            format!("{}x{}", s.width, s.height),
+            s.frames_tracked,
+            s.keyframes,
+            if s.streaming { "yes" } else { "no" }
+        );
+    }
+    Ok(())
+}
+
+fn synth(args: SynthArgs) -> anyhow::Result<()> {
+    let source = scout_client::source::SynthSource::preset(&args.preset, args.frames)?;
+    let bar = frame_progress(source.len(), "rendering", false);
+    scout_slam::synth::write_tum(source.synthesizer(), &args.out, &mut |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    println!("wrote {} frames of `{}` to {}", source.len(), args.preset, args.out.display());
+    Ok(())
+}

@@ -16,13 +16,14 @@ pub enum EngineError {
     #[error("dataset error: {0}")]
     Dataset(String),
     /// An I/O error while reading or writing a file.
-    #[error("i/o error on {path}: {source}")]
+    // The cause is part of the message (not a `#[source]`), so every consumer — a gRPC status,
+    // a log line, an anyhow chain — shows it exactly once.
+    #[error("i/o error on {path}: {cause}")]
     Io {
         /// The file that was being read or written.
         path: String,
         /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// A numerical routine failed (singular system, no convergence) in a way the caller should see.
     #[error("numerical failure: {0}")]
@@ -32,6 +33,6 @@ pub enum EngineError {
 impl EngineError {
     /// Wraps an I/O error with the path it happened on.
     pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
-        Self::Io { path: path.as_ref().display().to_string(), source }
+        Self::Io { path: path.as_ref().display().to_string(), cause: source }
     }
 }

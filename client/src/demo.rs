@@ -1,0 +1,71 @@
+//! `scout demo`: a self-contained run on an embedded default — an in-process server on
+//! 127.0.0.1, a generated dynamic sequence streamed through gRPC, and its ATE.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use scout_slam::eval::{Alignment, AteResult, DEFAULT_MAX_DT_S, absolute_trajectory_error};
+use scout_slam::io::write_trajectory;
+
+use crate::source::{FrameSource, SynthSource};
+use crate::stream::{StreamOptions, StreamReport, create_session, stream_session};
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The generated scene preset.
+    pub preset: String,
+    /// Frames to generate (None: the preset's count).
+    pub frames: Option<usize>,
+    /// Where the trajectory and ground truth are written.
+    pub out_dir: PathBuf,
+    /// Hide the progress bar.
+    pub quiet: bool,
+}
+
+/// The demo's results.
+#[derive(Debug, Clone)]
+pub struct DemoReport {
+    /// The stream's report.
+    pub stream: StreamReport,
+    /// ATE of the streamed trajectory against the exact ground truth (SE(3) alignment).
+    pub ate: AteResult,
+    /// The written trajectory file.
+    pub trajectory_path: PathBuf,
+    /// The written ground-truth file.
+    pub groundtruth_path: PathBuf,
+}
+
+/// Runs the demo.
+pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
+    let source: Arc<dyn FrameSource> = Arc::new(SynthSource::preset(&options.preset, options.frames)?);
+    let mut config = scout_server::Config::default();
+    config.listen = "127.0.0.1:0".into();
+    config.metrics_listen = String::new();
+    let server = scout_server::start(config).await.context("cannot start the in-process server")?;
+    let url = format!("http://{}", server.addr);
+    tracing::info!(%url, preset = %options.preset, frames = source.len(), "demo: in-process server started");
+    let result = async {
+        let mut client = crate::connect::connect(&url, None).await?;
+        let session_id = create_session(&mut client, source.as_ref(), &format!("demo {}", options.preset)).await?;
+        let bar = crate::report::frame_progress(source.len(), "tracking", options.quiet);
+        let progress = |done: usize| bar.set_position(done as u64);
+        let report = stream_session(&client, &session_id, Arc::clone(&source), &StreamOptions::default(), &progress)
+            .await?;
+        bar.finish_and_clear();
+        Ok::<_, anyhow::Error>(report)
+    }
+    .await;
+    server.shutdown().await.context("in-process server did not shut down cleanly")?;
+    let stream = result?;
+    let ground_truth = source.ground_truth().context("generated scenes have ground truth")?;
+    let ate = absolute_trajectory_error(&ground_truth, &stream.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
+    std::fs::create_dir_all(&options.out_dir)
+        .with_context(|| format!("cannot create {}", options.out_dir.display()))?;
+    let trajectory_path = options.out_dir.join("trajectory.txt");
+    let groundtruth_path = options.out_dir.join("groundtruth.txt");
+    write_trajectory(&trajectory_path, &stream.trajectory)?;
+    write_trajectory(&groundtruth_path, &ground_truth)?;
+    Ok(DemoReport { stream, ate, trajectory_path, groundtruth_path })
+}

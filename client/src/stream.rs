@@ -1,0 +1,224 @@
+//! Streaming a frame source through a server's Track RPC, resuming after disconnects.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use nalgebra::Isometry3;
+use scout_proto::v1;
+use scout_slam::io::TrajectoryEntry;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+
+use crate::connect::ScoutClient;
+use crate::source::FrameSource;
+
+/// How to stream.
+#[derive(Debug, Clone)]
+pub struct StreamOptions {
+    /// Pace frames at their recorded timestamps instead of as fast as possible.
+    pub realtime: bool,
+    /// Reconnect this many times after a broken stream before giving up.
+    pub max_reconnects: u32,
+    /// Frames in flight between the reader and the network.
+    pub send_buffer: usize,
+    /// Stop after sending this many frames in one stream (tests use it to cut a stream short).
+    pub stop_after: Option<usize>,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self { realtime: false, max_reconnects: 5, send_buffer: 4, stop_after: None }
+    }
+}
+
+/// What a finished stream produced.
+#[derive(Debug, Clone)]
+pub struct StreamReport {
+    /// The session streamed into.
+    pub session_id: String,
+    /// The pose of every frame, from the server's trajectory.
+    pub trajectory: Vec<TrajectoryEntry>,
+    /// Updates received (frames tracked during this call).
+    pub updates: usize,
+    /// Keyframes among them.
+    pub keyframes: usize,
+    /// Reconnections that were needed.
+    pub reconnects: u32,
+    /// Wall time of the stream.
+    pub elapsed: Duration,
+    /// Mean server-side latency per frame, milliseconds.
+    pub mean_latency_ms: f64,
+}
+
+/// Creates an RGB-D session for `source`.
+pub async fn create_session(client: &mut ScoutClient, source: &dyn FrameSource, name: &str) -> anyhow::Result<String> {
+    let camera = source.camera();
+    let request = v1::CreateSessionRequest {
+        name: name.to_string(),
+        intrinsics: Some(scout_proto::convert::camera_to_proto(&camera)),
+        width: camera.width,
+        height: camera.height,
+        input_kind: v1::InputKind::Rgbd as i32,
+        depth_scale: source.depth_scale(),
+        tracker: None,
+        uncertainty_encoding: v1::MapEncoding::Png8 as i32,
+    };
+    let session = client.create_session(request).await.context("CreateSession failed")?.into_inner();
+    Ok(session.id)
+}
+
+/// Whether a failed stream is worth reconnecting for (the session itself is intact).
+fn is_retryable(status: &tonic::Status) -> bool {
+    matches!(status.code(), Code::Unavailable | Code::Unknown | Code::Cancelled)
+        && !status.message().contains("not found")
+}
+
+/// Streams every frame of `source` into `session_id`; `progress` is called with the number of
+/// frames tracked so far. Reconnects after a broken stream and continues after the last
+/// durable sequence the server reports, so no frame is lost or sent twice.
+pub async fn stream_session(
+    client: &ScoutClient,
+    session_id: &str,
+    source: Arc<dyn FrameSource>,
+    options: &StreamOptions,
+    progress: &(dyn Fn(usize) + Sync),
+) -> anyhow::Result<StreamReport> {
+    let started = Instant::now();
+    let mut poses: BTreeMap<u64, bool> = BTreeMap::new();
+    let mut reconnects = 0;
+    let mut latency_sum_ms = 0.0;
+    let mut updates = 0;
+    loop {
+        let attempt = stream_once(client.clone(), session_id, Arc::clone(&source), options).await;
+        let (outcome, received) = attempt;
+        for update in &received {
+            poses.insert(update.sequence, update.is_keyframe);
+            latency_sum_ms += update.stats.as_ref().map_or(0.0, |s| s.latency_ms);
+        }
+        updates += received.len();
+        progress(poses.len());
+        match outcome {
+            Ok(StreamEnd::Complete) => break,
+            Ok(StreamEnd::Stopped) => break,
+            Err(status) if is_retryable(&status) && reconnects < options.max_reconnects => {
+                reconnects += 1;
+                tracing::warn!(code = ?status.code(), message = status.message(), reconnects, "stream broke; reconnecting");
+                tokio::time::sleep(Duration::from_millis(200 * u64::from(reconnects))).await;
+            }
+            Err(status) => bail!("Track stream failed: {}: {}", status.code(), status.message()),
+        }
+    }
+    let trajectory = fetch_trajectory(client, session_id).await?;
+    Ok(StreamReport {
+        session_id: session_id.to_string(),
+        keyframes: poses.values().filter(|k| **k).count(),
+        trajectory,
+        updates,
+        reconnects,
+        elapsed: started.elapsed(),
+        mean_latency_ms: if updates == 0 { 0.0 } else { latency_sum_ms / updates as f64 },
+    })
+}
+
+enum StreamEnd {
+    /// Every frame of the source is tracked.
+    Complete,
+    /// `stop_after` frames were sent and answered.
+    Stopped,
+}
+
+/// One Track call: start, learn where the session stands, send the remaining frames.
+async fn stream_once(
+    mut client: ScoutClient,
+    session_id: &str,
+    source: Arc<dyn FrameSource>,
+    options: &StreamOptions,
+) -> (Result<StreamEnd, tonic::Status>, Vec<v1::TrackUpdate>) {
+    let mut received = Vec::new();
+    let (tx, rx) = mpsc::channel::<v1::TrackRequest>(options.send_buffer.max(1));
+    let start = v1::TrackRequest {
+        kind: Some(v1::track_request::Kind::Start(v1::TrackStart { session_id: session_id.to_string() })),
+    };
+    if tx.send(start).await.is_err() {
+        return (Err(tonic::Status::internal("request channel closed")), received);
+    }
+    let response = match client.track(ReceiverStream::new(rx)).await {
+        Ok(response) => response,
+        Err(status) => return (Err(status), received),
+    };
+    let mut inbound = response.into_inner();
+    let ready = match inbound.message().await {
+        Ok(Some(v1::TrackResponse { kind: Some(v1::track_response::Kind::Ready(ready)) })) => ready,
+        Ok(_) => return (Err(tonic::Status::internal("server did not send TrackReady first")), received),
+        Err(status) => return (Err(status), received),
+    };
+    // Sequence numbers are frame indices, so the next frame to send follows the durable one.
+    let first = ready.last_durable_sequence.map_or(0, |s| s as usize + 1);
+    let total = source.len();
+    let last = options.stop_after.map_or(total, |n| (first + n).min(total));
+    if first >= total {
+        drop(tx);
+        return (Ok(StreamEnd::Complete), received);
+    }
+    let realtime = options.realtime;
+    let producer = tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
+        let clock = Instant::now();
+        let t0 = source.frame(first)?.timestamp_s;
+        for index in first..last {
+            let frame = source.frame(index)?;
+            if realtime {
+                let due = Duration::from_secs_f64((frame.timestamp_s - t0).max(0.0));
+                if let Some(wait) = due.checked_sub(clock.elapsed()) {
+                    std::thread::sleep(wait);
+                }
+            }
+            let request = v1::TrackRequest { kind: Some(v1::track_request::Kind::Frame(frame.to_proto(index as u64))) };
+            if tx.blocking_send(request).is_err() {
+                // The stream ended (error or server shutdown); the caller sees why from the responses.
+                return Ok(());
+            }
+        }
+        Ok(())
+    });
+    let expected = last - first;
+    let outcome = loop {
+        match inbound.message().await {
+            Ok(Some(v1::TrackResponse { kind: Some(v1::track_response::Kind::Update(update)) })) => {
+                received.push(update);
+                if received.len() == expected {
+                    break Ok(if last == total { StreamEnd::Complete } else { StreamEnd::Stopped });
+                }
+            }
+            Ok(Some(_)) => {}
+            Ok(None) => break Err(tonic::Status::unavailable("server ended the stream before all frames were tracked")),
+            Err(status) => break Err(status),
+        }
+    };
+    match producer.await {
+        Ok(Ok(())) => {}
+        Ok(Err(error)) => return (Err(tonic::Status::failed_precondition(format!("reading frames: {error:#}"))), received),
+        Err(join) => return (Err(tonic::Status::internal(format!("frame reader failed: {join}"))), received),
+    }
+    (outcome, received)
+}
+
+/// The server's trajectory of a session.
+pub async fn fetch_trajectory(client: &ScoutClient, session_id: &str) -> anyhow::Result<Vec<TrajectoryEntry>> {
+    let trajectory = client
+        .clone()
+        .get_trajectory(v1::GetTrajectoryRequest { session_id: session_id.to_string(), keyframes_only: false })
+        .await
+        .context("GetTrajectory failed")?
+        .into_inner();
+    trajectory
+        .points
+        .iter()
+        .map(|point| {
+            let pose = point.world_from_camera.as_ref().context("trajectory point without a pose")?;
+            Ok(TrajectoryEntry { timestamp_s: point.timestamp_s, world_from_camera: Isometry3::try_from(pose)? })
+        })
+        .collect()
+}
