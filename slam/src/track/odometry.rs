@@ -1,0 +1,409 @@
+//! Dense direct RGB-D odometry, frame to keyframe.
+//!
+//! The relative pose `camera_from_keyframe` minimises, over the keyframe's selected pixels with
+//! valid depth (see [`Keyframe`]), a photometric residual `I_cur(π(T·X)) − I_kf(p)` and a
+//! geometric residual `(Z_cur(π(T·X)) − (T·X).z) / z_kf²` (the division makes Kinect-like depth
+//! noise, which grows with z², roughly uniform). Each kind of residual is scaled by its own
+//! robust scale (MAD) and weighted by a Student-t kernel; the pose is refined by damped
+//! Gauss–Newton (Levenberg–Marquardt) on SE(3), coarse to fine over the pyramid.
+//!
+//! This module is the tracker behind [`crate::pipeline::Pipeline`]; it knows nothing about world
+//! poses, only the keyframe it tracks against.
+
+use nalgebra::{Isometry3, Matrix6, Vector6};
+
+use super::jacobian::{depth_jacobian, photometric_jacobian};
+use super::keyframe::{Keyframe, KeyframeLevel};
+use super::robust::{mad_scale, student_t_cost, student_t_weight};
+use crate::EngineError;
+use crate::geom::{PinholeCamera, se3};
+use crate::image::pyramid::{PyramidLevel, RgbdPyramid, clean_depth};
+use crate::image::{DepthImage, RgbImage};
+
+/// Smallest robust scale of photometric residuals: one grey level, the quantisation of 8-bit
+/// input (a noise-free synthetic frame would otherwise get a zero scale).
+const MIN_PHOTOMETRIC_SCALE: f64 = 1.0 / 255.0;
+
+/// Smallest robust scale of the normalised depth residual (1/m): about 1 mm of error at 1 m.
+const MIN_DEPTH_SCALE: f64 = 1e-3;
+
+/// A level with fewer valid residuals than this is skipped: too few to pin down six degrees of
+/// freedom against noise.
+const MIN_RESIDUALS: usize = 30;
+
+/// Levenberg–Marquardt damping (relative to the diagonal of the normal matrix): start small, since
+/// Gauss–Newton is usually right for this problem, and adapt by these factors on success/failure.
+const LM_INITIAL_LAMBDA: f64 = 1e-4;
+const LM_DECREASE: f64 = 0.3;
+const LM_INCREASE: f64 = 10.0;
+const LM_MAX_LAMBDA: f64 = 1e6;
+
+/// Tuning of the dense odometry. Every field has a default (see [`OdometryConfig::default`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OdometryConfig {
+    /// A frame becomes the new keyframe when the mean optical flow its pose induces on the
+    /// keyframe's pixels exceeds this many full-resolution pixels. Default 3.0.
+    pub keyframe_flow_px: f64,
+    /// Depth below this is treated as missing, metres. Default 0.1.
+    pub min_depth_m: f64,
+    /// Depth above this is treated as missing, metres. Default 6.0.
+    pub max_depth_m: f64,
+    /// Pyramid levels for coarse-to-fine alignment (fewer when the image is too small). Default 4.
+    pub pyramid_levels: u32,
+    /// Cap on residual evaluations per pyramid level. Default 12.
+    pub iterations_per_level: u32,
+    /// Cap on the keyframe pixels used per level (selected by gradient in spread-out blocks);
+    /// bounds the cost of the finest levels. Default 6000.
+    pub max_points_per_level: u32,
+    /// Weight of the geometric (depth) residuals relative to the photometric ones, after each is
+    /// divided by its robust scale; 0 gives pure photometric alignment. Default 1.0.
+    pub depth_weight: f64,
+    /// A photometric residual below this (intensity in `[0, 1]`) counts as an inlier. Default 0.1.
+    pub inlier_threshold: f64,
+    /// A frame also becomes a keyframe when its inlier ratio (inliers over the keyframe's
+    /// finest-level points) drops below this. Default 0.4.
+    pub min_inlier_ratio: f64,
+    /// A level stops once an update step is shorter than this (metres and radians together).
+    /// Default 1e-6.
+    pub convergence_step: f64,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        Self {
+            keyframe_flow_px: 3.0,
+            min_depth_m: 0.1,
+            max_depth_m: 6.0,
+            pyramid_levels: 4,
+            iterations_per_level: 12,
+            max_points_per_level: 6000,
+            depth_weight: 1.0,
+            inlier_threshold: 0.1,
+            min_inlier_ratio: 0.4,
+            convergence_step: 1e-6,
+        }
+    }
+}
+
+impl OdometryConfig {
+    /// Checks every field is finite and in its range.
+    pub fn validate(&self) -> Result<(), EngineError> {
+        let bad = |what: String| Err(EngineError::InvalidInput(format!("odometry config: {what}")));
+        let positive = [
+            ("keyframe_flow_px", self.keyframe_flow_px),
+            ("min_depth_m", self.min_depth_m),
+            ("max_depth_m", self.max_depth_m),
+            ("inlier_threshold", self.inlier_threshold),
+            ("convergence_step", self.convergence_step),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return bad(format!("{name} must be finite and positive, got {value}"));
+            }
+        }
+        if self.min_depth_m >= self.max_depth_m {
+            return bad(format!("min_depth_m {} must be below max_depth_m {}", self.min_depth_m, self.max_depth_m));
+        }
+        if !(self.depth_weight.is_finite() && self.depth_weight >= 0.0) {
+            return bad(format!("depth_weight must be finite and non-negative, got {}", self.depth_weight));
+        }
+        if !(0.0..=1.0).contains(&self.min_inlier_ratio) {
+            return bad(format!("min_inlier_ratio must be in [0, 1], got {}", self.min_inlier_ratio));
+        }
+        if !(1..=8).contains(&self.pyramid_levels) {
+            return bad(format!("pyramid_levels must be 1..=8, got {}", self.pyramid_levels));
+        }
+        if self.iterations_per_level == 0 || self.max_points_per_level < MIN_RESIDUALS as u32 {
+            return bad(format!(
+                "iterations_per_level must be >= 1 and max_points_per_level >= {MIN_RESIDUALS}, got {} and {}",
+                self.iterations_per_level, self.max_points_per_level
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The outcome of tracking one frame against the keyframe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackingResult {
+    /// Estimated pose of the keyframe in the current camera (maps keyframe points into it).
+    pub camera_from_keyframe: Isometry3<f64>,
+    /// Residual evaluations over all levels.
+    pub iterations: u32,
+    /// Photometric inliers at the finest level over the keyframe's finest-level points.
+    pub inlier_ratio: f64,
+    /// Mean induced optical flow (full-resolution pixels); infinite if no keyframe point lands
+    /// in front of the camera.
+    pub mean_flow_px: f64,
+    /// Whether the keyframe policy asks for this frame to become the new keyframe.
+    pub wants_keyframe: bool,
+}
+
+/// Residuals and Jacobians of one evaluation, kept between calls to avoid reallocation.
+#[derive(Debug, Default)]
+struct Residuals {
+    photometric: Vec<f64>,
+    photometric_jacobians: Vec<Vector6<f64>>,
+    depth: Vec<f64>,
+    depth_jacobians: Vec<Vector6<f64>>,
+    inliers: usize,
+}
+
+/// Robust scales of the two residual kinds.
+#[derive(Debug, Clone, Copy)]
+struct Scales {
+    photometric: f64,
+    depth: f64,
+}
+
+/// Normal equations of one linearisation and the mean robust cost they came with.
+struct Linearisation {
+    hessian: Matrix6<f64>,
+    gradient: Vector6<f64>,
+    cost: f64,
+    scales: Scales,
+}
+
+/// Dense RGB-D odometry against one reference keyframe.
+#[derive(Debug)]
+pub struct DirectOdometry {
+    config: OdometryConfig,
+    keyframe: Option<Keyframe>,
+    residuals: Residuals,
+    scratch: Vec<f64>,
+}
+
+impl DirectOdometry {
+    /// A tracker with no keyframe yet; validates the config.
+    pub fn new(config: OdometryConfig) -> Result<Self, EngineError> {
+        config.validate()?;
+        Ok(Self { config, keyframe: None, residuals: Residuals::default(), scratch: Vec::new() })
+    }
+
+    /// The config this tracker runs with.
+    pub fn config(&self) -> &OdometryConfig {
+        &self.config
+    }
+
+    /// The current reference keyframe, if one was set.
+    pub fn keyframe(&self) -> Option<&Keyframe> {
+        self.keyframe.as_ref()
+    }
+
+    /// Converts a frame to the tracker's pyramid: grayscale, depth outside
+    /// `[min_depth_m, max_depth_m]` dropped, `pyramid_levels` levels. Sizes must match `camera`.
+    pub fn build_pyramid(
+        &self,
+        camera: &PinholeCamera,
+        color: &RgbImage,
+        depth: &DepthImage,
+    ) -> Result<RgbdPyramid, EngineError> {
+        let depth = clean_depth(depth, self.config.min_depth_m as f32, self.config.max_depth_m as f32);
+        RgbdPyramid::new(camera, color.to_gray(), depth, self.config.pyramid_levels)
+    }
+
+    /// Makes `pyramid` the reference keyframe.
+    pub fn set_keyframe(&mut self, pyramid: &RgbdPyramid) {
+        self.keyframe = Some(Keyframe::from_pyramid(pyramid, self.config.max_points_per_level as usize));
+    }
+
+    /// Estimates `camera_from_keyframe` for `frame`, starting from `initial`, and applies the
+    /// keyframe policy. Errors only when no keyframe was set; a frame that cannot be tracked
+    /// (no overlap, no depth) gives a low inlier ratio, the initial pose, and `wants_keyframe`.
+    pub fn track(&mut self, frame: &RgbdPyramid, initial: &Isometry3<f64>) -> Result<TrackingResult, EngineError> {
+        let keyframe = self.keyframe.take().ok_or_else(|| EngineError::Numerical("no reference keyframe".into()))?;
+        let result = self.track_against(&keyframe, frame, initial);
+        self.keyframe = Some(keyframe);
+        Ok(result)
+    }
+
+    fn track_against(&mut self, keyframe: &Keyframe, frame: &RgbdPyramid, initial: &Isometry3<f64>) -> TrackingResult {
+        let mut pose = *initial;
+        let mut iterations = 0;
+        let mut finest_inliers = 0;
+        let levels = keyframe.levels.len().min(frame.levels.len());
+        for l in (0..levels).rev() {
+            let (level_pose, level_iterations, inliers) = self.align_level(&keyframe.levels[l], &frame.levels[l], pose);
+            iterations += level_iterations;
+            pose = level_pose;
+            if l == 0 {
+                finest_inliers = inliers;
+            }
+        }
+        let finest_points = keyframe.point_count();
+        let inlier_ratio = if finest_points == 0 { 0.0 } else { finest_inliers as f64 / finest_points as f64 };
+        let mean_flow_px = keyframe.mean_flow_px(&pose).unwrap_or(f64::INFINITY);
+        let wants_keyframe =
+            !(mean_flow_px <= self.config.keyframe_flow_px) || inlier_ratio < self.config.min_inlier_ratio;
+        TrackingResult { camera_from_keyframe: pose, iterations, inlier_ratio, mean_flow_px, wants_keyframe }
+    }
+
+    /// Levenberg–Marquardt on one level. Returns the pose, the evaluations spent, and the
+    /// photometric inlier count at the returned pose.
+    fn align_level(
+        &mut self,
+        keyframe: &KeyframeLevel,
+        level: &PyramidLevel,
+        start: Isometry3<f64>,
+    ) -> (Isometry3<f64>, u32, usize) {
+        let mut pose = start;
+        self.evaluate(keyframe, level, &pose);
+        let mut iterations = 1;
+        let mut inliers = self.residuals.inliers;
+        if self.residuals.photometric.len() < MIN_RESIDUALS {
+            return (pose, iterations, inliers);
+        }
+        let mut current = self.linearise();
+        let mut lambda = LM_INITIAL_LAMBDA;
+        while iterations < self.config.iterations_per_level {
+            let Some(step) = solve_damped(&current.hessian, &current.gradient, lambda) else {
+                break;
+            };
+            let candidate = se3::exp(&step) * pose;
+            self.evaluate(keyframe, level, &candidate);
+            iterations += 1;
+            let small = step.norm() < self.config.convergence_step;
+            let enough = self.residuals.photometric.len() >= MIN_RESIDUALS;
+            if enough && self.cost(current.scales) <= current.cost {
+                pose = candidate;
+                inliers = self.residuals.inliers;
+                current = self.linearise();
+                lambda = (lambda * LM_DECREASE).max(f64::EPSILON);
+            } else {
+                lambda *= LM_INCREASE;
+                if lambda > LM_MAX_LAMBDA {
+                    break;
+                }
+            }
+            if small {
+                break;
+            }
+        }
+        (pose, iterations, inliers)
+    }
+
+    /// Fills `self.residuals` with residuals and Jacobians at `pose`.
+    fn evaluate(&mut self, keyframe: &KeyframeLevel, level: &PyramidLevel, pose: &Isometry3<f64>) {
+        let out = &mut self.residuals;
+        out.photometric.clear();
+        out.photometric_jacobians.clear();
+        out.depth.clear();
+        out.depth_jacobians.clear();
+        out.inliers = 0;
+        let rotation = pose.rotation.to_rotation_matrix().into_inner();
+        let translation = pose.translation.vector;
+        let camera = &level.camera;
+        let use_depth = self.config.depth_weight > 0.0;
+        for (point, kf_intensity) in keyframe.points.iter().zip(&keyframe.intensity) {
+            let warped = rotation * point + translation;
+            if warped.z < self.config.min_depth_m {
+                continue;
+            }
+            let inv_z = 1.0 / warped.z;
+            let u = camera.fx * warped.x * inv_z + camera.cx;
+            let v = camera.fy * warped.y * inv_z + camera.cy;
+            let Some(sample) = level.sample_intensity(u, v) else {
+                continue;
+            };
+            let r = f64::from(sample.value) - kf_intensity;
+            if r.abs() < self.config.inlier_threshold {
+                out.inliers += 1;
+            }
+            out.photometric.push(r);
+            out.photometric_jacobians.push(photometric_jacobian(
+                camera,
+                &warped,
+                f64::from(sample.grad_x),
+                f64::from(sample.grad_y),
+            ));
+            if use_depth && let Some(depth) = level.sample_depth(u, v) {
+                // Kinect-like noise grows as z²: dividing by the keyframe depth squared evens it out.
+                let normaliser = 1.0 / (point.z * point.z);
+                out.depth.push((f64::from(depth.depth_m) - warped.z) * normaliser);
+                out.depth_jacobians.push(
+                    depth_jacobian(camera, &warped, f64::from(depth.grad_x), f64::from(depth.grad_y)) * normaliser,
+                );
+            }
+        }
+    }
+
+    /// Robust scales from the current residuals, then the weighted normal equations.
+    fn linearise(&mut self) -> Linearisation {
+        let r = &self.residuals;
+        let scales = Scales {
+            photometric: mad_scale(&r.photometric, &mut self.scratch, MIN_PHOTOMETRIC_SCALE),
+            depth: mad_scale(&r.depth, &mut self.scratch, MIN_DEPTH_SCALE),
+        };
+        let mut hessian = Matrix6::zeros();
+        let mut gradient = Vector6::zeros();
+        let kinds = [
+            (&r.photometric, &r.photometric_jacobians, scales.photometric, 1.0),
+            (&r.depth, &r.depth_jacobians, scales.depth, self.config.depth_weight),
+        ];
+        for (residuals, jacobians, scale, kind_weight) in kinds {
+            let inv_var = kind_weight / (scale * scale);
+            for (residual, jacobian) in residuals.iter().zip(jacobians) {
+                let w = student_t_weight(residual / scale) * inv_var;
+                hessian.ger(w, jacobian, jacobian, 1.0);
+                gradient.axpy(w * residual, jacobian, 1.0);
+            }
+        }
+        Linearisation { hessian, gradient, cost: self.cost(scales), scales }
+    }
+
+    /// Mean robust cost of the current residuals under fixed `scales` (fixed so that costs of
+    /// two poses compare like with like).
+    fn cost(&self, scales: Scales) -> f64 {
+        let r = &self.residuals;
+        let photometric: f64 = r.photometric.iter().map(|x| student_t_cost(x / scales.photometric)).sum();
+        let depth: f64 = r.depth.iter().map(|x| student_t_cost(x / scales.depth)).sum();
+        let weight = self.config.depth_weight;
+        let count = r.photometric.len() as f64 + weight * r.depth.len() as f64;
+        if count > 0.0 { (photometric + weight * depth) / count } else { f64::INFINITY }
+    }
+}
+
+/// Solves `(H + λ·diag(H)) δ = −g`; `None` when the system is singular or the step not finite.
+fn solve_damped(hessian: &Matrix6<f64>, gradient: &Vector6<f64>, lambda: f64) -> Option<Vector6<f64>> {
+    // A zero diagonal entry means a direction no residual constrains (e.g. a textureless,
+    // depthless level): no step along it is meaningful.
+    if (0..6).any(|k| !(hessian[(k, k)] > 0.0)) {
+        return None;
+    }
+    let mut damped = *hessian;
+    for k in 0..6 {
+        damped[(k, k)] += lambda * hessian[(k, k)];
+    }
+    let step = damped.cholesky()?.solve(&(-gradient));
+    step.iter().all(|x| x.is_finite()).then_some(step)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_config_is_valid_and_bad_values_are_rejected() {
+        assert!(OdometryConfig::default().validate().is_ok());
+        let bad = [
+            OdometryConfig { keyframe_flow_px: f64::NAN, ..Default::default() },
+            OdometryConfig { min_depth_m: 7.0, ..Default::default() },
+            OdometryConfig { max_depth_m: -1.0, ..Default::default() },
+            OdometryConfig { pyramid_levels: 0, ..Default::default() },
+            OdometryConfig { iterations_per_level: 0, ..Default::default() },
+            OdometryConfig { max_points_per_level: 3, ..Default::default() },
+            OdometryConfig { depth_weight: -1.0, ..Default::default() },
+            OdometryConfig { min_inlier_ratio: 1.5, ..Default::default() },
+        ];
+        for config in bad {
+            assert!(matches!(config.validate(), Err(EngineError::InvalidInput(_))), "{config:?}");
+        }
+    }
+
+    #[test]
+    fn solve_damped_refuses_singular_systems() {
+        assert!(solve_damped(&Matrix6::zeros(), &Vector6::repeat(1.0), 1e-4).is_none());
+        let step = solve_damped(&Matrix6::identity(), &Vector6::repeat(1.0), 0.0);
+        assert_eq!(step, Some(Vector6::repeat(-1.0)));
+    }
+}

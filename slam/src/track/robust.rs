@@ -1,0 +1,66 @@
+//! Robust weighting: Student-t kernel with a scale from the median absolute residual.
+//!
+//! Residuals of direct alignment are heavy-tailed (occlusions, moving objects, specularities,
+//! depth holes); the Student-t kernel down-weights them smoothly and, unlike Huber, lets the
+//! influence of gross outliers fall back towards zero, so a garbage patch does not drag the pose.
+
+/// Degrees of freedom of the Student-t kernel; 5 is the value Kerl et al. (DVO) found to fit
+/// RGB-D photometric residuals.
+pub const STUDENT_T_DOF: f64 = 5.0;
+
+/// Factor that turns the median absolute deviation into a standard deviation for Gaussian data.
+pub const MAD_TO_SIGMA: f64 = 1.4826;
+
+/// Robust scale `1.4826 · median(|r|)`, floored at `min_scale` (noise-free data would otherwise
+/// give a zero scale and infinite weights). `scratch` is reused to avoid an allocation per call.
+pub fn mad_scale(residuals: &[f64], scratch: &mut Vec<f64>, min_scale: f64) -> f64 {
+    if residuals.is_empty() {
+        return min_scale;
+    }
+    scratch.clear();
+    scratch.extend(residuals.iter().map(|r| r.abs()));
+    let mid = scratch.len() / 2;
+    let (_, median, _) = scratch.select_nth_unstable_by(mid, f64::total_cmp);
+    (MAD_TO_SIGMA * *median).max(min_scale)
+}
+
+/// Student-t IRLS weight of a residual already divided by its scale.
+#[inline]
+pub fn student_t_weight(normalized: f64) -> f64 {
+    (STUDENT_T_DOF + 1.0) / (STUDENT_T_DOF + normalized * normalized)
+}
+
+/// Student-t cost (negative log-likelihood up to a constant) of a normalised residual; its
+/// derivative divided by the residual is [`student_t_weight`].
+#[inline]
+pub fn student_t_cost(normalized: f64) -> f64 {
+    0.5 * (STUDENT_T_DOF + 1.0) * (normalized * normalized / STUDENT_T_DOF).ln_1p()
+}
+
+#[cfg(test)]
+mod tests {
+    use approx::assert_relative_eq;
+
+    use super::*;
+
+    #[test]
+    fn mad_scale_is_robust_and_floored() {
+        let mut scratch = Vec::new();
+        let residuals = [0.1, -0.2, 0.15, -0.1, 100.0];
+        assert_relative_eq!(mad_scale(&residuals, &mut scratch, 0.0), MAD_TO_SIGMA * 0.15);
+        assert_eq!(mad_scale(&[0.0; 4], &mut scratch, 1e-3), 1e-3);
+        assert_eq!(mad_scale(&[], &mut scratch, 1e-3), 1e-3);
+    }
+
+    #[test]
+    fn weight_is_the_cost_derivative_over_the_residual() {
+        for r in [0.0, 0.3, 1.0, 4.0, 30.0] {
+            let h = 1e-6;
+            let derivative = (student_t_cost(r + h) - student_t_cost(r - h)) / (2.0 * h);
+            if r > 0.0 {
+                assert_relative_eq!(derivative / r, student_t_weight(r), max_relative = 1e-5);
+            }
+        }
+        assert!(student_t_weight(30.0) * 30.0 < student_t_weight(3.0) * 3.0, "influence redescends");
+    }
+}
