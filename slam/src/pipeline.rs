@@ -232,3 +232,110 @@ impl Pipeline {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::test_scene::{Scene, pose, pose_error, small_camera};
+
+    fn frame(sequence: u64, world_from_camera: &Isometry3<f64>) -> Result<InputFrame, EngineError> {
+        let (color, depth) = Scene::room().render(&small_camera()?, world_from_camera);
+        Ok(InputFrame { sequence, timestamp_s: sequence as f64 / 30.0, color, depth: Some(depth) })
+    }
+
+    fn is_invalid_input(result: Result<FrameResult, EngineError>, needle: &str) -> bool {
+        matches!(result, Err(EngineError::InvalidInput(message)) if message.contains(needle))
+    }
+
+    #[test]
+    fn new_validates_camera_and_config() -> Result<(), EngineError> {
+        let camera = small_camera()?;
+        let bad_camera = PinholeCamera { fx: f64::NAN, ..camera };
+        assert!(matches!(Pipeline::new(bad_camera, PipelineConfig::default()), Err(EngineError::InvalidCamera(_))));
+        let mut config = PipelineConfig::default();
+        config.odometry.max_depth_m = 0.05;
+        assert!(matches!(Pipeline::new(camera, config), Err(EngineError::InvalidInput(_))));
+        let pipeline = Pipeline::new(camera, PipelineConfig::default())?;
+        assert_eq!(pipeline.camera(), &camera);
+        assert_eq!(pipeline.config().odometry, OdometryConfig::default());
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (0, 0, None));
+        Ok(())
+    }
+
+    #[test]
+    fn first_frame_is_keyframe_zero_at_the_identity() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        let result = pipeline.process(frame(7, &Isometry3::identity())?)?;
+        assert_eq!(result.world_from_camera, Isometry3::identity());
+        assert!(result.is_keyframe);
+        assert_eq!((result.sequence, result.keyframe_index, result.iterations), (7, 0, 0));
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (1, 1, Some(7)));
+        Ok(())
+    }
+
+    #[test]
+    fn bad_frames_are_rejected_and_leave_the_state_unchanged() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        pipeline.process(frame(1, &Isometry3::identity())?)?;
+        let before = pipeline.trajectory().to_vec();
+        let good = frame(2, &pose([0.01, 0.0, 0.0], [0.0, 0.0, 0.0]))?;
+
+        let mut wrong_color = good.clone();
+        wrong_color.color = RgbImage { width: 40, height: 30, data: vec![0; 40 * 30 * 3] };
+        assert!(is_invalid_input(pipeline.process(wrong_color), "colour is 40x30"));
+        let mut short_color = good.clone();
+        short_color.color.data.pop();
+        assert!(is_invalid_input(pipeline.process(short_color), "colour"));
+        let mut wrong_depth = good.clone();
+        wrong_depth.depth = Some(DepthImage::zeros(80, 59));
+        assert!(is_invalid_input(pipeline.process(wrong_depth), "depth is 80x59"));
+        let no_depth = InputFrame { depth: None, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(no_depth), "no depth"));
+        let repeated = InputFrame { sequence: 1, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(repeated), "sequence 1 is not after the last sequence 1"));
+        let older = InputFrame { sequence: 0, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(older), "sequence 0 is not after the last sequence 1"));
+        let nan_time = InputFrame { timestamp_s: f64::NAN, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(nan_time), "timestamp"));
+
+        assert_eq!(pipeline.trajectory(), before.as_slice());
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (1, 1, Some(1)));
+        // The session goes on normally after the rejections.
+        let result = pipeline.process(good)?;
+        assert_eq!(result.sequence, 2);
+        let (dt, dr) = pose_error(&pose([0.01, 0.0, 0.0], [0.0, 0.0, 0.0]), &result.world_from_camera);
+        assert!(dt < 1e-3 && dr < 0.05, "error {dt} m {dr} deg");
+        Ok(())
+    }
+
+    #[test]
+    fn tracks_a_synthetic_path_and_makes_keyframes_by_flow() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        // Sideways at 1 cm and 0.3° a frame: about 0.5 px of flow a frame at 80×60, so a new
+        // keyframe every several frames; constant velocity makes each initial guess close.
+        let truth: Vec<Isometry3<f64>> = (0..16)
+            .map(|i| pose([0.01 * i as f64, -0.002 * i as f64, 0.004 * i as f64], [0.0, 0.3 * i as f64, 0.0]))
+            .collect();
+        for (i, world_from_camera) in truth.iter().enumerate() {
+            pipeline.process(frame(i as u64, world_from_camera)?)?;
+        }
+        let trajectory = pipeline.trajectory();
+        assert_eq!(trajectory.len(), truth.len());
+        for (result, world_from_camera) in trajectory.iter().zip(&truth) {
+            let (dt, dr) = pose_error(world_from_camera, &result.world_from_camera);
+            assert!(dt < 3e-3 && dr < 0.1, "frame {}: error {dt} m {dr} deg", result.sequence);
+            assert!(result.compute_ms >= 0.0 && result.inlier_ratio > 0.5);
+        }
+        let keyframes: Vec<u32> = trajectory.iter().filter(|r| r.is_keyframe).map(|r| r.keyframe_index).collect();
+        assert!(keyframes.len() >= 2 && keyframes.len() < truth.len(), "{keyframes:?}");
+        assert_eq!(keyframes, (0..keyframes.len() as u32).collect::<Vec<_>>());
+        assert_eq!(pipeline.keyframe_count(), keyframes.len());
+        for pair in trajectory.windows(2) {
+            let expected = if pair[1].is_keyframe { pair[0].keyframe_index + 1 } else { pair[0].keyframe_index };
+            assert_eq!(pair[1].keyframe_index, expected);
+            // Non-keyframes stay within the flow threshold of their keyframe.
+            assert!(pair[1].is_keyframe || pair[1].mean_flow_px <= 3.0);
+        }
+        Ok(())
+    }
+}

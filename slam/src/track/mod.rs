@@ -10,3 +10,10 @@ pub mod robust;
 
 pub use keyframe::Keyframe;
 pub use odometry::{DirectOdometry, OdometryConfig, TrackingResult};
+
+#[cfg(test)]
+mod alignment_tests;
+#[cfg(test)]
+pub(crate) mod test_scene;
+#[cfg(test)]
+mod tum_tests;

@@ -14,7 +14,7 @@ use nalgebra::{Isometry3, Matrix6, Vector6};
 
 use super::jacobian::{depth_jacobian, photometric_jacobian};
 use super::keyframe::{Keyframe, KeyframeLevel};
-use super::robust::{mad_scale, student_t_cost, student_t_weight};
+use super::robust::{mad_scale, student_t_weight};
 use crate::EngineError;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::pyramid::{PyramidLevel, RgbdPyramid, clean_depth};
@@ -36,7 +36,9 @@ const MIN_RESIDUALS: usize = 30;
 const LM_INITIAL_LAMBDA: f64 = 1e-4;
 const LM_DECREASE: f64 = 0.3;
 const LM_INCREASE: f64 = 10.0;
-const LM_MAX_LAMBDA: f64 = 1e6;
+/// A level stops after this many rejected steps in a row: it is at the noise floor, where
+/// interpolation and quantisation, not the pose, decide the cost.
+const MAX_CONSECUTIVE_REJECTIONS: u32 = 3;
 
 /// Tuning of the dense odometry. Every field has a default (see [`OdometryConfig::default`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -64,7 +66,7 @@ pub struct OdometryConfig {
     /// finest-level points) drops below this. Default 0.4.
     pub min_inlier_ratio: f64,
     /// A level stops once an update step is shorter than this (metres and radians together).
-    /// Default 1e-6.
+    /// Default 5e-5 (0.05 mm): below that, real-data steps are noise.
     pub convergence_step: f64,
 }
 
@@ -77,10 +79,10 @@ impl Default for OdometryConfig {
             pyramid_levels: 4,
             iterations_per_level: 12,
             max_points_per_level: 6000,
-            depth_weight: 1.0,
+            depth_weight: 3.0,
             inlier_threshold: 0.1,
             min_inlier_ratio: 0.4,
-            convergence_step: 1e-6,
+            convergence_step: 5e-5,
         }
     }
 }
@@ -139,29 +141,46 @@ pub struct TrackingResult {
     pub wants_keyframe: bool,
 }
 
-/// Residuals and Jacobians of one evaluation, kept between calls to avoid reallocation.
+/// Residuals and Jacobians of one evaluation, one slot per keyframe point (`NaN` where the
+/// point gave no residual), kept between calls to avoid reallocation. Per-point slots let two
+/// evaluations be compared over the points valid in both: otherwise points entering or leaving
+/// the valid set make the cost jump and hide the small decreases near convergence.
 #[derive(Debug, Default)]
 struct Residuals {
     photometric: Vec<f64>,
     photometric_jacobians: Vec<Vector6<f64>>,
     depth: Vec<f64>,
     depth_jacobians: Vec<Vector6<f64>>,
+    /// IRLS weights (robust weight over variance, times the kind's weight) from [`linearise`].
+    photometric_weights: Vec<f64>,
+    depth_weights: Vec<f64>,
+    valid: usize,
     inliers: usize,
 }
 
-/// Robust scales of the two residual kinds.
-#[derive(Debug, Clone, Copy)]
-struct Scales {
-    photometric: f64,
-    depth: f64,
+impl Residuals {
+    fn reset(&mut self, points: usize) {
+        for values in [&mut self.photometric, &mut self.depth] {
+            values.clear();
+            values.resize(points, f64::NAN);
+        }
+        for weights in [&mut self.photometric_weights, &mut self.depth_weights] {
+            weights.clear();
+            weights.resize(points, 0.0);
+        }
+        for jacobians in [&mut self.photometric_jacobians, &mut self.depth_jacobians] {
+            jacobians.clear();
+            jacobians.resize(points, Vector6::zeros());
+        }
+        self.valid = 0;
+        self.inliers = 0;
+    }
 }
 
-/// Normal equations of one linearisation and the mean robust cost they came with.
+/// Normal equations of one linearisation.
 struct Linearisation {
     hessian: Matrix6<f64>,
     gradient: Vector6<f64>,
-    cost: f64,
-    scales: Scales,
 }
 
 /// Dense RGB-D odometry against one reference keyframe.
@@ -169,7 +188,9 @@ struct Linearisation {
 pub struct DirectOdometry {
     config: OdometryConfig,
     keyframe: Option<Keyframe>,
+    /// Residuals at the accepted pose, and at the candidate being tried.
     residuals: Residuals,
+    candidate: Residuals,
     scratch: Vec<f64>,
 }
 
@@ -177,7 +198,13 @@ impl DirectOdometry {
     /// A tracker with no keyframe yet; validates the config.
     pub fn new(config: OdometryConfig) -> Result<Self, EngineError> {
         config.validate()?;
-        Ok(Self { config, keyframe: None, residuals: Residuals::default(), scratch: Vec::new() })
+        Ok(Self {
+            config,
+            keyframe: None,
+            residuals: Residuals::default(),
+            candidate: Residuals::default(),
+            scratch: Vec::new(),
+        })
     }
 
     /// The config this tracker runs with.
@@ -233,8 +260,9 @@ impl DirectOdometry {
         let finest_points = keyframe.point_count();
         let inlier_ratio = if finest_points == 0 { 0.0 } else { finest_inliers as f64 / finest_points as f64 };
         let mean_flow_px = keyframe.mean_flow_px(&pose).unwrap_or(f64::INFINITY);
-        let wants_keyframe =
-            !(mean_flow_px <= self.config.keyframe_flow_px) || inlier_ratio < self.config.min_inlier_ratio;
+        // NaN flow (a non-finite pose) counts as too much flow: start afresh from this frame.
+        let too_much_flow = mean_flow_px.is_nan() || mean_flow_px > self.config.keyframe_flow_px;
+        let wants_keyframe = too_much_flow || inlier_ratio < self.config.min_inlier_ratio;
         TrackingResult { camera_from_keyframe: pose, iterations, inlier_ratio, mean_flow_px, wants_keyframe }
     }
 
@@ -247,31 +275,32 @@ impl DirectOdometry {
         start: Isometry3<f64>,
     ) -> (Isometry3<f64>, u32, usize) {
         let mut pose = start;
-        self.evaluate(keyframe, level, &pose);
+        evaluate(&self.config, keyframe, level, &pose, &mut self.residuals);
         let mut iterations = 1;
-        let mut inliers = self.residuals.inliers;
-        if self.residuals.photometric.len() < MIN_RESIDUALS {
-            return (pose, iterations, inliers);
+        if self.residuals.valid < MIN_RESIDUALS {
+            return (pose, iterations, self.residuals.inliers);
         }
-        let mut current = self.linearise();
+        let mut current = linearise(&self.config, &mut self.residuals, &mut self.scratch);
         let mut lambda = LM_INITIAL_LAMBDA;
+        let mut rejections = 0;
         while iterations < self.config.iterations_per_level {
             let Some(step) = solve_damped(&current.hessian, &current.gradient, lambda) else {
                 break;
             };
             let candidate = se3::exp(&step) * pose;
-            self.evaluate(keyframe, level, &candidate);
+            evaluate(&self.config, keyframe, level, &candidate, &mut self.candidate);
             iterations += 1;
             let small = step.norm() < self.config.convergence_step;
-            let enough = self.residuals.photometric.len() >= MIN_RESIDUALS;
-            if enough && self.cost(current.scales) <= current.cost {
+            if self.candidate.valid >= MIN_RESIDUALS && self.candidate_improves() {
                 pose = candidate;
-                inliers = self.residuals.inliers;
-                current = self.linearise();
+                std::mem::swap(&mut self.residuals, &mut self.candidate);
+                current = linearise(&self.config, &mut self.residuals, &mut self.scratch);
                 lambda = (lambda * LM_DECREASE).max(f64::EPSILON);
+                rejections = 0;
             } else {
                 lambda *= LM_INCREASE;
-                if lambda > LM_MAX_LAMBDA {
+                rejections += 1;
+                if rejections >= MAX_CONSECUTIVE_REJECTIONS {
                     break;
                 }
             }
@@ -279,95 +308,105 @@ impl DirectOdometry {
                 break;
             }
         }
-        (pose, iterations, inliers)
+        (pose, iterations, self.residuals.inliers)
     }
 
-    /// Fills `self.residuals` with residuals and Jacobians at `pose`.
-    fn evaluate(&mut self, keyframe: &KeyframeLevel, level: &PyramidLevel, pose: &Isometry3<f64>) {
-        let out = &mut self.residuals;
-        out.photometric.clear();
-        out.photometric_jacobians.clear();
-        out.depth.clear();
-        out.depth_jacobians.clear();
-        out.inliers = 0;
-        let rotation = pose.rotation.to_rotation_matrix().into_inner();
-        let translation = pose.translation.vector;
-        let camera = &level.camera;
-        let use_depth = self.config.depth_weight > 0.0;
-        for (point, kf_intensity) in keyframe.points.iter().zip(&keyframe.intensity) {
-            let warped = rotation * point + translation;
-            if warped.z < self.config.min_depth_m {
-                continue;
-            }
-            let inv_z = 1.0 / warped.z;
-            let u = camera.fx * warped.x * inv_z + camera.cx;
-            let v = camera.fy * warped.y * inv_z + camera.cy;
-            let Some(sample) = level.sample_intensity(u, v) else {
-                continue;
-            };
-            let r = f64::from(sample.value) - kf_intensity;
-            if r.abs() < self.config.inlier_threshold {
-                out.inliers += 1;
-            }
-            out.photometric.push(r);
-            out.photometric_jacobians.push(photometric_jacobian(
-                camera,
-                &warped,
-                f64::from(sample.grad_x),
-                f64::from(sample.grad_y),
-            ));
-            if use_depth && let Some(depth) = level.sample_depth(u, v) {
-                // Kinect-like noise grows as z²: dividing by the keyframe depth squared evens it out.
-                let normaliser = 1.0 / (point.z * point.z);
-                out.depth.push((f64::from(depth.depth_m) - warped.z) * normaliser);
-                out.depth_jacobians.push(
-                    depth_jacobian(camera, &warped, f64::from(depth.grad_x), f64::from(depth.grad_y)) * normaliser,
-                );
+    /// Whether the candidate lowers the IRLS surrogate `Σ wᵢ rᵢ²` with the accepted pose's
+    /// weights, over the residuals valid in both evaluations. For the Student-t kernel this
+    /// quadratic majorises the robust cost, so a decrease of it is a decrease of the cost, and it
+    /// needs no logarithms.
+    fn candidate_improves(&self) -> bool {
+        let (old, new) = (&self.residuals, &self.candidate);
+        let mut delta = 0.0;
+        let mut common = 0usize;
+        let kinds = [
+            (&old.photometric, &old.photometric_weights, &new.photometric),
+            (&old.depth, &old.depth_weights, &new.depth),
+        ];
+        for (before, weights, after) in kinds {
+            for ((b, w), a) in before.iter().zip(weights).zip(after) {
+                if b.is_finite() && a.is_finite() {
+                    delta += w * (a * a - b * b);
+                    common += 1;
+                }
             }
         }
+        common >= MIN_RESIDUALS && delta <= 0.0
     }
+}
 
-    /// Robust scales from the current residuals, then the weighted normal equations.
-    fn linearise(&mut self) -> Linearisation {
-        let r = &self.residuals;
-        let scales = Scales {
-            photometric: mad_scale(&r.photometric, &mut self.scratch, MIN_PHOTOMETRIC_SCALE),
-            depth: mad_scale(&r.depth, &mut self.scratch, MIN_DEPTH_SCALE),
+/// Fills `out` with residuals and Jacobians of `keyframe`'s points at `pose`.
+fn evaluate(
+    config: &OdometryConfig,
+    keyframe: &KeyframeLevel,
+    level: &PyramidLevel,
+    pose: &Isometry3<f64>,
+    out: &mut Residuals,
+) {
+    out.reset(keyframe.points.len());
+    let rotation = pose.rotation.to_rotation_matrix().into_inner();
+    let translation = pose.translation.vector;
+    let camera = &level.camera;
+    let use_depth = config.depth_weight > 0.0;
+    for (i, (point, kf_intensity)) in keyframe.points.iter().zip(&keyframe.intensity).enumerate() {
+        let warped = rotation * point + translation;
+        if warped.z < config.min_depth_m {
+            continue;
+        }
+        let inv_z = 1.0 / warped.z;
+        let u = camera.fx * warped.x * inv_z + camera.cx;
+        let v = camera.fy * warped.y * inv_z + camera.cy;
+        let Some(sample) = level.sample_intensity(u, v) else {
+            continue;
         };
-        let mut hessian = Matrix6::zeros();
-        let mut gradient = Vector6::zeros();
-        let kinds = [
-            (&r.photometric, &r.photometric_jacobians, scales.photometric, 1.0),
-            (&r.depth, &r.depth_jacobians, scales.depth, self.config.depth_weight),
-        ];
-        for (residuals, jacobians, scale, kind_weight) in kinds {
-            let inv_var = kind_weight / (scale * scale);
-            for (residual, jacobian) in residuals.iter().zip(jacobians) {
+        let r = f64::from(sample.value) - kf_intensity;
+        out.valid += 1;
+        if r.abs() < config.inlier_threshold {
+            out.inliers += 1;
+        }
+        out.photometric[i] = r;
+        out.photometric_jacobians[i] =
+            photometric_jacobian(camera, &warped, f64::from(sample.grad_x), f64::from(sample.grad_y));
+        if use_depth && let Some(depth) = level.sample_depth(u, v) {
+            // Kinect-like noise grows as z²: dividing by the keyframe depth squared evens it out.
+            let normaliser = 1.0 / (point.z * point.z);
+            out.depth[i] = (f64::from(depth.depth_m) - warped.z) * normaliser;
+            out.depth_jacobians[i] =
+                depth_jacobian(camera, &warped, f64::from(depth.grad_x), f64::from(depth.grad_y)) * normaliser;
+        }
+    }
+}
+
+/// Robust scales from the residuals, the IRLS weights (stored in `r`), then the weighted
+/// normal equations.
+fn linearise(config: &OdometryConfig, r: &mut Residuals, scratch: &mut Vec<f64>) -> Linearisation {
+    let photometric_scale = mad_scale(&r.photometric, scratch, MIN_PHOTOMETRIC_SCALE);
+    let depth_scale = mad_scale(&r.depth, scratch, MIN_DEPTH_SCALE);
+    let mut hessian = Matrix6::zeros();
+    let mut gradient = Vector6::zeros();
+    let kinds = [
+        (&r.photometric, &r.photometric_jacobians, &mut r.photometric_weights, photometric_scale, 1.0),
+        (&r.depth, &r.depth_jacobians, &mut r.depth_weights, depth_scale, config.depth_weight),
+    ];
+    for (residuals, jacobians, weights, scale, kind_weight) in kinds {
+        let inv_var = kind_weight / (scale * scale);
+        for ((residual, jacobian), weight) in residuals.iter().zip(jacobians).zip(weights.iter_mut()) {
+            if residual.is_finite() {
                 let w = student_t_weight(residual / scale) * inv_var;
+                *weight = w;
                 hessian.ger(w, jacobian, jacobian, 1.0);
                 gradient.axpy(w * residual, jacobian, 1.0);
             }
         }
-        Linearisation { hessian, gradient, cost: self.cost(scales), scales }
     }
-
-    /// Mean robust cost of the current residuals under fixed `scales` (fixed so that costs of
-    /// two poses compare like with like).
-    fn cost(&self, scales: Scales) -> f64 {
-        let r = &self.residuals;
-        let photometric: f64 = r.photometric.iter().map(|x| student_t_cost(x / scales.photometric)).sum();
-        let depth: f64 = r.depth.iter().map(|x| student_t_cost(x / scales.depth)).sum();
-        let weight = self.config.depth_weight;
-        let count = r.photometric.len() as f64 + weight * r.depth.len() as f64;
-        if count > 0.0 { (photometric + weight * depth) / count } else { f64::INFINITY }
-    }
+    Linearisation { hessian, gradient }
 }
 
 /// Solves `(H + λ·diag(H)) δ = −g`; `None` when the system is singular or the step not finite.
 fn solve_damped(hessian: &Matrix6<f64>, gradient: &Vector6<f64>, lambda: f64) -> Option<Vector6<f64>> {
     // A zero diagonal entry means a direction no residual constrains (e.g. a textureless,
     // depthless level): no step along it is meaningful.
-    if (0..6).any(|k| !(hessian[(k, k)] > 0.0)) {
+    if (0..6).any(|k| hessian[(k, k)].is_nan() || hessian[(k, k)] <= 0.0) {
         return None;
     }
     let mut damped = *hessian;

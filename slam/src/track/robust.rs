@@ -11,14 +11,15 @@ pub const STUDENT_T_DOF: f64 = 5.0;
 /// Factor that turns the median absolute deviation into a standard deviation for Gaussian data.
 pub const MAD_TO_SIGMA: f64 = 1.4826;
 
-/// Robust scale `1.4826 · median(|r|)`, floored at `min_scale` (noise-free data would otherwise
-/// give a zero scale and infinite weights). `scratch` is reused to avoid an allocation per call.
+/// Robust scale `1.4826 · median(|r|)` over the finite residuals (`NaN` marks a missing one),
+/// floored at `min_scale` (noise-free data would otherwise give a zero scale and infinite
+/// weights). `scratch` is reused to avoid an allocation per call.
 pub fn mad_scale(residuals: &[f64], scratch: &mut Vec<f64>, min_scale: f64) -> f64 {
-    if residuals.is_empty() {
+    scratch.clear();
+    scratch.extend(residuals.iter().filter(|r| r.is_finite()).map(|r| r.abs()));
+    if scratch.is_empty() {
         return min_scale;
     }
-    scratch.clear();
-    scratch.extend(residuals.iter().map(|r| r.abs()));
     let mid = scratch.len() / 2;
     let (_, median, _) = scratch.select_nth_unstable_by(mid, f64::total_cmp);
     (MAD_TO_SIGMA * *median).max(min_scale)
@@ -50,6 +51,7 @@ mod tests {
         assert_relative_eq!(mad_scale(&residuals, &mut scratch, 0.0), MAD_TO_SIGMA * 0.15);
         assert_eq!(mad_scale(&[0.0; 4], &mut scratch, 1e-3), 1e-3);
         assert_eq!(mad_scale(&[], &mut scratch, 1e-3), 1e-3);
+        assert_relative_eq!(mad_scale(&[f64::NAN, 0.2, -0.2, f64::NAN], &mut scratch, 0.0), MAD_TO_SIGMA * 0.2);
     }
 
     #[test]
