@@ -95,10 +95,7 @@ impl PinholeCamera {
             return None;
         }
         let inv_z = 1.0 / point_in_camera.z;
-        Some(Point2::new(
-            self.fx * point_in_camera.x * inv_z + self.cx,
-            self.fy * point_in_camera.y * inv_z + self.cy,
-        ))
+        Some(Point2::new(self.fx * point_in_camera.x * inv_z + self.cx, self.fy * point_in_camera.y * inv_z + self.cy))
     }
 
     /// Back-projects pixel `(u, v)` at depth `depth_m` to a camera-frame point (ignores distortion).

@@ -58,9 +58,12 @@ impl Keyframe {
                 KeyframeLevel { camera, points, intensity }
             })
             .collect::<Vec<_>>();
-        let full = &pyramid.levels[0];
-        let camera = full.camera;
         let mut flow_sample = Vec::new();
+        let Some(full) = pyramid.levels.first() else {
+            // An empty pyramid (only constructible by hand) gives a keyframe nothing can track.
+            return Self { levels, camera: PinholeCamera { width: 0, height: 0, ..unit_camera() }, flow_sample };
+        };
+        let camera = full.camera;
         for y in (0..full.depth.height as usize).step_by(FLOW_SAMPLE_STRIDE) {
             for x in (0..full.depth.width as usize).step_by(FLOW_SAMPLE_STRIDE) {
                 let depth_m = full.depth.at(x, y);
@@ -91,6 +94,11 @@ impl Keyframe {
     pub fn point_count(&self) -> usize {
         self.levels.first().map_or(0, |l| l.points.len())
     }
+}
+
+/// A placeholder camera for a keyframe without levels.
+fn unit_camera() -> PinholeCamera {
+    PinholeCamera { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 1, height: 1, distortion: None }
 }
 
 /// Picks pixels of one level for alignment: interior pixels whose depth and depth gradient are
@@ -164,6 +172,8 @@ mod tests {
         let capped = select_pixels(&pyr.levels[0], 300);
         assert!(capped.len() <= 300 && capped.len() > 150, "{}", capped.len());
         assert!(select_pixels(&pyramid(64, 48, 0.0)?.levels[0], 300).is_empty());
+        let empty = Keyframe::from_pyramid(&RgbdPyramid { levels: Vec::new() }, 300);
+        assert_eq!((empty.point_count(), empty.mean_flow_px(&Isometry3::identity())), (0, None));
         Ok(())
     }
 
