@@ -1,1 +1,341 @@
 //! One session's engine state: decoded frames in, poses out.
+//!
+//! [`Pipeline`] is the single entry point that the server's session actor and `scout run` call.
+//! It validates each frame before touching any state, tracks it against the current keyframe
+//! with [`DirectOdometry`], applies the keyframe policy, and records a [`FrameResult`] per frame.
+//! Memory stays bounded: only the current keyframe's selected points are kept, plus a small
+//! result per frame.
+
+use std::time::Instant;
+
+use nalgebra::Isometry3;
+
+use crate::EngineError;
+use crate::geom::PinholeCamera;
+use crate::image::{DepthImage, RgbImage};
+use crate::track::{DirectOdometry, OdometryConfig};
+
+/// Configuration of a [`Pipeline`].
+#[derive(Debug, Clone, Default)]
+pub struct PipelineConfig {
+    /// The tracker's tuning.
+    pub odometry: OdometryConfig,
+}
+
+/// One decoded input frame.
+#[derive(Debug, Clone)]
+pub struct InputFrame {
+    /// Client sequence number; strictly increasing within a session.
+    pub sequence: u64,
+    /// Capture time, seconds (any epoch; must be finite).
+    pub timestamp_s: f64,
+    /// Colour image, the camera's size.
+    pub color: RgbImage,
+    /// Depth in metres (`0` = missing), the camera's size; required by the RGB-D tracker.
+    pub depth: Option<DepthImage>,
+}
+
+/// The engine's answer for one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameResult {
+    /// The frame's sequence number.
+    pub sequence: u64,
+    /// The frame's timestamp, seconds.
+    pub timestamp_s: f64,
+    /// Camera-to-world pose; the first frame is the identity.
+    pub world_from_camera: Isometry3<f64>,
+    /// Whether this frame became a keyframe.
+    pub is_keyframe: bool,
+    /// Index of the keyframe this frame was tracked against, or its own index if it is one.
+    pub keyframe_index: u32,
+    /// Residual evaluations the tracker spent (0 for the first frame).
+    pub iterations: u32,
+    /// Tracking quality: photometric inliers over the keyframe's points (1 for the first frame).
+    pub inlier_ratio: f64,
+    /// Mean optical flow between the keyframe and this frame, full-resolution pixels.
+    pub mean_flow_px: f64,
+    /// Wall time spent in [`Pipeline::process`] for this frame, milliseconds.
+    pub compute_ms: f64,
+}
+
+/// One session's tracking state.
+#[derive(Debug)]
+pub struct Pipeline {
+    camera: PinholeCamera,
+    config: PipelineConfig,
+    odometry: DirectOdometry,
+    world_from_keyframe: Isometry3<f64>,
+    keyframe_count: usize,
+    trajectory: Vec<FrameResult>,
+}
+
+impl Pipeline {
+    /// A pipeline for frames from `camera`; validates the camera and the config. Lens distortion
+    /// on the camera is not applied: frames must already be undistorted.
+    pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
+        camera.validate()?;
+        let odometry = DirectOdometry::new(config.odometry.clone())?;
+        if camera.distortion.is_some_and(|d| !d.is_zero()) {
+            tracing::warn!("camera has lens distortion; the tracker assumes undistorted frames");
+        }
+        Ok(Self {
+            camera,
+            config,
+            odometry,
+            world_from_keyframe: Isometry3::identity(),
+            keyframe_count: 0,
+            trajectory: Vec::new(),
+        })
+    }
+
+    /// The camera frames must match.
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// The configuration this pipeline runs with.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Validates the frame (colour and depth sizes equal the camera's, depth present, sequence
+    /// strictly greater than the last one, finite timestamp) BEFORE touching state, so a bad frame
+    /// never corrupts the session; then tracks it.
+    pub fn process(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
+        let depth = self.validate(&frame)?;
+        let started = Instant::now();
+        // Everything fallible happens before the first mutation below.
+        let pyramid = self.odometry.build_pyramid(&self.camera, &frame.color, depth)?;
+        let result = if self.trajectory.is_empty() {
+            self.odometry.set_keyframe(&pyramid);
+            self.world_from_keyframe = Isometry3::identity();
+            self.keyframe_count = 1;
+            FrameResult {
+                sequence: frame.sequence,
+                timestamp_s: frame.timestamp_s,
+                world_from_camera: Isometry3::identity(),
+                is_keyframe: true,
+                keyframe_index: 0,
+                iterations: 0,
+                inlier_ratio: 1.0,
+                mean_flow_px: 0.0,
+                compute_ms: 0.0,
+            }
+        } else {
+            let world_from_predicted = self.predict();
+            let initial = world_from_predicted.inverse() * self.world_from_keyframe;
+            let tracked = self.odometry.track(&pyramid, &initial)?;
+            let world_from_camera = self.world_from_keyframe * tracked.camera_from_keyframe.inverse();
+            let mut keyframe_index = self.keyframe_count as u32 - 1;
+            if tracked.wants_keyframe {
+                self.odometry.set_keyframe(&pyramid);
+                self.world_from_keyframe = world_from_camera;
+                keyframe_index = self.keyframe_count as u32;
+                self.keyframe_count += 1;
+            }
+            FrameResult {
+                sequence: frame.sequence,
+                timestamp_s: frame.timestamp_s,
+                world_from_camera,
+                is_keyframe: tracked.wants_keyframe,
+                keyframe_index,
+                iterations: tracked.iterations,
+                inlier_ratio: tracked.inlier_ratio,
+                mean_flow_px: tracked.mean_flow_px,
+                compute_ms: 0.0,
+            }
+        };
+        let result = FrameResult { compute_ms: started.elapsed().as_secs_f64() * 1e3, ..result };
+        tracing::debug!(
+            sequence = result.sequence,
+            keyframe = result.is_keyframe,
+            iterations = result.iterations,
+            inlier_ratio = result.inlier_ratio,
+            mean_flow_px = result.mean_flow_px,
+            compute_ms = result.compute_ms,
+            "tracked frame"
+        );
+        self.trajectory.push(result.clone());
+        Ok(result)
+    }
+
+    /// Every processed frame, in order.
+    pub fn trajectory(&self) -> &[FrameResult] {
+        &self.trajectory
+    }
+
+    /// Number of frames processed successfully.
+    pub fn frames_tracked(&self) -> u64 {
+        self.trajectory.len() as u64
+    }
+
+    /// Number of keyframes made so far (the first frame is one).
+    pub fn keyframe_count(&self) -> usize {
+        self.keyframe_count
+    }
+
+    /// Sequence number of the last processed frame.
+    pub fn last_sequence(&self) -> Option<u64> {
+        self.trajectory.last().map(|r| r.sequence)
+    }
+
+    /// Checks a frame against the camera and the session; returns its depth.
+    fn validate<'a>(&self, frame: &'a InputFrame) -> Result<&'a DepthImage, EngineError> {
+        if let Some(last) = self.last_sequence()
+            && frame.sequence <= last
+        {
+            return Err(EngineError::InvalidInput(format!(
+                "sequence {} is not after the last sequence {last}",
+                frame.sequence
+            )));
+        }
+        if !frame.timestamp_s.is_finite() {
+            return Err(EngineError::InvalidInput(format!("timestamp {} is not finite", frame.timestamp_s)));
+        }
+        let (w, h) = (self.camera.width, self.camera.height);
+        let pixels = w as usize * h as usize;
+        let color = &frame.color;
+        if color.width != w || color.height != h || color.data.len() != pixels * 3 {
+            return Err(EngineError::InvalidInput(format!(
+                "colour is {}x{} ({} bytes), expected {w}x{h} ({} bytes)",
+                color.width,
+                color.height,
+                color.data.len(),
+                pixels * 3
+            )));
+        }
+        let depth = frame
+            .depth
+            .as_ref()
+            .ok_or_else(|| EngineError::InvalidInput("frame has no depth; the RGB-D tracker needs it".into()))?;
+        if depth.width != w || depth.height != h || depth.data.len() != pixels {
+            return Err(EngineError::InvalidInput(format!(
+                "depth is {}x{} ({} values), expected {w}x{h}",
+                depth.width,
+                depth.height,
+                depth.data.len()
+            )));
+        }
+        Ok(depth)
+    }
+
+    /// Constant-velocity prediction of the new frame's `world_from_camera`: the last relative
+    /// motion applied once more (identity motion after a single frame).
+    fn predict(&self) -> Isometry3<f64> {
+        match self.trajectory.as_slice() {
+            [.., before, last] => {
+                let last_from_before = last.world_from_camera.inverse() * before.world_from_camera;
+                last.world_from_camera * last_from_before.inverse()
+            }
+            [last] => last.world_from_camera,
+            [] => Isometry3::identity(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::test_scene::{Scene, pose, pose_error, small_camera};
+
+    fn frame(sequence: u64, world_from_camera: &Isometry3<f64>) -> Result<InputFrame, EngineError> {
+        let (color, depth) = Scene::room().render(&small_camera()?, world_from_camera);
+        Ok(InputFrame { sequence, timestamp_s: sequence as f64 / 30.0, color, depth: Some(depth) })
+    }
+
+    fn is_invalid_input(result: Result<FrameResult, EngineError>, needle: &str) -> bool {
+        matches!(result, Err(EngineError::InvalidInput(message)) if message.contains(needle))
+    }
+
+    #[test]
+    fn new_validates_camera_and_config() -> Result<(), EngineError> {
+        let camera = small_camera()?;
+        let bad_camera = PinholeCamera { fx: f64::NAN, ..camera };
+        assert!(matches!(Pipeline::new(bad_camera, PipelineConfig::default()), Err(EngineError::InvalidCamera(_))));
+        let mut config = PipelineConfig::default();
+        config.odometry.max_depth_m = 0.05;
+        assert!(matches!(Pipeline::new(camera, config), Err(EngineError::InvalidInput(_))));
+        let pipeline = Pipeline::new(camera, PipelineConfig::default())?;
+        assert_eq!(pipeline.camera(), &camera);
+        assert_eq!(pipeline.config().odometry, OdometryConfig::default());
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (0, 0, None));
+        Ok(())
+    }
+
+    #[test]
+    fn first_frame_is_keyframe_zero_at_the_identity() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        let result = pipeline.process(frame(7, &Isometry3::identity())?)?;
+        assert_eq!(result.world_from_camera, Isometry3::identity());
+        assert!(result.is_keyframe);
+        assert_eq!((result.sequence, result.keyframe_index, result.iterations), (7, 0, 0));
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (1, 1, Some(7)));
+        Ok(())
+    }
+
+    #[test]
+    fn bad_frames_are_rejected_and_leave_the_state_unchanged() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        pipeline.process(frame(1, &Isometry3::identity())?)?;
+        let before = pipeline.trajectory().to_vec();
+        let good = frame(2, &pose([0.01, 0.0, 0.0], [0.0, 0.0, 0.0]))?;
+
+        let mut wrong_color = good.clone();
+        wrong_color.color = RgbImage { width: 40, height: 30, data: vec![0; 40 * 30 * 3] };
+        assert!(is_invalid_input(pipeline.process(wrong_color), "colour is 40x30"));
+        let mut short_color = good.clone();
+        short_color.color.data.pop();
+        assert!(is_invalid_input(pipeline.process(short_color), "colour"));
+        let mut wrong_depth = good.clone();
+        wrong_depth.depth = Some(DepthImage::zeros(80, 59));
+        assert!(is_invalid_input(pipeline.process(wrong_depth), "depth is 80x59"));
+        let no_depth = InputFrame { depth: None, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(no_depth), "no depth"));
+        let repeated = InputFrame { sequence: 1, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(repeated), "sequence 1 is not after the last sequence 1"));
+        let older = InputFrame { sequence: 0, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(older), "sequence 0 is not after the last sequence 1"));
+        let nan_time = InputFrame { timestamp_s: f64::NAN, ..good.clone() };
+        assert!(is_invalid_input(pipeline.process(nan_time), "timestamp"));
+
+        assert_eq!(pipeline.trajectory(), before.as_slice());
+        assert_eq!((pipeline.frames_tracked(), pipeline.keyframe_count(), pipeline.last_sequence()), (1, 1, Some(1)));
+        // The session goes on normally after the rejections.
+        let result = pipeline.process(good)?;
+        assert_eq!(result.sequence, 2);
+        let (dt, dr) = pose_error(&pose([0.01, 0.0, 0.0], [0.0, 0.0, 0.0]), &result.world_from_camera);
+        assert!(dt < 1e-3 && dr < 0.05, "error {dt} m {dr} deg");
+        Ok(())
+    }
+
+    #[test]
+    fn tracks_a_synthetic_path_and_makes_keyframes_by_flow() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        // Sideways at 1 cm and 0.3° a frame: about 0.5 px of flow a frame at 80×60, so a new
+        // keyframe every several frames; constant velocity makes each initial guess close.
+        let truth: Vec<Isometry3<f64>> = (0..16)
+            .map(|i| pose([0.01 * i as f64, -0.002 * i as f64, 0.004 * i as f64], [0.0, 0.3 * i as f64, 0.0]))
+            .collect();
+        for (i, world_from_camera) in truth.iter().enumerate() {
+            pipeline.process(frame(i as u64, world_from_camera)?)?;
+        }
+        let trajectory = pipeline.trajectory();
+        assert_eq!(trajectory.len(), truth.len());
+        for (result, world_from_camera) in trajectory.iter().zip(&truth) {
+            let (dt, dr) = pose_error(world_from_camera, &result.world_from_camera);
+            assert!(dt < 3e-3 && dr < 0.1, "frame {}: error {dt} m {dr} deg", result.sequence);
+            assert!(result.compute_ms >= 0.0 && result.inlier_ratio > 0.5);
+        }
+        let keyframes: Vec<u32> = trajectory.iter().filter(|r| r.is_keyframe).map(|r| r.keyframe_index).collect();
+        assert!(keyframes.len() >= 2 && keyframes.len() < truth.len(), "{keyframes:?}");
+        assert_eq!(keyframes, (0..keyframes.len() as u32).collect::<Vec<_>>());
+        assert_eq!(pipeline.keyframe_count(), keyframes.len());
+        for pair in trajectory.windows(2) {
+            let expected = if pair[1].is_keyframe { pair[0].keyframe_index + 1 } else { pair[0].keyframe_index };
+            assert_eq!(pair[1].keyframe_index, expected);
+            // Non-keyframes stay within the flow threshold of their keyframe.
+            assert!(pair[1].is_keyframe || pair[1].mean_flow_px <= 3.0);
+        }
+        Ok(())
+    }
+}
