@@ -2,6 +2,7 @@
 
 pub mod decode;
 pub mod pyramid;
+pub mod undistort;
 
 pub use decode::{ColorEncoding, DepthEncoding, decode_color, decode_depth};
 
