@@ -12,9 +12,8 @@ pub struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::As
 impl BearerToken {
     /// A token interceptor; `None` sends no credentials.
     pub fn new(token: Option<&str>) -> anyhow::Result<Self> {
-        let value = token
-            .map(|t| format!("Bearer {t}").parse().context("the token must be printable ASCII"))
-            .transpose()?;
+        let value =
+            token.map(|t| format!("Bearer {t}").parse().context("the token must be printable ASCII")).transpose()?;
         Ok(Self(value))
     }
 }
@@ -38,10 +37,8 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 pub async fn connect(url: &str, token: Option<&str>) -> anyhow::Result<ScoutClient> {
     let endpoint = Endpoint::from_shared(url.to_string())
         .with_context(|| format!("{url:?} is not a server URL like http://127.0.0.1:50051"))?;
-    let channel = endpoint
-        .connect()
-        .await
-        .with_context(|| format!("cannot connect to {url}: is scout-server running there?"))?;
+    let channel =
+        endpoint.connect().await.with_context(|| format!("cannot connect to {url}: is scout-server running there?"))?;
     Ok(ScoutServiceClient::with_interceptor(channel, BearerToken::new(token)?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))

@@ -40,9 +40,8 @@ pub struct DemoReport {
 /// Runs the demo.
 pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
     let source: Arc<dyn FrameSource> = Arc::new(SynthSource::preset(&options.preset, options.frames)?);
-    let mut config = scout_server::Config::default();
-    config.listen = "127.0.0.1:0".into();
-    config.metrics_listen = String::new();
+    let config =
+        scout_server::Config { listen: "127.0.0.1:0".into(), metrics_listen: String::new(), ..Default::default() };
     let server = scout_server::start(config).await.context("cannot start the in-process server")?;
     let url = format!("http://{}", server.addr);
     tracing::info!(%url, preset = %options.preset, frames = source.len(), "demo: in-process server started");
@@ -51,8 +50,8 @@ pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
         let session_id = create_session(&mut client, source.as_ref(), &format!("demo {}", options.preset)).await?;
         let bar = crate::report::frame_progress(source.len(), "tracking", options.quiet);
         let progress = |done: usize| bar.set_position(done as u64);
-        let report = stream_session(&client, &session_id, Arc::clone(&source), &StreamOptions::default(), &progress)
-            .await?;
+        let report =
+            stream_session(&client, &session_id, Arc::clone(&source), &StreamOptions::default(), &progress).await?;
         bar.finish_and_clear();
         Ok::<_, anyhow::Error>(report)
     }

@@ -222,7 +222,10 @@ async fn demo(args: DemoArgs) -> anyhow::Result<()> {
         s.mean_latency_ms,
         s.keyframes
     );
-    println!("ATE RMSE {:.4} m over {} frames (SE(3) alignment, exact ground truth)", report.ate.rmse_m, report.ate.matched);
+    println!(
+        "ATE RMSE {:.4} m over {} frames (SE(3) alignment, exact ground truth)",
+        report.ate.rmse_m, report.ate.matched
+    );
     println!("trajectory:   {}", report.trajectory_path.display());
     println!("ground truth: {}", report.groundtruth_path.display());
     println!(
@@ -249,7 +252,8 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
     if args.sessions == 0 {
         bail!("--sessions must be at least 1");
     }
-    let source: Arc<dyn FrameSource> = Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
+    let source: Arc<dyn FrameSource> =
+        Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
     let client = connect(&args.server, args.token.as_deref()).await?;
     let total = source.len() * args.sessions;
     let bar = frame_progress(total, "streaming", args.quiet);
@@ -267,7 +271,14 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
                 let before = last.swap(done, std::sync::atomic::Ordering::Relaxed);
                 bar.inc(done.saturating_sub(before) as u64);
             };
-            let report = stream_session(&client, &session_id, source, &StreamOptions { realtime: args.realtime, ..StreamOptions::default() }, &progress).await?;
+            let report = stream_session(
+                &client,
+                &session_id,
+                source,
+                &StreamOptions { realtime: args.realtime, ..StreamOptions::default() },
+                &progress,
+            )
+            .await?;
             Ok::<_, anyhow::Error>(report)
         }));
     }

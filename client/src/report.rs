@@ -10,7 +10,8 @@ pub fn format_ate(result: &AteResult, alignment: Alignment) -> String {
         Alignment::Se3 => "SE(3) Umeyama alignment",
         Alignment::Sim3 => "Sim(3) Umeyama alignment",
     };
-    let mut text = format!("APE w.r.t. translation part (m)\n(with {aligned}) over {} matched poses\n\n", result.matched);
+    let mut text =
+        format!("APE w.r.t. translation part (m)\n(with {aligned}) over {} matched poses\n\n", result.matched);
     for (name, value) in [
         ("max", result.max_m),
         ("mean", result.mean_m),

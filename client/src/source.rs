@@ -206,6 +206,11 @@ impl SynthSource {
         if let Some(frames) = frames {
             config.frames = frames;
         }
+        Self::new(name, config)
+    }
+
+    /// A source for any generator configuration.
+    pub fn new(name: &str, config: SynthConfig) -> anyhow::Result<Self> {
         Ok(Self { name: name.to_string(), synth: Synthesizer::new(config)? })
     }
 
@@ -239,7 +244,9 @@ impl FrameSource for SynthSource {
             .depth
             .data
             .iter()
-            .flat_map(|d| ((d * scout_slam::synth::DEPTH_SCALE as f32).round().clamp(0.0, 65535.0) as u16).to_le_bytes())
+            .flat_map(|d| {
+                ((d * scout_slam::synth::DEPTH_SCALE as f32).round().clamp(0.0, 65535.0) as u16).to_le_bytes()
+            })
             .collect();
         Ok(EncodedFrame {
             timestamp_s: frame.timestamp_s,

@@ -193,13 +193,17 @@ async fn stream_once(
                 }
             }
             Ok(Some(_)) => {}
-            Ok(None) => break Err(tonic::Status::unavailable("server ended the stream before all frames were tracked")),
+            Ok(None) => {
+                break Err(tonic::Status::unavailable("server ended the stream before all frames were tracked"));
+            }
             Err(status) => break Err(status),
         }
     };
     match producer.await {
         Ok(Ok(())) => {}
-        Ok(Err(error)) => return (Err(tonic::Status::failed_precondition(format!("reading frames: {error:#}"))), received),
+        Ok(Err(error)) => {
+            return (Err(tonic::Status::failed_precondition(format!("reading frames: {error:#}"))), received);
+        }
         Err(join) => return (Err(tonic::Status::internal(format!("frame reader failed: {join}"))), received),
     }
     (outcome, received)

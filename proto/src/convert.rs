@@ -97,7 +97,9 @@ pub fn color_encoding(encoding: i32) -> Result<EngineColor, ConversionError> {
         Ok(v1::ColorEncoding::Png) => Ok(EngineColor::Png),
         Ok(v1::ColorEncoding::Jpeg) => Ok(EngineColor::Jpeg),
         Ok(v1::ColorEncoding::RawRgb8) => Ok(EngineColor::RawRgb8),
-        Ok(v1::ColorEncoding::Unspecified) => Err(invalid("frame.color_encoding", "must be set (PNG, JPEG or RAW_RGB8)")),
+        Ok(v1::ColorEncoding::Unspecified) => {
+            Err(invalid("frame.color_encoding", "must be set (PNG, JPEG or RAW_RGB8)"))
+        }
         Err(_) => Err(invalid("frame.color_encoding", format!("unknown value {encoding}"))),
     }
 }

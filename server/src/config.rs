@@ -250,7 +250,11 @@ impl Config {
 
     /// The parsed metrics address, `None` when disabled.
     pub fn metrics_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
-        if self.metrics_listen.is_empty() { Ok(None) } else { parse_addr("metrics_listen", &self.metrics_listen).map(Some) }
+        if self.metrics_listen.is_empty() {
+            Ok(None)
+        } else {
+            parse_addr("metrics_listen", &self.metrics_listen).map(Some)
+        }
     }
 
     /// The configuration as TOML, every key spelled out.
@@ -260,7 +264,8 @@ impl Config {
 }
 
 fn parse_addr(key: &str, text: &str) -> Result<SocketAddr, ConfigError> {
-    text.parse().map_err(|e| ConfigError::Invalid(format!("{key} = {text:?} is not an address like 127.0.0.1:50051: {e}")))
+    text.parse()
+        .map_err(|e| ConfigError::Invalid(format!("{key} = {text:?} is not an address like 127.0.0.1:50051: {e}")))
 }
 
 fn merge(base: &mut toml::Value, over: toml::Value) {
@@ -333,7 +338,8 @@ mod tests {
     fn file_then_env_then_flags() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("scout.toml");
-        std::fs::write(&path, "listen = \"127.0.0.1:6000\"\n[sessions]\nframe_queue = 3\nidle_timeout_s = 5\n").unwrap();
+        std::fs::write(&path, "listen = \"127.0.0.1:6000\"\n[sessions]\nframe_queue = 3\nidle_timeout_s = 5\n")
+            .unwrap();
         let env = vec![
             ("SCOUT_SESSIONS_FRAME_QUEUE".to_string(), "4".to_string()),
             ("SCOUT_SESSIONS_BACKPRESSURE".to_string(), "reject".to_string()),

@@ -89,7 +89,8 @@ impl SessionManager {
     }
 
     fn spec_from_request(&self, request: v1::CreateSessionRequest) -> Result<SessionSpec, ServerError> {
-        let camera = scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+        let camera =
+            scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
         let input_kind = match v1::InputKind::try_from(request.input_kind) {
             Ok(v1::InputKind::Rgbd) => v1::InputKind::Rgbd,
             Ok(v1::InputKind::Rgb) => {

@@ -10,7 +10,7 @@ use prometheus::{
 #[derive(Clone)]
 pub struct Metrics {
     registry: Registry,
-    /// Frames handled, by result (`tracked`, `rejected`).
+    /// Frames handled, by result (`tracked`, `rejected` as invalid, `refused` by backpressure).
     pub frames: IntCounterVec,
     /// Time from a frame's arrival at its session to its pose, seconds.
     pub frame_latency: HistogramVec,
@@ -47,7 +47,8 @@ impl Metrics {
         let scheduler_queue_depth =
             IntGaugeVec::new(Opts::new("scheduler_queue_depth", "Jobs waiting, by priority class"), &["class"])?;
         let scheduler_wait = HistogramVec::new(
-            HistogramOpts::new("scheduler_wait_seconds", "Queue wait before a job runs").buckets(latency_buckets.clone()),
+            HistogramOpts::new("scheduler_wait_seconds", "Queue wait before a job runs")
+                .buckets(latency_buckets.clone()),
             &["class"],
         )?;
         let scheduler_run = HistogramVec::new(
@@ -108,9 +109,7 @@ pub async fn serve(
         "/metrics",
         axum::routing::get(move || {
             let metrics = metrics.clone();
-            async move {
-                ([(http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], metrics.render())
-            }
+            async move { ([(http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], metrics.render()) }
         }),
     );
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await

@@ -406,6 +406,10 @@ mod tests {
             h.await.unwrap();
         }
         assert!(peak.load(Ordering::SeqCst) <= 3);
+        // A worker counts itself idle just after it hands back the result.
+        while s.snapshot().running > 0 {
+            tokio::task::yield_now().await;
+        }
         assert_eq!(s.snapshot(), SchedulerSnapshot { waiting: [0, 0, 0], running: 0 });
     }
 

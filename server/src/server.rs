@@ -53,6 +53,7 @@ pub struct RunningServer {
     task: JoinHandle<Result<(), ServeError>>,
     manager: Arc<SessionManager>,
     scheduler: Scheduler,
+    metrics: Metrics,
     grace: Duration,
 }
 
@@ -65,6 +66,11 @@ impl RunningServer {
     /// The compute scheduler.
     pub fn scheduler(&self) -> &Scheduler {
         &self.scheduler
+    }
+
+    /// The server's metrics.
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
     }
 
     /// Drains streams (queued frames still get their updates), closes every session, stops the
@@ -119,7 +125,7 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
     let scheduler = Scheduler::new(config.scheduler.max_concurrent, config.scheduler.quantum_ms, metrics.clone())
         .map_err(|e| ServeError::Setup(format!("cannot start engine threads: {e}")))?;
     let manager = Arc::new(SessionManager::new(config.clone(), scheduler.clone(), metrics.clone()));
-    let api = ScoutApi::new(Arc::clone(&manager), metrics, shutdown_rx.clone());
+    let api = ScoutApi::new(Arc::clone(&manager), metrics.clone(), shutdown_rx.clone());
     let max_message_bytes = config.sessions.max_message_bytes;
     let scout = ScoutServiceServer::new(api)
         .max_decoding_message_size(max_message_bytes)
@@ -178,6 +184,7 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
         task,
         manager,
         scheduler,
+        metrics,
         grace: Duration::from_secs(config.shutdown.grace_s),
     })
 }

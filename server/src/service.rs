@@ -57,7 +57,10 @@ enum Pending {
 
 #[tonic::async_trait]
 impl ScoutService for ScoutApi {
-    async fn create_session(&self, request: Request<v1::CreateSessionRequest>) -> Result<Response<v1::Session>, Status> {
+    async fn create_session(
+        &self,
+        request: Request<v1::CreateSessionRequest>,
+    ) -> Result<Response<v1::Session>, Status> {
         let owner = tenant(&request)?;
         let info = self.manager.create(&owner, request.into_inner())?;
         tracing::info!(session = %info.id, tenant = %owner, "session created");
@@ -90,7 +93,10 @@ impl ScoutService for ScoutApi {
 
     type TrackStream = ResponseStream<v1::TrackResponse>;
 
-    async fn track(&self, request: Request<Streaming<v1::TrackRequest>>) -> Result<Response<Self::TrackStream>, Status> {
+    async fn track(
+        &self,
+        request: Request<Streaming<v1::TrackRequest>>,
+    ) -> Result<Response<Self::TrackStream>, Status> {
         let owner = tenant(&request)?;
         let mut inbound = request.into_inner();
         let first = inbound
@@ -102,8 +108,7 @@ impl ScoutService for ScoutApi {
             _ => return Err(Status::invalid_argument("the first Track message must be `start` naming the session")),
         };
         let handle = self.manager.get(&owner, &start.session_id)?;
-        let epoch = handle.attach_stream();
-        let info = handle.info();
+        let (epoch, info) = handle.attach_stream().await?;
         let queue = self.manager.config().sessions.frame_queue;
         let policy = self.manager.config().sessions.backpressure;
         let max_message_bytes = self.manager.config().sessions.max_message_bytes;
@@ -121,12 +126,18 @@ impl ScoutService for ScoutApi {
         let span = tracing::info_span!("track", session = %handle.id, epoch);
         self.metrics.streams_active.inc();
         tokio::spawn(
-            read_frames(inbound, handle.clone(), epoch, policy, max_message_bytes, pending_tx, stop_rx, self.shutdown.clone())
-                .instrument(span.clone()),
+            read_frames(
+                inbound,
+                handle.clone(),
+                StreamLimits { epoch, policy, max_message_bytes },
+                pending_tx,
+                stop_rx,
+                self.shutdown.clone(),
+                self.metrics.clone(),
+            )
+            .instrument(span.clone()),
         );
-        tokio::spawn(
-            write_updates(pending_rx, out_tx, handle, epoch, stop_tx, self.metrics.clone()).instrument(span),
-        );
+        tokio::spawn(write_updates(pending_rx, out_tx, handle, epoch, stop_tx, self.metrics.clone()).instrument(span));
         Ok(Response::new(Box::pin(ReceiverStream::new(out_rx))))
     }
 
@@ -159,7 +170,10 @@ impl ScoutService for ScoutApi {
 
     type ExportMapStream = ResponseStream<v1::MapChunk>;
 
-    async fn export_map(&self, request: Request<v1::ExportMapRequest>) -> Result<Response<Self::ExportMapStream>, Status> {
+    async fn export_map(
+        &self,
+        request: Request<v1::ExportMapRequest>,
+    ) -> Result<Response<Self::ExportMapStream>, Status> {
         let owner = tenant(&request)?;
         self.manager.get(&owner, &request.get_ref().session_id)?;
         Err(ServerError::Unimplemented(MAPPING_NOT_BUILT.into()).into())
@@ -203,18 +217,25 @@ impl ScoutService for ScoutApi {
     }
 }
 
+/// Per-stream settings of [`read_frames`].
+struct StreamLimits {
+    epoch: u64,
+    policy: BackpressurePolicy,
+    max_message_bytes: usize,
+}
+
 /// Reads frames off the stream into the session, in order, until the client half-closes, an
 /// error occurs, the writer stops, or the server shuts down.
 async fn read_frames(
     mut inbound: Streaming<v1::TrackRequest>,
     handle: SessionHandle,
-    epoch: u64,
-    policy: BackpressurePolicy,
-    max_message_bytes: usize,
+    limits: StreamLimits,
     pending: mpsc::Sender<Pending>,
     mut stop: oneshot::Receiver<()>,
     mut shutdown: watch::Receiver<bool>,
+    metrics: Metrics,
 ) {
+    let StreamLimits { epoch, policy, max_message_bytes } = limits;
     loop {
         let message = tokio::select! {
             message = inbound.message() => Some(message),
@@ -240,7 +261,12 @@ async fn read_frames(
                 };
                 match queued {
                     Ok(reply) => Pending::Frame(reply),
-                    Err(error) => Pending::Fail(error.into()),
+                    Err(error) => {
+                        if matches!(error, ServerError::ResourceExhausted(_)) {
+                            metrics.frames.with_label_values(&["refused"]).inc();
+                        }
+                        Pending::Fail(error.into())
+                    }
                 }
             }
             Ok(Some(_)) => Pending::Fail(Status::invalid_argument("only frames may follow `start` in a Track stream")),

@@ -113,6 +113,7 @@ pub struct OwnedEvent {
 
 /// Messages to the actor.
 pub(crate) enum Command {
+    Attach { reply: oneshot::Sender<(u64, SessionInfo)> },
     Frame { frame: RawFrame, stream_epoch: u64, reply: oneshot::Sender<Result<v1::TrackUpdate, ServerError>> },
     Close { reason: String, reply: oneshot::Sender<SessionInfo> },
 }
@@ -152,7 +153,12 @@ fn lock(shared: &Mutex<SessionShared>) -> MutexGuard<'_, SessionShared> {
 
 impl SessionHandle {
     /// Starts the actor of a new session.
-    pub(crate) fn spawn(id: String, owner: String, spec: SessionSpec, context: ActorContext) -> Result<Self, ServerError> {
+    pub(crate) fn spawn(
+        id: String,
+        owner: String,
+        spec: SessionSpec,
+        context: ActorContext,
+    ) -> Result<Self, ServerError> {
         let pipeline = Pipeline::new(spec.camera, spec.pipeline.clone())?;
         let now = unix_ms();
         let info = SessionInfo {
@@ -169,13 +175,10 @@ impl SessionHandle {
         };
         let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: Vec::new() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
-        let handle = Self { id: id.clone(), owner: owner.clone(), inbox, shared, stream_epoch: Arc::new(AtomicU64::new(0)) };
-        let actor = Actor {
-            handle: handle.clone(),
-            pipeline: Arc::new(Mutex::new(pipeline)),
-            context,
-            failed_epoch: None,
-        };
+        let handle =
+            Self { id: id.clone(), owner: owner.clone(), inbox, shared, stream_epoch: Arc::new(AtomicU64::new(0)) };
+        let actor =
+            Actor { handle: handle.clone(), pipeline: Arc::new(Mutex::new(pipeline)), context, failed_epoch: None };
         let span = tracing::info_span!("session", id = %id, tenant = %owner);
         tokio::spawn(actor.run(commands).instrument(span));
         Ok(handle)
@@ -191,13 +194,13 @@ impl SessionHandle {
         lock(&self.shared).trajectory.clone()
     }
 
-    /// Attaches a new Track stream; any older stream of this session is superseded.
-    pub fn attach_stream(&self) -> u64 {
-        let epoch = self.stream_epoch.fetch_add(1, Ordering::SeqCst) + 1;
-        let mut shared = lock(&self.shared);
-        shared.info.streaming = true;
-        shared.info.last_activity_unix_ms = unix_ms();
-        epoch
+    /// Attaches a new Track stream; any older stream of this session is superseded. Goes through
+    /// the actor's inbox, so every frame an older stream queued before this call is tracked
+    /// first and the returned description's `last_durable_sequence` is final for it.
+    pub async fn attach_stream(&self) -> Result<(u64, SessionInfo), ServerError> {
+        let (reply, result) = oneshot::channel();
+        self.inbox.send(Command::Attach { reply }).await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))?;
+        result.await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))
     }
 
     /// Detaches the stream `epoch` if it is still the current one.
@@ -280,6 +283,16 @@ impl Actor {
             };
             match command {
                 None => break,
+                Some(Command::Attach { reply }) => {
+                    let epoch = self.handle.stream_epoch.fetch_add(1, Ordering::SeqCst) + 1;
+                    let info = {
+                        let mut shared = lock(&self.handle.shared);
+                        shared.info.streaming = true;
+                        shared.info.last_activity_unix_ms = unix_ms();
+                        shared.info.clone()
+                    };
+                    let _ = reply.send((epoch, info));
+                }
                 Some(Command::Frame { frame, stream_epoch, reply }) => {
                     let result = self.track(frame, stream_epoch).await;
                     // The stream may be gone; the frame's effect stays durable either way.

@@ -125,7 +125,7 @@ impl Pipeline {
             let world_from_predicted = self.predict();
             let initial = world_from_predicted.inverse() * self.world_from_keyframe;
             let tracked = self.odometry.track(&pyramid, &initial)?;
-            let world_from_camera = self.world_from_keyframe * tracked.camera_from_keyframe.inverse();
+            let world_from_camera = renormalized(self.world_from_keyframe * tracked.camera_from_keyframe.inverse());
             let mut keyframe_index = self.keyframe_count as u32 - 1;
             if tracked.wants_keyframe {
                 self.odometry.set_keyframe(&pyramid);
@@ -225,12 +225,21 @@ impl Pipeline {
         match self.trajectory.as_slice() {
             [.., before, last] => {
                 let last_from_before = last.world_from_camera.inverse() * before.world_from_camera;
-                last.world_from_camera * last_from_before.inverse()
+                renormalized(last.world_from_camera * last_from_before.inverse())
             }
             [last] => last.world_from_camera,
             [] => Isometry3::identity(),
         }
     }
+}
+
+/// nalgebra composes and inverts unit quaternions without renormalising, and the constant-velocity
+/// prediction feeds each pose back into the next, so rounding error in the norm would grow
+/// geometrically (about ×2.4 per frame) until rotations scale points. Renormalise every pose the
+/// pipeline keeps.
+fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {
+    pose.rotation.renormalize();
+    pose
 }
 
 #[cfg(test)]
