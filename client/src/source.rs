@@ -267,3 +267,53 @@ impl FrameSource for SynthSource {
         )
     }
 }
+
+/// Frames held in memory: a source encoded once up front, so benchmarks time only tracking
+/// and transport, not file reads or scene rendering.
+pub struct MemorySource {
+    name: String,
+    camera: PinholeCamera,
+    depth_scale: f64,
+    frames: Vec<EncodedFrame>,
+    ground_truth: Option<Vec<TrajectoryEntry>>,
+}
+
+impl MemorySource {
+    /// Reads every frame of `source` into memory.
+    pub fn capture(source: &dyn FrameSource) -> anyhow::Result<Self> {
+        let frames = (0..source.len()).map(|i| source.frame(i)).collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Self {
+            name: source.name(),
+            camera: source.camera(),
+            depth_scale: source.depth_scale(),
+            frames,
+            ground_truth: source.ground_truth(),
+        })
+    }
+}
+
+impl FrameSource for MemorySource {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn camera(&self) -> PinholeCamera {
+        self.camera
+    }
+
+    fn depth_scale(&self) -> f64 {
+        self.depth_scale
+    }
+
+    fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    fn frame(&self, index: usize) -> anyhow::Result<EncodedFrame> {
+        self.frames.get(index).cloned().with_context(|| format!("no frame {index}"))
+    }
+
+    fn ground_truth(&self) -> Option<Vec<TrajectoryEntry>> {
+        self.ground_truth.clone()
+    }
+}
