@@ -11,7 +11,7 @@ RUN useradd --system --uid 10001 scout
 COPY --from=build /src/target/release/scout-server /usr/local/bin/scout-server
 COPY --from=build /src/target/release/scout /usr/local/bin/scout
 COPY deploy/scout.toml /etc/scout/scout.toml
-USER scout
+USER 10001
 EXPOSE 50051 9464
 # Listen on all interfaces inside the container; SCOUT_* variables override any key.
 ENV SCOUT_LISTEN=0.0.0.0:50051 SCOUT_METRICS_LISTEN=0.0.0.0:9464

@@ -179,7 +179,8 @@ impl SessionHandle {
             Self { id: id.clone(), owner: owner.clone(), inbox, shared, stream_epoch: Arc::new(AtomicU64::new(0)) };
         let actor =
             Actor { handle: handle.clone(), pipeline: Arc::new(Mutex::new(pipeline)), context, failed_epoch: None };
-        let span = tracing::info_span!("session", id = %id, tenant = %owner);
+        // A root span: the session outlives the CreateSession request that started it.
+        let span = tracing::info_span!(parent: None, "session", id = %id, tenant = %owner);
         tokio::spawn(actor.run(commands).instrument(span));
         Ok(handle)
     }

@@ -229,3 +229,27 @@ async fn shutdown_ends_streams_with_unavailable_and_keeps_acknowledged_frames() 
     let text = format!("{error:#}");
     assert!(text.contains("shutting down") || text.contains("Unavailable") || text.contains("transport"), "{text}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_sessions_are_closed_with_an_event() {
+    let mut config = test_config();
+    config.sessions.idle_timeout_s = 1;
+    let server = start(config).await;
+    let mut client = client(&server).await;
+    let source = small_scene("static_xyz", 2, 160, 120);
+    let session = create_session(&mut client, source.as_ref(), "idle").await.unwrap();
+    let mut events =
+        client.watch_session(v1::WatchSessionRequest { session_id: session.clone() }).await.unwrap().into_inner();
+    stream_session(&client, &session, source, &StreamOptions::default(), &|_| {}).await.unwrap();
+    let reason = loop {
+        let event = events.next().await.expect("events until close").unwrap();
+        if let Some(v1::session_event::Kind::Closed(closed)) = event.kind {
+            break closed.reason;
+        }
+    };
+    assert_eq!(reason, "idle timeout");
+    let status = client.get_session(v1::GetSessionRequest { session_id: session }).await.unwrap_err();
+    assert_eq!(status.code(), Code::NotFound);
+    assert!(server.manager().is_empty());
+    server.shutdown().await.unwrap();
+}
