@@ -42,10 +42,7 @@ fn main() -> anyhow::Result<()> {
         );
 
         let (one_fps, many_fps) = runtime.block_on(async {
-            let mut config = scout_server::Config::default();
-            config.listen = "127.0.0.1:0".into();
-            config.metrics_listen = String::new();
-            let server = scout_server::start(config).await?;
+            let server = scout_server::start(scout_server::Config::in_process()).await?;
             let client = scout_client::connect::connect(&format!("http://{}", server.addr), None).await?;
             let mut timed = Vec::new();
             for count in [1, sessions] {

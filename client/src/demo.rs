@@ -40,9 +40,8 @@ pub struct DemoReport {
 /// Runs the demo.
 pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
     let source: Arc<dyn FrameSource> = Arc::new(SynthSource::preset(&options.preset, options.frames)?);
-    let config =
-        scout_server::Config { listen: "127.0.0.1:0".into(), metrics_listen: String::new(), ..Default::default() };
-    let server = scout_server::start(config).await.context("cannot start the in-process server")?;
+    let server =
+        scout_server::start(scout_server::Config::in_process()).await.context("cannot start the in-process server")?;
     let url = format!("http://{}", server.addr);
     tracing::info!(%url, preset = %options.preset, frames = source.len(), "demo: in-process server started");
     let result = async {

@@ -180,6 +180,12 @@ impl Default for ShutdownConfig {
 }
 
 impl Config {
+    /// Defaults for a server embedded in another program (the demo, benchmarks): an ephemeral
+    /// port on 127.0.0.1 and no metrics endpoint.
+    pub fn in_process() -> Self {
+        Self { listen: "127.0.0.1:0".into(), metrics_listen: String::new(), ..Self::default() }
+    }
+
     /// Loads the configuration: defaults, then `file` (if any), then `SCOUT_*` variables from
     /// `env`, then `overrides` (`key=value` pairs, as given to `--set`).
     pub fn load(
