@@ -1,7 +1,8 @@
-//! Images: frame types, colour/depth decoding, grayscale conversion, pyramids.
+//! Images: frame types, colour/depth decoding, grayscale conversion, pyramids, resizing, undistortion.
 
 pub mod decode;
 pub mod pyramid;
+pub mod resize;
 pub mod undistort;
 
 pub use decode::{ColorEncoding, DepthEncoding, decode_color, decode_depth};
