@@ -51,8 +51,8 @@ impl Preprocessor {
         input.validate()?;
         if config.height == 0
             || config.width == 0
-            || config.height % GRID_STRIDE != 0
-            || config.width % GRID_STRIDE != 0
+            || !config.height.is_multiple_of(GRID_STRIDE)
+            || !config.width.is_multiple_of(GRID_STRIDE)
         {
             return Err(EngineError::InvalidInput(format!(
                 "processing size {}x{} must be non-zero multiples of {GRID_STRIDE}",
