@@ -128,7 +128,7 @@ impl Pipeline {
             let world_from_camera = renormalized(self.world_from_keyframe * tracked.camera_from_keyframe.inverse());
             let mut keyframe_index = self.keyframe_count as u32 - 1;
             if tracked.wants_keyframe {
-                self.odometry.set_keyframe(&pyramid);
+                self.odometry.set_keyframe_tracked(&pyramid, &tracked.camera_from_keyframe);
                 self.world_from_keyframe = world_from_camera;
                 keyframe_index = self.keyframe_count as u32;
                 self.keyframe_count += 1;

@@ -40,13 +40,30 @@ impl Keyframe {
     /// Selects up to `max_points_per_level` pixels per level (see [`select_pixels`]) and the
     /// flow sample from a frame's pyramid.
     pub fn from_pyramid(pyramid: &RgbdPyramid, max_points_per_level: usize) -> Self {
+        Self::from_pyramid_where(pyramid, max_points_per_level, &|_, _, _| true)
+    }
+
+    /// As [`Keyframe::from_pyramid`], but a pixel is only selected where
+    /// `keep(level, pixel index, back-projected point)` holds (e.g. not on a moving object).
+    /// A level where `keep` would refuse more than [`MAX_REFUSED_FRACTION`] of the candidates
+    /// ignores it: so many refusals mean the test, not the scene, is wrong.
+    pub fn from_pyramid_where(
+        pyramid: &RgbdPyramid,
+        max_points_per_level: usize,
+        keep: &dyn Fn(usize, usize, &Vector3<f64>) -> bool,
+    ) -> Self {
         let levels = pyramid
             .levels
             .iter()
-            .map(|level| {
-                let selected = select_pixels(level, max_points_per_level);
+            .enumerate()
+            .map(|(l, level)| {
                 let camera = level.camera;
                 let w = level.gray.width as usize;
+                let point_at = |index: usize| {
+                    let (x, y) = (index % w, index / w);
+                    camera.unproject(x as f64, y as f64, f64::from(level.depth.data[index])).coords
+                };
+                let selected = select_pixels_where(level, max_points_per_level, &|i| keep(l, i, &point_at(i)));
                 let mut points = Vec::with_capacity(selected.len());
                 let mut intensity = Vec::with_capacity(selected.len());
                 for index in selected {
@@ -108,6 +125,16 @@ fn unit_camera() -> PinholeCamera {
 /// coverage) while preferring texture (the photometric residual wants gradient). Returns
 /// row-major pixel indices.
 pub fn select_pixels(level: &PyramidLevel, max_points: usize) -> Vec<usize> {
+    select_pixels_where(level, max_points, &|_| true)
+}
+
+/// Keyframe selection gives up on its `keep` test at a level where the test refuses more than
+/// this fraction of the candidates (see [`Keyframe::from_pyramid_where`]).
+pub const MAX_REFUSED_FRACTION: f64 = 0.7;
+
+/// [`select_pixels`] among the candidates for which `keep(index)` holds, unless it refuses more
+/// than [`MAX_REFUSED_FRACTION`] of them.
+pub fn select_pixels_where(level: &PyramidLevel, max_points: usize, keep: &dyn Fn(usize) -> bool) -> Vec<usize> {
     let w = level.gray.width as usize;
     let h = level.gray.height as usize;
     if w <= 2 * BORDER_PX || h <= 2 * BORDER_PX || max_points == 0 {
@@ -123,6 +150,10 @@ pub fn select_pixels(level: &PyramidLevel, max_points: usize) -> Vec<usize> {
                 candidates.push(i);
             }
         }
+    }
+    let kept: Vec<usize> = candidates.iter().copied().filter(|&i| keep(i)).collect();
+    if kept.len() as f64 >= (1.0 - MAX_REFUSED_FRACTION) * candidates.len() as f64 {
+        candidates = kept;
     }
     if candidates.len() <= max_points {
         return candidates;

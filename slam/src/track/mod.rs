@@ -14,6 +14,8 @@ pub use odometry::{DirectOdometry, OdometryConfig, TrackingResult};
 #[cfg(test)]
 mod alignment_tests;
 #[cfg(test)]
+mod synth_tests;
+#[cfg(test)]
 pub(crate) mod test_scene;
 #[cfg(test)]
 mod tum_tests;

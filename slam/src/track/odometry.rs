@@ -4,8 +4,11 @@
 //! valid depth (see [`Keyframe`]), a photometric residual `I_cur(π(T·X)) − I_kf(p)` and a
 //! geometric residual `(Z_cur(π(T·X)) − (T·X).z) / z_kf²` (the division makes Kinect-like depth
 //! noise, which grows with z², roughly uniform). Each kind of residual is scaled by its own
-//! robust scale (MAD) and weighted by a Student-t kernel; the pose is refined by damped
-//! Gauss–Newton (Levenberg–Marquardt) on SE(3), coarse to fine over the pyramid.
+//! robust scale (from the lower quartile of `|r|`) and weighted by a Tukey biweight; the pose is
+//! refined by damped Gauss–Newton (Levenberg–Marquardt) on SE(3), coarse to fine over the
+//! pyramid. Moving objects are kept out of keyframes: a new keyframe only selects pixels that
+//! agree with the previous keyframe under the tracked pose
+//! ([`DirectOdometry::set_keyframe_tracked`]).
 //!
 //! This module is the tracker behind [`crate::pipeline::Pipeline`]; it knows nothing about world
 //! poses, only the keyframe it tracks against.
@@ -14,7 +17,7 @@ use nalgebra::{Isometry3, Matrix6, Vector6};
 
 use super::jacobian::{depth_jacobian, photometric_jacobian};
 use super::keyframe::{Keyframe, KeyframeLevel};
-use super::robust::{mad_scale, student_t_weight};
+use super::robust::{quantile_scale, tukey_weight};
 use crate::EngineError;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::pyramid::{PyramidLevel, RgbdPyramid, clean_depth};
@@ -30,6 +33,28 @@ const MIN_DEPTH_SCALE: f64 = 1e-3;
 /// A level with fewer valid residuals than this is skipped: too few to pin down six degrees of
 /// freedom against noise.
 const MIN_RESIDUALS: usize = 30;
+
+/// Quantile of `|r|` the robust scales are read from (see [`quantile_scale`]). The median (MAD)
+/// is inflated as soon as a moving object covers a large part of the view (45 % in the synthetic
+/// `dynamic_walk`): then the scale, and with it the kernel's cut-off, grows until the object's
+/// residuals count as inliers. The lower quartile only sees the best-fitting quarter.
+const SCALE_QUANTILE: f64 = 0.25;
+
+/// Cut-off of the Tukey biweight, in robust scales. Residuals beyond it have no influence at
+/// all; with Student-t weights a coherent moving region kept a pull that, summed over thousands
+/// of points, dragged the pose along with it (measured on the synthetic dynamic sequences:
+/// 2.5 gave the lowest ATE there without loss on the static ones).
+const TUKEY_C: f64 = 2.5;
+
+/// Tracking is retried with a wide kernel first when the inlier ratio ends below this.
+const RETRY_INLIER_RATIO: f64 = 0.8;
+
+/// Cut-off of the wide Tukey pass of a retry, in [`SCALE_QUANTILE`] scales.
+const WIDE_TUKEY_C: f64 = 6.0;
+
+/// A pixel of a new keyframe whose residual against the old keyframe exceeds this many robust
+/// scales is left out of the new keyframe (see [`DirectOdometry::set_keyframe_tracked`]).
+const STATIC_CHECK_SCALES: f64 = 3.0;
 
 /// Levenberg–Marquardt damping (relative to the diagonal of the normal matrix): start small, since
 /// Gauss–Newton is usually right for this problem, and adapt by these factors on success/failure.
@@ -177,10 +202,23 @@ impl Residuals {
     }
 }
 
+/// Robust weighting of one alignment pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    /// Tukey with [`WIDE_TUKEY_C`]: a wider basin of convergence, but a coherent moving region
+    /// keeps a pull on the pose.
+    Wide,
+    /// Tukey biweight with [`TUKEY_C`] and the [`SCALE_QUANTILE`] scale: moving regions lose
+    /// all influence once the pose is near the static scene's.
+    Narrow,
+}
+
 /// Normal equations of one linearisation.
 struct Linearisation {
     hessian: Matrix6<f64>,
     gradient: Vector6<f64>,
+    /// Robust scales (photometric, depth) the weights were made with.
+    scales: (f64, f64),
 }
 
 /// Dense RGB-D odometry against one reference keyframe.
@@ -192,6 +230,10 @@ pub struct DirectOdometry {
     residuals: Residuals,
     candidate: Residuals,
     scratch: Vec<f64>,
+    /// The pyramid the keyframe was made from, to test the next keyframe's pixels against.
+    reference: Option<RgbdPyramid>,
+    /// Per level, the robust scales (photometric, depth) at the end of the last tracking.
+    level_scales: Vec<Option<(f64, f64)>>,
 }
 
 impl DirectOdometry {
@@ -204,6 +246,8 @@ impl DirectOdometry {
             residuals: Residuals::default(),
             candidate: Residuals::default(),
             scratch: Vec::new(),
+            reference: None,
+            level_scales: Vec::new(),
         })
     }
 
@@ -232,6 +276,59 @@ impl DirectOdometry {
     /// Makes `pyramid` the reference keyframe.
     pub fn set_keyframe(&mut self, pyramid: &RgbdPyramid) {
         self.keyframe = Some(Keyframe::from_pyramid(pyramid, self.config.max_points_per_level as usize));
+        self.reference = Some(pyramid.clone());
+        self.level_scales.clear();
+    }
+
+    /// Makes `pyramid`, a frame just tracked to `camera_from_keyframe` against the current
+    /// keyframe, the new keyframe, leaving out pixels that disagree with the old keyframe: each
+    /// candidate pixel is moved into the old keyframe's view with the tracked pose, and one whose
+    /// intensity or depth there differs by more than [`STATIC_CHECK_SCALES`] robust scales of the
+    /// last tracking is taken to be on a moving object (or newly uncovered) and is not selected.
+    /// Points of a moving object in the keyframe would otherwise pull every later frame along
+    /// with the object. Pixels that fall outside the old view, or where it has no depth, stay.
+    pub fn set_keyframe_tracked(&mut self, pyramid: &RgbdPyramid, camera_from_keyframe: &Isometry3<f64>) {
+        let max_points = self.config.max_points_per_level as usize;
+        let keyframe = match (&self.reference, self.level_scales.is_empty()) {
+            (Some(reference), false) => {
+                let keyframe_from_camera = camera_from_keyframe.inverse();
+                let rotation = keyframe_from_camera.rotation.to_rotation_matrix().into_inner();
+                let translation = keyframe_from_camera.translation.vector;
+                let scales = &self.level_scales;
+                let keep = |l: usize, index: usize, point: &nalgebra::Vector3<f64>| {
+                    let (Some(old), Some(new), Some(Some((sp, sd)))) =
+                        (reference.levels.get(l), pyramid.levels.get(l), scales.get(l))
+                    else {
+                        return true;
+                    };
+                    let q = rotation * point + translation;
+                    if q.z <= 0.0 {
+                        return true;
+                    }
+                    let camera = &old.camera;
+                    let u = camera.fx * q.x / q.z + camera.cx;
+                    let v = camera.fy * q.y / q.z + camera.cy;
+                    if let Some(sample) = old.sample_intensity(u, v) {
+                        let r = f64::from(sample.value) - f64::from(new.gray.data[index]);
+                        if r.abs() > STATIC_CHECK_SCALES * sp {
+                            return false;
+                        }
+                    }
+                    if let Some(depth) = old.sample_depth(u, v) {
+                        let r = (f64::from(depth.depth_m) - q.z) / (point.z * point.z);
+                        if r.abs() > STATIC_CHECK_SCALES * sd {
+                            return false;
+                        }
+                    }
+                    true
+                };
+                Keyframe::from_pyramid_where(pyramid, max_points, &keep)
+            }
+            _ => Keyframe::from_pyramid(pyramid, max_points),
+        };
+        self.keyframe = Some(keyframe);
+        self.reference = Some(pyramid.clone());
+        self.level_scales.clear();
     }
 
     /// Estimates `camera_from_keyframe` for `frame`, starting from `initial`, and applies the
@@ -239,18 +336,48 @@ impl DirectOdometry {
     /// (no overlap, no depth) gives a low inlier ratio, the initial pose, and `wants_keyframe`.
     pub fn track(&mut self, frame: &RgbdPyramid, initial: &Isometry3<f64>) -> Result<TrackingResult, EngineError> {
         let keyframe = self.keyframe.take().ok_or_else(|| EngineError::Numerical("no reference keyframe".into()))?;
-        let result = self.track_against(&keyframe, frame, initial);
+        let mut result = self.track_against(&keyframe, frame, initial, false);
+        // A poor fit may be the narrow kernel stuck far from the optimum (a large motion, a bad
+        // prediction): retry with a wide pass first at every level and keep the better fit.
+        if result.inlier_ratio < RETRY_INLIER_RATIO {
+            let scales = self.level_scales.clone();
+            let retry = self.track_against(&keyframe, frame, initial, true);
+            if retry.inlier_ratio > result.inlier_ratio {
+                result = TrackingResult { iterations: result.iterations + retry.iterations, ..retry };
+            } else {
+                result.iterations += retry.iterations;
+                self.level_scales = scales;
+            }
+        }
         self.keyframe = Some(keyframe);
         Ok(result)
     }
 
-    fn track_against(&mut self, keyframe: &Keyframe, frame: &RgbdPyramid, initial: &Isometry3<f64>) -> TrackingResult {
+    fn track_against(
+        &mut self,
+        keyframe: &Keyframe,
+        frame: &RgbdPyramid,
+        initial: &Isometry3<f64>,
+        wide_first: bool,
+    ) -> TrackingResult {
         let mut pose = *initial;
         let mut iterations = 0;
         let mut finest_inliers = 0;
         let levels = keyframe.levels.len().min(frame.levels.len());
+        self.level_scales.clear();
+        self.level_scales.resize(levels, None);
         for l in (0..levels).rev() {
-            let (level_pose, level_iterations, inliers) = self.align_level(&keyframe.levels[l], &frame.levels[l], pose);
+            // The narrow kernel has a narrow basin: on a retry each level first converges with
+            // the wide one, then refines with the narrow one.
+            if wide_first {
+                let (wide_pose, wide_iterations, _, _) =
+                    self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Wide);
+                iterations += wide_iterations;
+                pose = wide_pose;
+            }
+            let (level_pose, level_iterations, inliers, scales) =
+                self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Narrow);
+            self.level_scales[l] = scales;
             iterations += level_iterations;
             pose = level_pose;
             if l == 0 {
@@ -273,14 +400,15 @@ impl DirectOdometry {
         keyframe: &KeyframeLevel,
         level: &PyramidLevel,
         start: Isometry3<f64>,
-    ) -> (Isometry3<f64>, u32, usize) {
+        kernel: Kernel,
+    ) -> (Isometry3<f64>, u32, usize, Option<(f64, f64)>) {
         let mut pose = start;
         evaluate(&self.config, keyframe, level, &pose, &mut self.residuals);
         let mut iterations = 1;
         if self.residuals.valid < MIN_RESIDUALS {
-            return (pose, iterations, self.residuals.inliers);
+            return (pose, iterations, self.residuals.inliers, None);
         }
-        let mut current = linearise(&self.config, &mut self.residuals, &mut self.scratch);
+        let mut current = linearise(&self.config, kernel, &mut self.residuals, &mut self.scratch);
         let mut lambda = LM_INITIAL_LAMBDA;
         let mut rejections = 0;
         while iterations < self.config.iterations_per_level {
@@ -294,7 +422,7 @@ impl DirectOdometry {
             if self.candidate.valid >= MIN_RESIDUALS && self.candidate_improves() {
                 pose = candidate;
                 std::mem::swap(&mut self.residuals, &mut self.candidate);
-                current = linearise(&self.config, &mut self.residuals, &mut self.scratch);
+                current = linearise(&self.config, kernel, &mut self.residuals, &mut self.scratch);
                 lambda = (lambda * LM_DECREASE).max(f64::EPSILON);
                 rejections = 0;
             } else {
@@ -308,12 +436,12 @@ impl DirectOdometry {
                 break;
             }
         }
-        (pose, iterations, self.residuals.inliers)
+        (pose, iterations, self.residuals.inliers, Some(current.scales))
     }
 
     /// Whether the candidate lowers the IRLS surrogate `Σ wᵢ rᵢ²` with the accepted pose's
-    /// weights, over the residuals valid in both evaluations. For the Student-t kernel this
-    /// quadratic majorises the robust cost, so a decrease of it is a decrease of the cost, and it
+    /// weights, over the residuals valid in both evaluations. For a kernel whose weight does not
+    /// grow with |r| (Tukey's does not) this quadratic majorises the robust cost, so a decrease of it is a decrease of the cost, and it
     /// needs no logarithms.
     fn candidate_improves(&self) -> bool {
         let (old, new) = (&self.residuals, &self.candidate);
@@ -379,9 +507,9 @@ fn evaluate(
 
 /// Robust scales from the residuals, the IRLS weights (stored in `r`), then the weighted
 /// normal equations.
-fn linearise(config: &OdometryConfig, r: &mut Residuals, scratch: &mut Vec<f64>) -> Linearisation {
-    let photometric_scale = mad_scale(&r.photometric, scratch, MIN_PHOTOMETRIC_SCALE);
-    let depth_scale = mad_scale(&r.depth, scratch, MIN_DEPTH_SCALE);
+fn linearise(config: &OdometryConfig, kernel: Kernel, r: &mut Residuals, scratch: &mut Vec<f64>) -> Linearisation {
+    let photometric_scale = quantile_scale(&r.photometric, scratch, SCALE_QUANTILE, MIN_PHOTOMETRIC_SCALE);
+    let depth_scale = quantile_scale(&r.depth, scratch, SCALE_QUANTILE, MIN_DEPTH_SCALE);
     let mut hessian = Matrix6::zeros();
     let mut gradient = Vector6::zeros();
     let kinds = [
@@ -392,14 +520,17 @@ fn linearise(config: &OdometryConfig, r: &mut Residuals, scratch: &mut Vec<f64>)
         let inv_var = kind_weight / (scale * scale);
         for ((residual, jacobian), weight) in residuals.iter().zip(jacobians).zip(weights.iter_mut()) {
             if residual.is_finite() {
-                let w = student_t_weight(residual / scale) * inv_var;
+                let w = match kernel {
+                    Kernel::Wide => tukey_weight(residual / scale, WIDE_TUKEY_C),
+                    Kernel::Narrow => tukey_weight(residual / scale, TUKEY_C),
+                } * inv_var;
                 *weight = w;
                 hessian.ger(w, jacobian, jacobian, 1.0);
                 gradient.axpy(w * residual, jacobian, 1.0);
             }
         }
     }
-    Linearisation { hessian, gradient }
+    Linearisation { hessian, gradient, scales: (photometric_scale, depth_scale) }
 }
 
 /// Solves `(H + λ·diag(H)) δ = −g`; `None` when the system is singular or the step not finite.

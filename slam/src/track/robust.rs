@@ -1,4 +1,5 @@
-//! Robust weighting: Student-t kernel with a scale from the median absolute residual.
+//! Robust weighting: Tukey biweight and Student-t kernels, with a scale from a quantile of the
+//! absolute residuals (the median gives the MAD scale).
 //!
 //! Residuals of direct alignment are heavy-tailed (occlusions, moving objects, specularities,
 //! depth holes); the Student-t kernel down-weights them smoothly and, unlike Huber, lets the
@@ -23,6 +24,46 @@ pub fn mad_scale(residuals: &[f64], scratch: &mut Vec<f64>, min_scale: f64) -> f
     let mid = scratch.len() / 2;
     let (_, median, _) = scratch.select_nth_unstable_by(mid, f64::total_cmp);
     (MAD_TO_SIGMA * *median).max(min_scale)
+}
+
+/// Robust scale from a quantile of `|r|`: `quantile(|r|, q) / Φ⁻¹((1 + q) / 2)` over the finite
+/// residuals, floored at `min_scale`. With `q = 0.5` this is the MAD scale; a lower quantile
+/// reads the scale off the best-fitting part of the residuals only, so a coherent outlier region
+/// (a moving object covering up to `1 − q` of the points) cannot inflate it.
+pub fn quantile_scale(residuals: &[f64], scratch: &mut Vec<f64>, q: f64, min_scale: f64) -> f64 {
+    scratch.clear();
+    scratch.extend(residuals.iter().filter(|r| r.is_finite()).map(|r| r.abs()));
+    if scratch.is_empty() {
+        return min_scale;
+    }
+    let k = ((scratch.len() as f64 * q) as usize).min(scratch.len() - 1);
+    let (_, value, _) = scratch.select_nth_unstable_by(k, f64::total_cmp);
+    (*value / half_normal_quantile(q)).max(min_scale)
+}
+
+/// `Φ⁻¹((1 + q) / 2)`: the `q` quantile of `|x|` for a standard normal `x`.
+fn half_normal_quantile(q: f64) -> f64 {
+    // Bisection on Φ, with erf from Abramowitz–Stegun 7.1.26 (error below 1.5e-7).
+    let cdf = |x: f64| {
+        let t = 1.0 / (1.0 + 0.327_591_1 * x / std::f64::consts::SQRT_2);
+        let poly =
+            t * (0.254_829_592 + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+        1.0 - poly * (-(x * x) / 2.0).exp()
+    };
+    let (mut lo, mut hi) = (0.0, 10.0);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if cdf(mid) < q { lo = mid } else { hi = mid }
+    }
+    0.5 * (lo + hi)
+}
+
+/// Tukey biweight IRLS weight of a residual already divided by its scale: `(1 − (r/c)²)²` inside
+/// `c`, zero outside, so residuals beyond `c` scales have no influence at all.
+#[inline]
+pub fn tukey_weight(normalized: f64, c: f64) -> f64 {
+    let u = normalized / c;
+    if u.abs() >= 1.0 { 0.0 } else { (1.0 - u * u).powi(2) }
 }
 
 /// Student-t IRLS weight of a residual already divided by its scale.
