@@ -4,6 +4,7 @@
 //! adjustment of the design replaces it later behind the same [`crate::pipeline::Pipeline`].
 
 pub mod jacobian;
+pub mod flow;
 pub mod keyframe;
 pub mod odometry;
 pub mod robust;
