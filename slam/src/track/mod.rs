@@ -3,8 +3,8 @@
 //! For now a dense direct RGB-D odometry, frame to keyframe ([`odometry`]); the dense bundle
 //! adjustment of the design replaces it later behind the same [`crate::pipeline::Pipeline`].
 
-pub mod jacobian;
 pub mod flow;
+pub mod jacobian;
 pub mod keyframe;
 pub mod odometry;
 pub mod robust;

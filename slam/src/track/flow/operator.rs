@@ -24,8 +24,8 @@ pub struct ClassicalOperatorConfig {
     /// A coarser level stops once the update is shorter than this, in that level's pixels (it
     /// only has to land in the next level's basin).
     pub coarse_convergence_px: f32,
-    /// Pyramid levels of the backward (consistency) alignment, at most `levels`. It starts a
-    /// forward correction away from the source cell, which the finest level or two cover.
+    /// Pyramid levels of the backward (consistency) alignment, at most `levels`. It starts at
+    /// the source cell centre, where a consistent match already is, so the finest level suffices.
     pub backward_levels: usize,
     /// RMS of the gain/offset-normalised residual (intensity) above which a match is rejected.
     pub max_residual: f32,
@@ -57,7 +57,7 @@ impl Default for ClassicalOperatorConfig {
             iterations: 8,
             convergence_px: 0.01,
             coarse_convergence_px: 0.1,
-            backward_levels: 3,
+            backward_levels: 1,
             max_residual: 0.08,
             residual_sigma: 0.02,
             min_ncc: 0.8,
@@ -97,6 +97,10 @@ pub struct OperatorStats {
 /// A forward alignment whose last update was longer than this (full-resolution px) ran out of
 /// iterations before converging; its position is not a measurement.
 const MAX_FINAL_STEP_PX: f32 = 0.1;
+
+/// Convergence threshold of the backward alignment, px: it only has to tell a discrepancy from
+/// `forward_backward_px` (~1 px), and its precision moves the weight by well under 1 %.
+const BACKWARD_CONVERGENCE_PX: f32 = 0.05;
 
 /// Why a cell got weight 0.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -172,11 +176,11 @@ impl ClassicalOperator {
             return Err(Reject::Outside);
         }
 
-        self.forward.build(source, centre, levels, None);
+        self.forward.build(source, centre, levels, None, true);
         let [sxx, sxy, syy] = self.forward.structure().ok_or(Reject::Outside)?;
         let half_trace = 0.5 * (sxx + syy);
         let min_eigen = half_trace - (0.25 * (sxx - syy) * (sxx - syy) + sxy * sxy).sqrt();
-        if !(min_eigen >= c.min_eigenvalue) {
+        if min_eigen.is_nan() || min_eigen < c.min_eigenvalue {
             return Err(Reject::Textureless);
         }
 
@@ -196,13 +200,14 @@ impl ClassicalOperator {
             return Err(Reject::Residual);
         }
 
-        // Backward: the target patch, started where the initial prediction's error says the
-        // source point should be (the forward correction mirrored), must come back to the cell.
-        self.backward.build(target, found, levels.min(c.backward_levels.max(1)), Some(&self.forward));
-        let back_start = [centre[0] + moved[0], centre[1] + moved[1]];
-        let back = self.backward.align(source, back_start, params).map_err(|_| Reject::ForwardBackward)?;
+        // Backward: the target patch, aligned back into the source from the cell centre, must
+        // stay there. A consistent match is a fixed point and converges in an iteration or
+        // two; an occluded or ambiguous one is pulled towards whatever its content matches.
+        self.backward.build(target, found, levels.min(c.backward_levels.max(1)), Some(&self.forward), false);
+        let back_params = AlignParams { convergence_px: BACKWARD_CONVERGENCE_PX, ..params };
+        let back = self.backward.align(source, centre, back_params).map_err(|_| Reject::ForwardBackward)?;
         let discrepancy = (back.position[0] - centre[0]).hypot(back.position[1] - centre[1]);
-        if !(discrepancy <= c.forward_backward_px) {
+        if discrepancy.is_nan() || discrepancy > c.forward_backward_px {
             return Err(Reject::ForwardBackward);
         }
 

@@ -19,7 +19,6 @@ const MIN_RELATIVE_DETERMINANT: f32 = 1e-4;
 /// normalise: the gain would divide by ~0.
 const MIN_SEARCH_VARIANCE: f32 = 1e-10;
 
-pub(crate) static ITER_COUNT: [std::sync::atomic::AtomicUsize; 4] = [const { std::sync::atomic::AtomicUsize::new(0) }; 4];
 /// Partial sums kept per quantity in the search loop (one SIMD register of f32 on AVX).
 const LANES: usize = 8;
 
@@ -104,6 +103,8 @@ pub(super) struct Template {
     grad_x: Vec<f32>,
     grad_y: Vec<f32>,
     level_data: Vec<LevelTemplate>,
+    /// Cubic interpolation at the finest level (see [`Self::build`]).
+    precise: bool,
     /// Scratch: the horizontal pass of the cubic interpolation.
     rows: Vec<f32>,
     /// Scratch: the template patch with a one-pixel margin, for its gradients.
@@ -157,16 +158,19 @@ pub(super) struct AlignParams {
     pub(super) coarse_convergence_px: f32,
 }
 
-/// Samples a `side × side` patch at level `level`: cubic at the finest level, where the
-/// accuracy is decided, bilinear (half the cost) at the coarse levels, which only initialise it.
-/// See [`sample_cubic`] for the arguments.
+/// Samples a `side × side` patch, cubic or bilinear (half the cost). See [`sample_cubic`] for
+/// the arguments.
 #[inline]
-fn sample_patch(image: &ImageF32, level: usize, x0: f32, y0: f32, side: usize, rows: &mut [f32], out: &mut [f32]) -> bool {
-    if level == 0 {
-        sample_cubic(image, x0, y0, side, rows, out)
-    } else {
-        sample_bilinear(image, x0, y0, side, out)
-    }
+fn sample_patch(
+    image: &ImageF32,
+    cubic: bool,
+    x0: f32,
+    y0: f32,
+    side: usize,
+    rows: &mut [f32],
+    out: &mut [f32],
+) -> bool {
+    if cubic { sample_cubic(image, x0, y0, side, rows, out) } else { sample_bilinear(image, x0, y0, side, out) }
 }
 
 /// Bilinear version of [`sample_cubic`], with the same border rule (so a patch that fits one
@@ -273,6 +277,7 @@ impl Template {
         Self {
             side,
             levels: 0,
+            precise: true,
             values: vec![0.0; n],
             grad_x: vec![0.0; n],
             grad_y: vec![0.0; n],
@@ -290,7 +295,19 @@ impl Template {
     /// with `like`, it instead uses the same offsets from the centre as `like` does (so a
     /// backward alignment compares the very pixels the forward one did), and a level where that
     /// does not fit is unusable.
-    pub(super) fn build(&mut self, image: &FlowImage, centre: [f32; 2], levels: usize, like: Option<&Template>) {
+    ///
+    /// `precise` selects cubic interpolation at the finest level, for the template and for the
+    /// alignment, where the accuracy is decided; everything else is bilinear: coarse levels only
+    /// initialise the finest, and a consistency check needs no better than ~0.1 px.
+    pub(super) fn build(
+        &mut self,
+        image: &FlowImage,
+        centre: [f32; 2],
+        levels: usize,
+        like: Option<&Template>,
+        precise: bool,
+    ) {
+        self.precise = precise;
         let side = self.side;
         let n = side * side;
         self.levels = levels.min(self.level_data.len()).min(image.level_count());
@@ -323,7 +340,8 @@ impl Template {
             // Sample a one-pixel wider patch and take the gradients as central differences of
             // it: one interpolation instead of three (intensity, ∂x, ∂y).
             let ext = side + 2;
-            if !sample_patch(&data.gray, level, first[0] - 1.0, first[1] - 1.0, ext, &mut self.rows, &mut self.wide) {
+            let cubic = precise && level == 0;
+            if !sample_patch(&data.gray, cubic, first[0] - 1.0, first[1] - 1.0, ext, &mut self.rows, &mut self.wide) {
                 continue;
             }
             let range = level * n..(level + 1) * n;
@@ -356,7 +374,8 @@ impl Template {
 
             let (values, gx, gy) = (&self.values[range.clone()], &self.grad_x[range.clone()], &self.grad_y[range]);
             let (hxx, hxy, hyy) = (lane_dot(gx, Some(gx)), lane_dot(gx, Some(gy)), lane_dot(gy, Some(gy)));
-            let (ss, gs_x, gs_y) = (lane_dot(values, Some(values)), lane_dot(gx, Some(values)), lane_dot(gy, Some(values)));
+            let (ss, gs_x, gs_y) =
+                (lane_dot(values, Some(values)), lane_dot(gx, Some(values)), lane_dot(gy, Some(values)));
             let mut lt = LevelTemplate {
                 fits: true,
                 valid: false,
@@ -389,7 +408,7 @@ impl Template {
     #[inline]
     fn search_sums(&mut self, image: &ImageF32, level: usize, x0: f32, y0: f32, reference: f32) -> Option<SearchSums> {
         let side = self.side;
-        if !sample_patch(image, level, x0, y0, side, &mut self.rows, &mut self.patch) {
+        if !sample_patch(image, self.precise && level == 0, x0, y0, side, &mut self.rows, &mut self.patch) {
             return None;
         }
         let n = side * side;
@@ -459,7 +478,6 @@ impl Template {
             let threshold = if finest { params.convergence_px } else { params.coarse_convergence_px };
             let convergence_sq = threshold * threshold;
             for _ in 0..params.iterations {
-                ITER_COUNT[level].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(sums) = self.search_sums(image, level, p[0] + lt.offset[0], p[1] + lt.offset[1], lt.mean)
                 else {
                     if finest {
@@ -469,7 +487,7 @@ impl Template {
                 };
                 let mean_t = sums.t * inv_n;
                 let var_t = sums.tt * inv_n - mean_t * mean_t;
-                if !(var_t > MIN_SEARCH_VARIANCE) {
+                if var_t.is_nan() || var_t <= MIN_SEARCH_VARIANCE {
                     if finest {
                         return Err(AlignFailure::Degenerate);
                     }
