@@ -3,6 +3,7 @@
 //! For now a dense direct RGB-D odometry, frame to keyframe ([`odometry`]); the dense bundle
 //! adjustment of the design replaces it later behind the same [`crate::pipeline::Pipeline`].
 
+pub mod dba;
 pub mod jacobian;
 pub mod keyframe;
 pub mod odometry;

@@ -1,0 +1,442 @@
+//! Accumulation of the normal equations and their reduction to the pose system by the Schur
+//! complement, without ever forming the depth–pose coupling `E` as a matrix.
+//!
+//! Ordering the unknowns as `[δξ; δd]`, the Gauss–Newton system is
+//! `[[B, E], [Eᵀ, C]] [δξ; δd] = [g; g_d]` with `C` diagonal: each inverse depth `d_s(p)` only
+//! enters the edges whose source is `s`. Eliminating `δd` gives
+//! `S δξ = g − E C⁻¹ g_d` with `S = B − E C⁻¹ Eᵀ`, and afterwards `δd = C⁻¹ (g_d − Eᵀ δξ)`.
+//!
+//! Everything per edge is kept in terms of the target pose `j`: since `∂Π/∂δ_i = −(∂Π/∂δ_j) A`
+//! with `A = Ad(T_j T_i⁻¹)` (see [`super::residual`]), an edge's blocks are
+//! `B_jj = H`, `B_ii = Aᵀ H A`, `B_ij = −Aᵀ H`, `g_j = g`, `g_i = −Aᵀ g`, and a pixel's column of `E`
+//! is `u` for pose `j` and `−Aᵀ u` for pose `i`, with `H`, `g`, `u` accumulated from the six
+//! target-pose derivatives only. `E C⁻¹ Eᵀ` then needs, per pair `(a, b)` of edges leaving the
+//! same keyframe, only `M_ab = Σ_p u_a(p) u_b(p)ᵀ / C(p)`, which the adjoints distribute to the
+//! four pose blocks `(j_a, j_b)`, `(i, j_b)`, `(j_a, i)`, `(i, i)` afterwards.
+
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, Vector6};
+
+use super::problem::{BaEdge, DepthPrior};
+use super::residual::{EdgeGeometry, Gate, Intrinsics, project, project_with_jacobian};
+
+/// A symmetric 6×6 block accumulated in its upper triangle (row ≤ column).
+type Block = [[f64; 6]; 6];
+
+/// The read-only view of the current estimate that one linearisation needs.
+pub(crate) struct Estimate<'a> {
+    /// Grid intrinsics.
+    pub(crate) intrinsics: Intrinsics,
+    /// Which projections count.
+    pub(crate) gate: Gate,
+    /// Keyframe poses, camera from world.
+    pub(crate) camera_from_world: &'a [Isometry3<f64>],
+    /// Keyframe inverse depths.
+    pub(crate) inverse_depth: &'a [Vec<f32>],
+    /// Optional priors (empty slice: none).
+    pub(crate) depth_prior: &'a [Option<DepthPrior>],
+    /// The graph.
+    pub(crate) edges: &'a [BaEdge],
+    /// μ.
+    pub(crate) prior_weight: f64,
+}
+
+/// Cost and number of valid edge pixels at one estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Evaluation {
+    /// `Σ w r² + μ Σ m (d − d̃)²`.
+    pub(crate) cost: f64,
+    /// Edge pixels with a positive weight and a valid projection.
+    pub(crate) valid: usize,
+}
+
+/// Buffers of the normal equations, sized once per solve and reused by every iteration.
+pub(crate) struct Workspace {
+    pixels: usize,
+    with_depths: bool,
+    depth_damping: f64,
+    /// Variable index of each keyframe's pose; `None` for the fixed ones.
+    pose_var: Vec<Option<usize>>,
+    pose_vars: usize,
+    /// Edge indices grouped by source keyframe.
+    edges_by_source: Vec<Vec<usize>>,
+    /// Per source keyframe, where its `n²` pair blocks start in `pairs`.
+    pair_offset: Vec<usize>,
+    geometry: Vec<EdgeGeometry>,
+    /// Per edge `H = Σ J_jᵀ W J_j` (upper triangle).
+    hessian: Vec<Block>,
+    /// Per edge `g = Σ J_jᵀ W r`.
+    gradient: Vec<[f64; 6]>,
+    /// Per edge `Σ_p u(p) g_d(p) / C(p)`, the edge's share of `E C⁻¹ g_d`.
+    reduced_gradient: Vec<[f64; 6]>,
+    /// Per edge pair of a common source, `M_ab` (upper triangle for `a = b`).
+    pairs: Vec<Block>,
+    /// Per edge and source pixel (`edge * pixels + pixel`), the coupling `u = J_jᵀ W ∂Π/∂d`.
+    coupling: Vec<[f64; 6]>,
+    /// Per keyframe pixel (`keyframe * pixels + pixel`), the damped depth diagonal `C`.
+    depth_hessian: Vec<f64>,
+    /// Per keyframe pixel, `g_d`.
+    depth_gradient: Vec<f64>,
+    /// Per keyframe pixel, the inverse-depth step of the last back-substitution.
+    pub(crate) depth_step: Vec<f64>,
+    /// Per source pixel, the couplings of its edges (length: the largest out-degree).
+    scratch: Vec<[f64; 6]>,
+    scratch_valid: Vec<bool>,
+}
+
+impl Workspace {
+    /// Buffers for `keyframes` keyframes of `pixels` grid pixels, the first `fixed_poses` fixed.
+    pub(crate) fn new(
+        keyframes: usize,
+        pixels: usize,
+        edges: &[BaEdge],
+        fixed_poses: usize,
+        with_depths: bool,
+        depth_damping: f64,
+    ) -> Self {
+        let pose_var: Vec<Option<usize>> = (0..keyframes).map(|k| k.checked_sub(fixed_poses)).collect();
+        let pose_vars = keyframes.saturating_sub(fixed_poses);
+        let mut edges_by_source = vec![Vec::new(); keyframes];
+        for (e, edge) in edges.iter().enumerate() {
+            edges_by_source[edge.source].push(e);
+        }
+        let mut pair_offset = Vec::with_capacity(keyframes);
+        let mut pair_count = 0;
+        for list in &edges_by_source {
+            pair_offset.push(pair_count);
+            pair_count += list.len() * list.len();
+        }
+        let max_degree = edges_by_source.iter().map(Vec::len).max().unwrap_or(0);
+        let depth_len = if with_depths { keyframes * pixels } else { 0 };
+        Self {
+            pixels,
+            with_depths,
+            depth_damping,
+            pose_var,
+            pose_vars,
+            edges_by_source,
+            pair_offset,
+            geometry: Vec::with_capacity(edges.len()),
+            hessian: vec![[[0.0; 6]; 6]; edges.len()],
+            gradient: vec![[0.0; 6]; edges.len()],
+            reduced_gradient: vec![[0.0; 6]; edges.len()],
+            pairs: vec![[[0.0; 6]; 6]; if with_depths { pair_count } else { 0 }],
+            coupling: vec![[0.0; 6]; if with_depths { edges.len() * pixels } else { 0 }],
+            depth_hessian: vec![0.0; depth_len],
+            depth_gradient: vec![0.0; depth_len],
+            depth_step: vec![0.0; depth_len],
+            scratch: vec![[0.0; 6]; max_degree],
+            scratch_valid: vec![false; max_degree],
+        }
+    }
+
+    /// Number of pose unknowns (non-fixed keyframes).
+    pub(crate) fn pose_vars(&self) -> usize {
+        self.pose_vars
+    }
+
+    /// Linearises every residual at `estimate` in one pass over the source pixels and returns the
+    /// cost there.
+    pub(crate) fn linearize(&mut self, estimate: &Estimate<'_>) -> Evaluation {
+        let Self {
+            pixels,
+            with_depths,
+            depth_damping,
+            edges_by_source,
+            pair_offset,
+            geometry,
+            hessian,
+            gradient,
+            reduced_gradient,
+            pairs,
+            coupling,
+            depth_hessian,
+            depth_gradient,
+            scratch,
+            scratch_valid,
+            ..
+        } = self;
+        let pixels = *pixels;
+        let edges = estimate.edges;
+        let poses = estimate.camera_from_world;
+        geometry.clear();
+        geometry.extend(edges.iter().map(|e| EdgeGeometry::new(&poses[e.source], &poses[e.target])));
+        hessian.fill([[0.0; 6]; 6]);
+        gradient.fill([0.0; 6]);
+        reduced_gradient.fill([0.0; 6]);
+        pairs.fill([[0.0; 6]; 6]);
+        let k = &estimate.intrinsics;
+        let gate = &estimate.gate;
+        let mut cost = 0.0;
+        let mut valid = 0;
+        for (source, list) in edges_by_source.iter().enumerate() {
+            let n = list.len();
+            let depth = &estimate.inverse_depth[source];
+            let prior = estimate.depth_prior.get(source).and_then(Option::as_ref);
+            let pair_base = pair_offset[source];
+            for p in 0..pixels {
+                let d = f64::from(depth[p]);
+                let mut c = *depth_damping;
+                let mut gd = 0.0;
+                if let Some(prior) = prior {
+                    if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, d) {
+                        cost += w * r * r;
+                        c += w;
+                        gd -= w * r;
+                    }
+                }
+                // A non-positive inverse depth (possible only in motion-only mode, where
+                // depths are not clamped) has no point to project.
+                let has_point = d > 0.0;
+                if n > 0 && has_point {
+                    let q = k.ray(p);
+                    for (slot, &e) in list.iter().enumerate() {
+                        scratch_valid[slot] = false;
+                        let edge = &edges[e];
+                        let [wu, wv] = edge.weight[p].map(f64::from);
+                        let [tu, tv] = edge.target_px[p].map(f64::from);
+                        let usable = (wu > 0.0 || wv > 0.0) && tu.is_finite() && tv.is_finite();
+                        if !usable {
+                            continue;
+                        }
+                        let Some(j) = project_with_jacobian(k, &geometry[e], gate, q, d) else {
+                            continue;
+                        };
+                        let ru = tu - j.projected[0];
+                        let rv = tv - j.projected[1];
+                        cost += wu * ru * ru + wv * rv * rv;
+                        valid += 1;
+                        let (ju, jv) = (&j.du_dpose, &j.dv_dpose);
+                        let wju = ju.map(|x| wu * x);
+                        let wjv = jv.map(|x| wv * x);
+                        let h = &mut hessian[e];
+                        let g = &mut gradient[e];
+                        for a in 0..6 {
+                            for b in a..6 {
+                                h[a][b] += wju[a] * ju[b] + wjv[a] * jv[b];
+                            }
+                            g[a] += wju[a] * ru + wjv[a] * rv;
+                        }
+                        if *with_depths {
+                            let [du, dv] = j.d_ddepth;
+                            let mut u = [0.0; 6];
+                            for a in 0..6 {
+                                u[a] = wju[a] * du + wjv[a] * dv;
+                            }
+                            c += wu * du * du + wv * dv * dv;
+                            gd += wu * du * ru + wv * dv * rv;
+                            scratch[slot] = u;
+                            scratch_valid[slot] = true;
+                        }
+                    }
+                }
+                if !*with_depths {
+                    continue;
+                }
+                depth_hessian[source * pixels + p] = c;
+                depth_gradient[source * pixels + p] = gd;
+                let inv_c = 1.0 / c;
+                for a in 0..n {
+                    let slot_a = list[a] * pixels + p;
+                    if !(has_point && scratch_valid[a]) {
+                        // Zero couplings make the back-substitution skip invalid pixels
+                        // without a second validity array.
+                        coupling[slot_a] = [0.0; 6];
+                        continue;
+                    }
+                    let ua = scratch[a];
+                    coupling[slot_a] = ua;
+                    let sa = ua.map(|x| x * inv_c);
+                    let rg = &mut reduced_gradient[list[a]];
+                    for r in 0..6 {
+                        rg[r] += sa[r] * gd;
+                    }
+                    let m = &mut pairs[pair_base + a * n + a];
+                    for r in 0..6 {
+                        for s in r..6 {
+                            m[r][s] += sa[r] * ua[s];
+                        }
+                    }
+                    for b in a + 1..n {
+                        if !(has_point && scratch_valid[b]) {
+                            continue;
+                        }
+                        let ub = &scratch[b];
+                        let m = &mut pairs[pair_base + a * n + b];
+                        for r in 0..6 {
+                            for s in 0..6 {
+                                m[r][s] += sa[r] * ub[s];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Evaluation { cost, valid }
+    }
+
+    /// The (undamped) reduced pose system `S δξ = y` of the last [`Self::linearize`]; without
+    /// depths it is just `B δξ = g`.
+    pub(crate) fn reduced_system(&self, edges: &[BaEdge]) -> (DMatrix<f64>, DVector<f64>) {
+        let n = 6 * self.pose_vars;
+        let mut s = DMatrix::zeros(n, n);
+        let mut y = DVector::zeros(n);
+        for (e, edge) in edges.iter().enumerate() {
+            let h = symmetric(&self.hessian[e]);
+            let g = Vector6::from(self.gradient[e]);
+            let a = &self.geometry[e].adjoint;
+            let vi = self.pose_var[edge.source];
+            let vj = self.pose_var[edge.target];
+            if let Some(vj) = vj {
+                add_block(&mut s, vj, vj, &h);
+                add_segment(&mut y, vj, &g);
+            }
+            if let Some(vi) = vi {
+                add_block(&mut s, vi, vi, &(a.transpose() * h * a));
+                add_segment(&mut y, vi, &(-a.transpose() * g));
+            }
+            if let (Some(vi), Some(vj)) = (vi, vj) {
+                let off = -a.transpose() * h;
+                add_block(&mut s, vi, vj, &off);
+                add_block(&mut s, vj, vi, &off.transpose());
+            }
+        }
+        if !self.with_depths {
+            return (s, y);
+        }
+        for (source, list) in self.edges_by_source.iter().enumerate() {
+            let vi = self.pose_var[source];
+            let count = list.len();
+            let base = self.pair_offset[source];
+            for (a, &ea) in list.iter().enumerate() {
+                let va = self.pose_var[edges[ea].target];
+                let adj_a = &self.geometry[ea].adjoint;
+                let v = Vector6::from(self.reduced_gradient[ea]);
+                if let Some(va) = va {
+                    add_segment(&mut y, va, &-v);
+                }
+                if let Some(vi) = vi {
+                    add_segment(&mut y, vi, &(adj_a.transpose() * v));
+                }
+                for (b, &eb) in list.iter().enumerate() {
+                    // Only `a ≤ b` is accumulated: `M_ba = M_abᵀ`.
+                    let m = match a.cmp(&b) {
+                        std::cmp::Ordering::Less => rows(&self.pairs[base + a * count + b]),
+                        std::cmp::Ordering::Equal => symmetric(&self.pairs[base + a * count + a]),
+                        std::cmp::Ordering::Greater => rows(&self.pairs[base + b * count + a]).transpose(),
+                    };
+                    let vb = self.pose_var[edges[eb].target];
+                    let adj_b = &self.geometry[eb].adjoint;
+                    if let (Some(va), Some(vb)) = (va, vb) {
+                        add_block(&mut s, va, vb, &-m);
+                    }
+                    if let Some(vi) = vi {
+                        if let Some(vb) = vb {
+                            add_block(&mut s, vi, vb, &(adj_a.transpose() * m));
+                        }
+                        if let Some(va) = va {
+                            add_block(&mut s, va, vi, &(m * adj_b));
+                        }
+                        add_block(&mut s, vi, vi, &-(adj_a.transpose() * m * adj_b));
+                    }
+                }
+            }
+        }
+        (s, y)
+    }
+
+    /// Back-substitutes the pose step into `δd = C⁻¹ (g_d − Eᵀ δξ)`, stored in [`Self::depth_step`].
+    pub(crate) fn back_substitute(&mut self, edges: &[BaEdge], pose_step: &DVector<f64>) {
+        if !self.with_depths {
+            return;
+        }
+        let pose = |k: usize| -> Vector6<f64> {
+            self.pose_var[k].map_or_else(Vector6::zeros, |v| pose_step.fixed_rows::<6>(6 * v).into_owned())
+        };
+        // Δ_e = δ_j − A δ_i: the relative-pose change the edge sees, so `Eᵀ δξ = Σ_e u_e · Δ_e`.
+        let relative: Vec<[f64; 6]> = edges
+            .iter()
+            .enumerate()
+            .map(|(e, edge)| {
+                let delta = pose(edge.target) - self.geometry[e].adjoint * pose(edge.source);
+                [delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]]
+            })
+            .collect();
+        let pixels = self.pixels;
+        for (source, list) in self.edges_by_source.iter().enumerate() {
+            for p in 0..pixels {
+                let index = source * pixels + p;
+                let mut acc = self.depth_gradient[index];
+                for &e in list {
+                    let u = &self.coupling[e * pixels + p];
+                    let r = &relative[e];
+                    acc -= u[0] * r[0] + u[1] * r[1] + u[2] * r[2] + u[3] * r[3] + u[4] * r[4] + u[5] * r[5];
+                }
+                self.depth_step[index] = acc / self.depth_hessian[index];
+            }
+        }
+    }
+}
+
+/// Cost and number of valid edge pixels at `estimate`, without Jacobians.
+pub(crate) fn evaluate(estimate: &Estimate<'_>) -> Evaluation {
+    let k = &estimate.intrinsics;
+    let gate = &estimate.gate;
+    let poses = estimate.camera_from_world;
+    let mut cost = 0.0;
+    let mut valid = 0;
+    for edge in estimate.edges {
+        let geometry = EdgeGeometry::new(&poses[edge.source], &poses[edge.target]);
+        let depth = &estimate.inverse_depth[edge.source];
+        for (p, (&[wu, wv], &[tu, tv])) in edge.weight.iter().zip(&edge.target_px).enumerate() {
+            let (wu, wv, tu, tv) = (f64::from(wu), f64::from(wv), f64::from(tu), f64::from(tv));
+            let d = f64::from(depth[p]);
+            let usable = (wu > 0.0 || wv > 0.0) && tu.is_finite() && tv.is_finite() && d > 0.0;
+            if !usable {
+                continue;
+            }
+            if let Some([u, v]) = project(k, &geometry, gate, k.ray(p), d) {
+                cost += wu * (tu - u) * (tu - u) + wv * (tv - v) * (tv - v);
+                valid += 1;
+            }
+        }
+    }
+    for (keyframe, prior) in estimate.depth_prior.iter().enumerate() {
+        let Some(prior) = prior else { continue };
+        for (p, &d) in estimate.inverse_depth[keyframe].iter().enumerate() {
+            if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(d)) {
+                cost += w * r * r;
+            }
+        }
+    }
+    Evaluation { cost, valid }
+}
+
+/// The prior term of pixel `p` at inverse depth `d`: its weight `μ m` and residual `d − d̃`,
+/// `None` where the pixel has no prior.
+#[inline(always)]
+fn prior_residual(prior: &DepthPrior, prior_weight: f64, p: usize, d: f64) -> Option<(f64, f64)> {
+    let target = f64::from(prior.inverse_depth[p]);
+    let w = prior_weight * f64::from(prior.weight[p]);
+    let active = w > 0.0 && target > 0.0 && target.is_finite();
+    active.then_some((w, d - target))
+}
+
+/// A row-major block as a matrix.
+fn rows(block: &Block) -> Matrix6<f64> {
+    Matrix6::from_fn(|r, c| block[r][c])
+}
+
+/// The full symmetric matrix of an upper-triangle accumulator.
+fn symmetric(block: &Block) -> Matrix6<f64> {
+    Matrix6::from_fn(|r, c| if r <= c { block[r][c] } else { block[c][r] })
+}
+
+fn add_block(s: &mut DMatrix<f64>, row_var: usize, col_var: usize, block: &Matrix6<f64>) {
+    let mut view = s.fixed_view_mut::<6, 6>(6 * row_var, 6 * col_var);
+    view += block;
+}
+
+fn add_segment(y: &mut DVector<f64>, var: usize, segment: &Vector6<f64>) {
+    let mut view = y.fixed_rows_mut::<6>(6 * var);
+    view += segment;
+}
