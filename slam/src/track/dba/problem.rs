@@ -172,7 +172,9 @@ pub(crate) fn validate(problem: &BaProblem<'_>, config: &BaConfig) -> Result<(),
             return Err(EngineError::InvalidInput(format!("BA config {name} is {value}, must be finite and >= 0")));
         }
     }
-    if problem.camera_from_world.iter().any(|t| !t.translation.vector.iter().all(|x| x.is_finite())) {
+    let finite_pose =
+        |t: &Isometry3<f64>| t.translation.vector.iter().chain(t.rotation.coords.iter()).all(|x| x.is_finite());
+    if !problem.camera_from_world.iter().all(finite_pose) {
         return Err(EngineError::InvalidInput("a keyframe pose is not finite".into()));
     }
     Ok(())

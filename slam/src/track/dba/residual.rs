@@ -186,6 +186,11 @@ pub(crate) fn project_with_jacobian(
     })
 }
 
+/// The projection of an edge pixel and its residual Jacobians `(Π, ∂r/∂δ_i, ∂r/∂δ_j, ∂r/∂d)`.
+#[cfg(test)]
+pub(crate) type ResidualJacobians =
+    ([f64; 2], nalgebra::Matrix2x6<f64>, nalgebra::Matrix2x6<f64>, nalgebra::Vector2<f64>);
+
 /// The full residual Jacobians of one edge pixel as matrices — `∂r/∂δ_i`, `∂r/∂δ_j`, `∂r/∂d` —
 /// with the residual `r = f̃ − Π`. The solver uses the per-row form; tests and reference
 /// assemblies use this.
@@ -196,7 +201,7 @@ pub(crate) fn residual_jacobians(
     gate: &Gate,
     q: [f64; 2],
     d: f64,
-) -> Option<([f64; 2], nalgebra::Matrix2x6<f64>, nalgebra::Matrix2x6<f64>, nalgebra::Vector2<f64>)> {
+) -> Option<ResidualJacobians> {
     let j = project_with_jacobian(k, edge, gate, q, d)?;
     let mut d_target = nalgebra::Matrix2x6::zeros();
     for c in 0..6 {

@@ -72,15 +72,14 @@ pub(crate) struct Workspace {
     pairs: Vec<Block>,
     /// Per edge and source pixel (`edge * pixels + pixel`), the coupling `u = J_jᵀ W ∂Π/∂d`.
     coupling: Vec<[f64; 6]>,
+    /// Per edge and source pixel, whether the pixel has a residual in the edge.
+    coupled: Vec<bool>,
     /// Per keyframe pixel (`keyframe * pixels + pixel`), the damped depth diagonal `C`.
     depth_hessian: Vec<f64>,
     /// Per keyframe pixel, `g_d`.
     depth_gradient: Vec<f64>,
     /// Per keyframe pixel, the inverse-depth step of the last back-substitution.
     pub(crate) depth_step: Vec<f64>,
-    /// Per source pixel, the couplings of its edges (length: the largest out-degree).
-    scratch: Vec<[f64; 6]>,
-    scratch_valid: Vec<bool>,
 }
 
 impl Workspace {
@@ -105,7 +104,6 @@ impl Workspace {
             pair_offset.push(pair_count);
             pair_count += list.len() * list.len();
         }
-        let max_degree = edges_by_source.iter().map(Vec::len).max().unwrap_or(0);
         let depth_len = if with_depths { keyframes * pixels } else { 0 };
         Self {
             pixels,
@@ -121,11 +119,10 @@ impl Workspace {
             reduced_gradient: vec![[0.0; 6]; edges.len()],
             pairs: vec![[[0.0; 6]; 6]; if with_depths { pair_count } else { 0 }],
             coupling: vec![[0.0; 6]; if with_depths { edges.len() * pixels } else { 0 }],
+            coupled: vec![false; if with_depths { edges.len() * pixels } else { 0 }],
             depth_hessian: vec![0.0; depth_len],
             depth_gradient: vec![0.0; depth_len],
             depth_step: vec![0.0; depth_len],
-            scratch: vec![[0.0; 6]; max_degree],
-            scratch_valid: vec![false; max_degree],
         }
     }
 
@@ -134,8 +131,11 @@ impl Workspace {
         self.pose_vars
     }
 
-    /// Linearises every residual at `estimate` in one pass over the source pixels and returns the
-    /// cost there.
+    /// Linearises every residual at `estimate` and returns the cost there.
+    ///
+    /// Per source keyframe, first each of its edges in turn over all pixels (so the edge's 6×6
+    /// block and gradient stay in registers; the couplings `u` and the per-pixel `C`, `g_d` are
+    /// streamed to memory), then each pixel once over its edges for the Schur terms.
     pub(crate) fn linearize(&mut self, estimate: &Estimate<'_>) -> Evaluation {
         let Self {
             pixels,
@@ -149,129 +149,75 @@ impl Workspace {
             reduced_gradient,
             pairs,
             coupling,
+            coupled,
             depth_hessian,
             depth_gradient,
-            scratch,
-            scratch_valid,
             ..
         } = self;
         let pixels = *pixels;
+        let with_depths = *with_depths;
         let edges = estimate.edges;
         let poses = estimate.camera_from_world;
         geometry.clear();
         geometry.extend(edges.iter().map(|e| EdgeGeometry::new(&poses[e.source], &poses[e.target])));
-        hessian.fill([[0.0; 6]; 6]);
-        gradient.fill([0.0; 6]);
         reduced_gradient.fill([0.0; 6]);
         pairs.fill([[0.0; 6]; 6]);
-        let k = &estimate.intrinsics;
-        let gate = &estimate.gate;
-        let mut cost = 0.0;
-        let mut valid = 0;
+        let mut evaluation = Evaluation { cost: 0.0, valid: 0 };
         for (source, list) in edges_by_source.iter().enumerate() {
-            let n = list.len();
             let depth = &estimate.inverse_depth[source];
             let prior = estimate.depth_prior.get(source).and_then(Option::as_ref);
-            let pair_base = pair_offset[source];
-            for p in 0..pixels {
-                let d = f64::from(depth[p]);
-                let mut c = *depth_damping;
-                let mut gd = 0.0;
+            let keyframe = source * pixels..(source + 1) * pixels;
+            if with_depths {
+                let c = &mut depth_hessian[keyframe.clone()];
+                let gd = &mut depth_gradient[keyframe.clone()];
+                c.fill(*depth_damping);
+                gd.fill(0.0);
                 if let Some(prior) = prior {
-                    if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, d) {
-                        cost += w * r * r;
-                        c += w;
-                        gd -= w * r;
-                    }
-                }
-                // A non-positive inverse depth (possible only in motion-only mode, where
-                // depths are not clamped) has no point to project.
-                let has_point = d > 0.0;
-                if n > 0 && has_point {
-                    let q = k.ray(p);
-                    for (slot, &e) in list.iter().enumerate() {
-                        scratch_valid[slot] = false;
-                        let edge = &edges[e];
-                        let [wu, wv] = edge.weight[p].map(f64::from);
-                        let [tu, tv] = edge.target_px[p].map(f64::from);
-                        let usable = (wu > 0.0 || wv > 0.0) && tu.is_finite() && tv.is_finite();
-                        if !usable {
-                            continue;
-                        }
-                        let Some(j) = project_with_jacobian(k, &geometry[e], gate, q, d) else {
-                            continue;
-                        };
-                        let ru = tu - j.projected[0];
-                        let rv = tv - j.projected[1];
-                        cost += wu * ru * ru + wv * rv * rv;
-                        valid += 1;
-                        let (ju, jv) = (&j.du_dpose, &j.dv_dpose);
-                        let wju = ju.map(|x| wu * x);
-                        let wjv = jv.map(|x| wv * x);
-                        let h = &mut hessian[e];
-                        let g = &mut gradient[e];
-                        for a in 0..6 {
-                            for b in a..6 {
-                                h[a][b] += wju[a] * ju[b] + wjv[a] * jv[b];
-                            }
-                            g[a] += wju[a] * ru + wjv[a] * rv;
-                        }
-                        if *with_depths {
-                            let [du, dv] = j.d_ddepth;
-                            let mut u = [0.0; 6];
-                            for a in 0..6 {
-                                u[a] = wju[a] * du + wjv[a] * dv;
-                            }
-                            c += wu * du * du + wv * dv * dv;
-                            gd += wu * du * ru + wv * dv * rv;
-                            scratch[slot] = u;
-                            scratch_valid[slot] = true;
+                    for p in 0..pixels {
+                        if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
+                            evaluation.cost += w * r * r;
+                            c[p] += w;
+                            gd[p] -= w * r;
                         }
                     }
                 }
-                if !*with_depths {
-                    continue;
-                }
-                depth_hessian[source * pixels + p] = c;
-                depth_gradient[source * pixels + p] = gd;
-                let inv_c = 1.0 / c;
-                for a in 0..n {
-                    let slot_a = list[a] * pixels + p;
-                    if !(has_point && scratch_valid[a]) {
-                        // Zero couplings make the back-substitution skip invalid pixels
-                        // without a second validity array.
-                        coupling[slot_a] = [0.0; 6];
-                        continue;
-                    }
-                    let ua = scratch[a];
-                    coupling[slot_a] = ua;
-                    let sa = ua.map(|x| x * inv_c);
-                    let rg = &mut reduced_gradient[list[a]];
-                    for r in 0..6 {
-                        rg[r] += sa[r] * gd;
-                    }
-                    let m = &mut pairs[pair_base + a * n + a];
-                    for r in 0..6 {
-                        for s in r..6 {
-                            m[r][s] += sa[r] * ua[s];
-                        }
-                    }
-                    for b in a + 1..n {
-                        if !(has_point && scratch_valid[b]) {
-                            continue;
-                        }
-                        let ub = &scratch[b];
-                        let m = &mut pairs[pair_base + a * n + b];
-                        for r in 0..6 {
-                            for s in 0..6 {
-                                m[r][s] += sa[r] * ub[s];
-                            }
-                        }
+            } else if let Some(prior) = prior {
+                // The prior does not move anything in motion-only mode, but it is part of the cost.
+                for p in 0..pixels {
+                    if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
+                        evaluation.cost += w * r * r;
                     }
                 }
             }
+            for &e in list {
+                let range = e * pixels..(e + 1) * pixels;
+                let depth_terms = with_depths.then(|| DepthTerms {
+                    coupling: &mut coupling[range.clone()],
+                    coupled: &mut coupled[range.clone()],
+                    hessian: &mut depth_hessian[keyframe.clone()],
+                    gradient: &mut depth_gradient[keyframe.clone()],
+                });
+                let (h, g, edge_evaluation) = accumulate_edge(estimate, &edges[e], &geometry[e], depth, depth_terms);
+                hessian[e] = h;
+                gradient[e] = g;
+                evaluation.cost += edge_evaluation.cost;
+                evaluation.valid += edge_evaluation.valid;
+            }
+            if with_depths && !list.is_empty() {
+                let pair_base = pair_offset[source];
+                schur_terms(
+                    list,
+                    pixels,
+                    coupling,
+                    coupled,
+                    &depth_hessian[keyframe.clone()],
+                    &depth_gradient[keyframe],
+                    reduced_gradient,
+                    &mut pairs[pair_base..pair_base + list.len() * list.len()],
+                );
+            }
         }
-        Evaluation { cost, valid }
+        evaluation
     }
 
     /// The (undamped) reduced pose system `S δξ = y` of the last [`Self::linearize`]; without
@@ -367,11 +313,139 @@ impl Workspace {
                 let index = source * pixels + p;
                 let mut acc = self.depth_gradient[index];
                 for &e in list {
+                    if !self.coupled[e * pixels + p] {
+                        continue;
+                    }
                     let u = &self.coupling[e * pixels + p];
                     let r = &relative[e];
                     acc -= u[0] * r[0] + u[1] * r[1] + u[2] * r[2] + u[3] * r[3] + u[4] * r[4] + u[5] * r[5];
                 }
                 self.depth_step[index] = acc / self.depth_hessian[index];
+            }
+        }
+    }
+}
+
+/// Where [`accumulate_edge`] writes its per-pixel depth terms (full BA only).
+struct DepthTerms<'a> {
+    /// The edge's couplings `u(p)`.
+    coupling: &'a mut [[f64; 6]],
+    /// Whether pixel `p` has a residual in this edge.
+    coupled: &'a mut [bool],
+    /// The source keyframe's `C(p)`, added to.
+    hessian: &'a mut [f64],
+    /// The source keyframe's `g_d(p)`, added to.
+    gradient: &'a mut [f64],
+}
+
+/// One edge over all source pixels: its target-pose block `H` (upper triangle), gradient `g`
+/// and cost, and, given `depth_terms`, the couplings and depth terms of every pixel.
+#[inline(never)]
+fn accumulate_edge(
+    estimate: &Estimate<'_>,
+    edge: &BaEdge,
+    geometry: &EdgeGeometry,
+    depth: &[f32],
+    mut depth_terms: Option<DepthTerms<'_>>,
+) -> (Block, [f64; 6], Evaluation) {
+    let k = &estimate.intrinsics;
+    let gate = &estimate.gate;
+    let mut h = [[0.0; 6]; 6];
+    let mut g = [0.0; 6];
+    let mut evaluation = Evaluation { cost: 0.0, valid: 0 };
+    let width = k.width;
+    let height = depth.len() / width.max(1);
+    for row in 0..height {
+        let qy = (row as f64 - k.cy) / k.fy;
+        for col in 0..width {
+            let p = row * width + col;
+            if let Some(terms) = depth_terms.as_mut() {
+                terms.coupled[p] = false;
+            }
+            let d = f64::from(depth[p]);
+            let [wu, wv] = edge.weight[p].map(f64::from);
+            let [tu, tv] = edge.target_px[p].map(f64::from);
+            // A non-positive inverse depth (possible only in motion-only mode, where depths are
+            // not clamped) has no point to project.
+            let usable = (wu > 0.0 || wv > 0.0) && tu.is_finite() && tv.is_finite() && d > 0.0;
+            if !usable {
+                continue;
+            }
+            let q = [(col as f64 - k.cx) / k.fx, qy];
+            let Some(j) = project_with_jacobian(k, geometry, gate, q, d) else {
+                continue;
+            };
+            let ru = tu - j.projected[0];
+            let rv = tv - j.projected[1];
+            evaluation.cost += wu * ru * ru + wv * rv * rv;
+            evaluation.valid += 1;
+            let (ju, jv) = (&j.du_dpose, &j.dv_dpose);
+            let wju = ju.map(|x| wu * x);
+            let wjv = jv.map(|x| wv * x);
+            for a in 0..6 {
+                for b in a..6 {
+                    h[a][b] += wju[a] * ju[b] + wjv[a] * jv[b];
+                }
+                g[a] += wju[a] * ru + wjv[a] * rv;
+            }
+            if let Some(terms) = depth_terms.as_mut() {
+                let [du, dv] = j.d_ddepth;
+                terms.coupling[p] = std::array::from_fn(|a| wju[a] * du + wjv[a] * dv);
+                terms.coupled[p] = true;
+                terms.hessian[p] += wu * du * du + wv * dv * dv;
+                terms.gradient[p] += wu * du * ru + wv * dv * rv;
+            }
+        }
+    }
+    (h, g, evaluation)
+}
+
+/// The Schur terms of one source keyframe's pixels: `M_ab += u_a u_bᵀ / C` for its edge pairs
+/// `a ≤ b` and each edge's `Σ u g_d / C`.
+#[inline(never)]
+fn schur_terms(
+    list: &[usize],
+    pixels: usize,
+    coupling: &[[f64; 6]],
+    coupled: &[bool],
+    depth_hessian: &[f64],
+    depth_gradient: &[f64],
+    reduced_gradient: &mut [[f64; 6]],
+    pairs: &mut [Block],
+) {
+    let n = list.len();
+    for p in 0..pixels {
+        let inv_c = 1.0 / depth_hessian[p];
+        let gd = depth_gradient[p];
+        for a in 0..n {
+            let slot_a = list[a] * pixels + p;
+            if !coupled[slot_a] {
+                continue;
+            }
+            let ua = &coupling[slot_a];
+            let sa = ua.map(|x| x * inv_c);
+            let rg = &mut reduced_gradient[list[a]];
+            for r in 0..6 {
+                rg[r] += sa[r] * gd;
+            }
+            let m = &mut pairs[a * n + a];
+            for r in 0..6 {
+                for s in r..6 {
+                    m[r][s] += sa[r] * ua[s];
+                }
+            }
+            for b in a + 1..n {
+                let slot_b = list[b] * pixels + p;
+                if !coupled[slot_b] {
+                    continue;
+                }
+                let ub = &coupling[slot_b];
+                let m = &mut pairs[a * n + b];
+                for r in 0..6 {
+                    for s in 0..6 {
+                        m[r][s] += sa[r] * ub[s];
+                    }
+                }
             }
         }
     }
