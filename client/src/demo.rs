@@ -9,7 +9,7 @@ use scout_slam::eval::{Alignment, AteResult, DEFAULT_MAX_DT_S, absolute_trajecto
 use scout_slam::io::write_trajectory;
 
 use crate::source::{FrameSource, SynthSource};
-use crate::stream::{StreamOptions, StreamReport, create_session, stream_session};
+use crate::stream::{StreamOptions, StreamReport, close_session, create_session, stream_session};
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -49,8 +49,10 @@ pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
         let session_id = create_session(&mut client, source.as_ref(), &format!("demo {}", options.preset)).await?;
         let bar = crate::report::frame_progress(source.len(), "tracking", options.quiet);
         let progress = |done: usize| bar.set_position(done as u64);
-        let report =
+        let mut report =
             stream_session(&client, &session_id, Arc::clone(&source), &StreamOptions::default(), &progress).await?;
+        // Closing runs the final optimisation; its trajectory is the one to keep.
+        report.trajectory = close_session(&client, &session_id).await?;
         bar.finish_and_clear();
         Ok::<_, anyhow::Error>(report)
     }

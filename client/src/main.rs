@@ -10,10 +10,10 @@ use scout_client::demo::{DemoOptions, run_demo};
 use scout_client::offline::run_offline;
 use scout_client::report::{format_ate, frame_progress};
 use scout_client::source::{CameraChoice, FrameSource, TumSource};
-use scout_client::stream::{StreamOptions, create_session, stream_session};
+use scout_client::stream::{SessionOptions, StreamOptions, close_session, create_session_with, stream_session};
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::{read_trajectory, write_trajectory};
-use scout_slam::pipeline::PipelineConfig;
+use scout_slam::pipeline::{PipelineConfig, TrackerKind};
 
 /// Scout command-line client.
 ///
@@ -84,6 +84,51 @@ struct CameraArgs {
     depth_scale: f64,
 }
 
+/// Which tracker runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TrackerArg {
+    /// Dense direct RGB-D odometry, frame to keyframe.
+    Odometry,
+    /// Keyframe graph with dense bundle adjustment (the only monocular tracker).
+    Bundle,
+}
+
+/// Tracker selection shared by `stream` and `run`.
+#[derive(Debug, Args)]
+struct TrackerArgs {
+    /// Monocular: ignore depth; the trajectory has arbitrary scale (evaluated with Sim(3)).
+    #[arg(long)]
+    mono: bool,
+    /// The tracker (default: the server's for `stream`, odometry for `run`; `--mono` implies bundle).
+    #[arg(long, value_enum)]
+    tracker: Option<TrackerArg>,
+}
+
+impl TrackerArgs {
+    fn alignment(&self) -> Alignment {
+        if self.mono { Alignment::Sim3 } else { Alignment::Se3 }
+    }
+
+    fn pipeline_config(&self) -> PipelineConfig {
+        let tracker = match self.tracker {
+            Some(TrackerArg::Bundle) => TrackerKind::Bundle,
+            _ if self.mono => TrackerKind::Bundle,
+            _ => TrackerKind::Odometry,
+        };
+        PipelineConfig { tracker, monocular: self.mono, ..PipelineConfig::default() }
+    }
+
+    fn session_options(&self) -> SessionOptions {
+        SessionOptions {
+            monocular: self.mono,
+            tracker: self.tracker.map(|t| match t {
+                TrackerArg::Odometry => scout_proto::v1::TrackerKind::Odometry,
+                TrackerArg::Bundle => scout_proto::v1::TrackerKind::BundleAdjustment,
+            }),
+        }
+    }
+}
+
 impl CameraArgs {
     fn choice(&self) -> CameraChoice {
         let intrinsics = match (self.fx, self.fy, self.cx, self.cy) {
@@ -116,6 +161,8 @@ struct StreamArgs {
     token: Option<String>,
     #[command(flatten)]
     camera: CameraArgs,
+    #[command(flatten)]
+    tracker: TrackerArgs,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -131,6 +178,8 @@ struct RunArgs {
     out: PathBuf,
     #[command(flatten)]
     camera: CameraArgs,
+    #[command(flatten)]
+    tracker: TrackerArgs,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -255,6 +304,9 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
     let source: Arc<dyn FrameSource> =
         Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
     let client = connect(&args.server, args.token.as_deref()).await?;
+    let session_options = args.tracker.session_options();
+    let stream_options =
+        StreamOptions { realtime: args.realtime, send_depth: !args.tracker.mono, ..StreamOptions::default() };
     let total = source.len() * args.sessions;
     let bar = frame_progress(total, "streaming", args.quiet);
     let started = std::time::Instant::now();
@@ -263,22 +315,18 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
         let mut client = client.clone();
         let source = Arc::clone(&source);
         let bar = bar.clone();
+        let stream_options = stream_options.clone();
         tasks.push(tokio::spawn(async move {
             let name = format!("{} #{index}", source.name());
-            let session_id = create_session(&mut client, source.as_ref(), &name).await?;
+            let session_id = create_session_with(&mut client, source.as_ref(), &name, &session_options).await?;
             let last = std::sync::atomic::AtomicUsize::new(0);
             let progress = |done: usize| {
                 let before = last.swap(done, std::sync::atomic::Ordering::Relaxed);
                 bar.inc(done.saturating_sub(before) as u64);
             };
-            let report = stream_session(
-                &client,
-                &session_id,
-                source,
-                &StreamOptions { realtime: args.realtime, ..StreamOptions::default() },
-                &progress,
-            )
-            .await?;
+            let mut report = stream_session(&client, &session_id, source, &stream_options, &progress).await?;
+            // Closing runs the final optimisation; its trajectory is the one to keep.
+            report.trajectory = close_session(&client, &session_id).await?;
             Ok::<_, anyhow::Error>(report)
         }));
     }
@@ -302,8 +350,9 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
             path.display()
         );
         if let Some(gt) = source.ground_truth() {
-            let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
-            println!("  ATE RMSE {:.4} m over {} frames (SE(3))", ate.rmse_m, ate.matched);
+            let alignment = args.tracker.alignment();
+            let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
+            println!("  ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
         }
     }
     println!("{frames} frames in {elapsed:.1} s: {:.1} frames/s in total", frames as f64 / elapsed.max(1e-9));
@@ -313,7 +362,7 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
 fn offline(args: RunArgs) -> anyhow::Result<()> {
     let source = TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?;
     let bar = frame_progress(source.len(), "tracking", args.quiet);
-    let report = run_offline(&source, PipelineConfig::default(), &|done| bar.set_position(done as u64))?;
+    let report = run_offline(&source, args.tracker.pipeline_config(), &|done| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     write_trajectory(&args.out, &report.trajectory)?;
     let frames = report.trajectory.len();
@@ -325,8 +374,9 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     if let Some(gt) = source.ground_truth() {
-        let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
-        println!("ATE RMSE {:.4} m over {} frames (SE(3))", ate.rmse_m, ate.matched);
+        let alignment = args.tracker.alignment();
+        let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
+        println!("ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
     }
     Ok(())
 }

@@ -36,6 +36,7 @@ pub fn run_offline(
         tracking_ms += result.compute_ms;
         progress(index + 1);
     }
+    pipeline.finish()?;
     let trajectory = pipeline
         .trajectory()
         .iter()

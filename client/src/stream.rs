@@ -26,12 +26,23 @@ pub struct StreamOptions {
     pub send_buffer: usize,
     /// Stop after sending this many frames in one stream (tests use it to cut a stream short).
     pub stop_after: Option<usize>,
+    /// Send depth with each frame (off for monocular sessions, which ignore it).
+    pub send_depth: bool,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        Self { realtime: false, max_reconnects: 5, send_buffer: 4, stop_after: None }
+        Self { realtime: false, max_reconnects: 5, send_buffer: 4, stop_after: None, send_depth: true }
     }
+}
+
+/// What kind of session to create.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SessionOptions {
+    /// An RGB (monocular) session: depth is not used, the trajectory has arbitrary scale.
+    pub monocular: bool,
+    /// The tracker; `None` keeps the server's default.
+    pub tracker: Option<v1::TrackerKind>,
 }
 
 /// What a finished stream produced.
@@ -53,17 +64,27 @@ pub struct StreamReport {
     pub mean_latency_ms: f64,
 }
 
-/// Creates an RGB-D session for `source`.
+/// Creates an RGB-D session for `source` with the server's default tracker.
 pub async fn create_session(client: &mut ScoutClient, source: &dyn FrameSource, name: &str) -> anyhow::Result<String> {
+    create_session_with(client, source, name, &SessionOptions::default()).await
+}
+
+/// Creates a session for `source`.
+pub async fn create_session_with(
+    client: &mut ScoutClient,
+    source: &dyn FrameSource,
+    name: &str,
+    options: &SessionOptions,
+) -> anyhow::Result<String> {
     let camera = source.camera();
     let request = v1::CreateSessionRequest {
         name: name.to_string(),
         intrinsics: Some(scout_proto::convert::camera_to_proto(&camera)),
         width: camera.width,
         height: camera.height,
-        input_kind: v1::InputKind::Rgbd as i32,
+        input_kind: if options.monocular { v1::InputKind::Rgb } else { v1::InputKind::Rgbd } as i32,
         depth_scale: source.depth_scale(),
-        tracker: None,
+        tracker: options.tracker.map(|kind| v1::TrackerOverrides { kind: kind as i32, ..Default::default() }),
         uncertainty_encoding: v1::MapEncoding::Png8 as i32,
     };
     let session = client.create_session(request).await.context("CreateSession failed")?.into_inner();
@@ -164,11 +185,15 @@ async fn stream_once(
         return (Ok(StreamEnd::Complete), received);
     }
     let realtime = options.realtime;
+    let send_depth = options.send_depth;
     let producer = tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
         let clock = Instant::now();
         let t0 = source.frame(first)?.timestamp_s;
         for index in first..last {
-            let frame = source.frame(index)?;
+            let mut frame = source.frame(index)?;
+            if !send_depth {
+                frame.depth = None;
+            }
             if realtime {
                 let due = Duration::from_secs_f64((frame.timestamp_s - t0).max(0.0));
                 if let Some(wait) = due.checked_sub(clock.elapsed()) {
@@ -209,14 +234,18 @@ async fn stream_once(
     (outcome, received)
 }
 
-/// The server's trajectory of a session.
-pub async fn fetch_trajectory(client: &ScoutClient, session_id: &str) -> anyhow::Result<Vec<TrajectoryEntry>> {
-    let trajectory = client
+/// Closes a session; returns its trajectory after the server's final optimisation.
+pub async fn close_session(client: &ScoutClient, session_id: &str) -> anyhow::Result<Vec<TrajectoryEntry>> {
+    let closed = client
         .clone()
-        .get_trajectory(v1::GetTrajectoryRequest { session_id: session_id.to_string(), keyframes_only: false })
+        .close_session(v1::CloseSessionRequest { session_id: session_id.to_string() })
         .await
-        .context("GetTrajectory failed")?
+        .context("CloseSession failed")?
         .into_inner();
+    trajectory_entries(&closed.trajectory.unwrap_or_default())
+}
+
+fn trajectory_entries(trajectory: &v1::Trajectory) -> anyhow::Result<Vec<TrajectoryEntry>> {
     trajectory
         .points
         .iter()
@@ -225,4 +254,15 @@ pub async fn fetch_trajectory(client: &ScoutClient, session_id: &str) -> anyhow:
             Ok(TrajectoryEntry { timestamp_s: point.timestamp_s, world_from_camera: Isometry3::try_from(pose)? })
         })
         .collect()
+}
+
+/// The server's trajectory of a session.
+pub async fn fetch_trajectory(client: &ScoutClient, session_id: &str) -> anyhow::Result<Vec<TrajectoryEntry>> {
+    let trajectory = client
+        .clone()
+        .get_trajectory(v1::GetTrajectoryRequest { session_id: session_id.to_string(), keyframes_only: false })
+        .await
+        .context("GetTrajectory failed")?
+        .into_inner();
+    trajectory_entries(&trajectory)
 }

@@ -88,10 +88,22 @@ pub struct SchedulerConfig {
     pub quantum_ms: f64,
 }
 
+/// Which tracker RGB-D sessions run by default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackerChoice {
+    /// Dense direct odometry, frame to keyframe.
+    Odometry,
+    /// Keyframe graph with dense bundle adjustment.
+    Bundle,
+}
+
 /// Default tracker settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
+    /// The tracker of RGB-D sessions (RGB sessions always use `bundle`).
+    pub kind: TrackerChoice,
     /// Mean induced flow (pixels) above which a frame becomes a keyframe.
     pub keyframe_flow_px: f64,
     /// Depth beyond this range (metres) is ignored.
@@ -159,6 +171,7 @@ impl Default for TrackerConfig {
     fn default() -> Self {
         let odometry = scout_slam::track::OdometryConfig::default();
         Self {
+            kind: TrackerChoice::Odometry,
             keyframe_flow_px: odometry.keyframe_flow_px,
             max_depth_m: odometry.max_depth_m,
             pyramid_levels: odometry.pyramid_levels,

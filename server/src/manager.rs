@@ -6,10 +6,10 @@ use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use scout_proto::v1;
-use scout_slam::pipeline::PipelineConfig;
+use scout_slam::pipeline::{PipelineConfig, TrackerKind};
 use tokio::sync::broadcast;
 
-use crate::config::Config;
+use crate::config::{Config, TrackerChoice};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
 use crate::scheduler::Scheduler;
@@ -93,13 +93,7 @@ impl SessionManager {
             scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
         let input_kind = match v1::InputKind::try_from(request.input_kind) {
             Ok(v1::InputKind::Rgbd) => v1::InputKind::Rgbd,
-            Ok(v1::InputKind::Rgb) => {
-                return Err(ServerError::Unimplemented(
-                    "monocular (RGB) sessions are not built yet: they come with the dense bundle adjustment \
-                     tracker; create an RGBD session"
-                        .into(),
-                ));
-            }
+            Ok(v1::InputKind::Rgb) => v1::InputKind::Rgb,
             _ => return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into())),
         };
         let depth_scale = if request.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { request.depth_scale };
@@ -111,7 +105,14 @@ impl SessionManager {
             Ok(encoding) => encoding,
             Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
         };
-        let mut pipeline = PipelineConfig::default();
+        let mut pipeline = PipelineConfig {
+            monocular: input_kind == v1::InputKind::Rgb,
+            tracker: match self.config.tracker.kind {
+                TrackerChoice::Odometry => TrackerKind::Odometry,
+                TrackerChoice::Bundle => TrackerKind::Bundle,
+            },
+            ..PipelineConfig::default()
+        };
         let tracker = &self.config.tracker;
         let odometry = &mut pipeline.odometry;
         odometry.keyframe_flow_px = tracker.keyframe_flow_px;
@@ -130,6 +131,12 @@ impl SessionManager {
             }
             if let Some(v) = overrides.iterations_per_level {
                 odometry.iterations_per_level = v;
+            }
+            match v1::TrackerKind::try_from(overrides.kind) {
+                Ok(v1::TrackerKind::Odometry) => pipeline.tracker = TrackerKind::Odometry,
+                Ok(v1::TrackerKind::BundleAdjustment) => pipeline.tracker = TrackerKind::Bundle,
+                Ok(v1::TrackerKind::Unspecified) => {}
+                Err(_) => return Err(ServerError::InvalidArgument("unknown tracker.kind".into())),
             }
         }
         Ok(SessionSpec { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding, pipeline })
@@ -152,8 +159,14 @@ impl SessionManager {
         infos
     }
 
-    /// Closes a session after its queued frames.
-    pub async fn close(&self, owner: &str, id: &str, reason: &str) -> Result<SessionInfo, ServerError> {
+    /// Closes a session after its queued frames and final optimisation; returns its final
+    /// description and trajectory.
+    pub async fn close(
+        &self,
+        owner: &str,
+        id: &str,
+        reason: &str,
+    ) -> Result<(SessionInfo, Vec<scout_slam::pipeline::FrameResult>), ServerError> {
         let handle = self.get(owner, id)?;
         handle.close(reason).await
     }

@@ -18,6 +18,7 @@ use crate::error::ServerError;
 use crate::manager::SessionManager;
 use crate::metrics::Metrics;
 use crate::session::{RawFrame, SessionHandle};
+use scout_slam::pipeline::FrameResult;
 
 type ResponseStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
@@ -87,8 +88,11 @@ impl ScoutService for ScoutApi {
         request: Request<v1::CloseSessionRequest>,
     ) -> Result<Response<v1::CloseSessionResponse>, Status> {
         let owner = tenant(&request)?;
-        let info = self.manager.close(&owner, &request.get_ref().session_id, "closed by client").await?;
-        Ok(Response::new(v1::CloseSessionResponse { session: Some(info.to_proto()) }))
+        let (info, trajectory) = self.manager.close(&owner, &request.get_ref().session_id, "closed by client").await?;
+        Ok(Response::new(v1::CloseSessionResponse {
+            session: Some(info.to_proto()),
+            trajectory: Some(trajectory_proto(&info.id, &trajectory, false)),
+        }))
     }
 
     type TrackStream = ResponseStream<v1::TrackResponse>;
@@ -154,18 +158,7 @@ impl ScoutService for ScoutApi {
         let owner = tenant(&request)?;
         let request = request.into_inner();
         let handle = self.manager.get(&owner, &request.session_id)?;
-        let points = handle
-            .trajectory()
-            .iter()
-            .filter(|r| !request.keyframes_only || r.is_keyframe)
-            .map(|r| v1::TrajectoryPoint {
-                sequence: r.sequence,
-                timestamp_s: r.timestamp_s,
-                world_from_camera: Some(v1::Pose::from(&r.world_from_camera)),
-                is_keyframe: r.is_keyframe,
-            })
-            .collect();
-        Ok(Response::new(v1::Trajectory { session_id: handle.id, points }))
+        Ok(Response::new(trajectory_proto(&handle.id, &handle.trajectory(), request.keyframes_only)))
     }
 
     type ExportMapStream = ResponseStream<v1::MapChunk>;
@@ -215,6 +208,21 @@ impl ScoutService for ScoutApi {
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
+}
+
+/// The proto trajectory of a session's frame results.
+fn trajectory_proto(session_id: &str, results: &[FrameResult], keyframes_only: bool) -> v1::Trajectory {
+    let points = results
+        .iter()
+        .filter(|r| !keyframes_only || r.is_keyframe)
+        .map(|r| v1::TrajectoryPoint {
+            sequence: r.sequence,
+            timestamp_s: r.timestamp_s,
+            world_from_camera: Some(v1::Pose::from(&r.world_from_camera)),
+            is_keyframe: r.is_keyframe,
+        })
+        .collect();
+    v1::Trajectory { session_id: session_id.to_string(), points }
 }
 
 /// Per-stream settings of [`read_frames`].

@@ -115,7 +115,7 @@ pub struct OwnedEvent {
 pub(crate) enum Command {
     Attach { reply: oneshot::Sender<(u64, SessionInfo)> },
     Frame { frame: RawFrame, stream_epoch: u64, reply: oneshot::Sender<Result<v1::TrackUpdate, ServerError>> },
-    Close { reason: String, reply: oneshot::Sender<SessionInfo> },
+    Close { reason: String, reply: oneshot::Sender<(SessionInfo, Vec<FrameResult>)> },
 }
 
 /// Cloneable handle to a running session.
@@ -247,8 +247,9 @@ impl SessionHandle {
         }
     }
 
-    /// Closes the session after the frames already queued; returns its final description.
-    pub async fn close(&self, reason: &str) -> Result<SessionInfo, ServerError> {
+    /// Closes the session after the frames already queued and the final optimisation; returns
+    /// its final description and trajectory.
+    pub async fn close(&self, reason: &str) -> Result<(SessionInfo, Vec<FrameResult>), ServerError> {
         let (reply, result) = oneshot::channel();
         self.inbox
             .send(Command::Close { reason: reason.to_string(), reply })
@@ -300,8 +301,9 @@ impl Actor {
                     let _ = reply.send(result);
                 }
                 Some(Command::Close { reason, reply }) => {
+                    self.final_optimisation().await;
                     let info = self.finish(&reason);
-                    let _ = reply.send(info);
+                    let _ = reply.send((info, self.handle.trajectory()));
                     (self.context.on_exit)(&self.handle.id);
                     return;
                 }
@@ -309,6 +311,25 @@ impl Actor {
         }
         self.finish(&close_reason);
         (self.context.on_exit)(&self.handle.id);
+    }
+
+    /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory.
+    /// A failure is logged and the session still closes with the poses it had.
+    async fn final_optimisation(&mut self) {
+        let pipeline = Arc::clone(&self.pipeline);
+        let outcome = self
+            .context
+            .scheduler
+            .run(Priority::Map, &self.handle.id, move || {
+                let mut pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                pipeline.finish().map(|()| pipeline.trajectory())
+            })
+            .await;
+        match outcome {
+            Ok(Ok(trajectory)) => lock(&self.handle.shared).trajectory = trajectory,
+            Ok(Err(error)) => tracing::warn!(%error, "final optimisation failed; keeping the online poses"),
+            Err(error) => tracing::warn!(%error, "final optimisation did not run"),
+        }
     }
 
     fn finish(&mut self, reason: &str) -> SessionInfo {
@@ -358,9 +379,13 @@ impl Actor {
                 let _entered = span.enter();
                 let frame = decode_frame(raw.frame, &spec)?;
                 let mut pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-                pipeline.process(frame).map_err(ServerError::from)
+                let result = pipeline.process(frame).map_err(ServerError::from)?;
+                // A keyframe may move earlier poses (bundle adjustment): refresh them all then.
+                let refreshed = result.is_keyframe.then(|| pipeline.trajectory());
+                Ok::<_, ServerError>((result, refreshed))
             })
             .await??;
+        let (result, refreshed) = result;
         let latency_ms = received.elapsed().as_secs_f64() * 1e3;
         self.context.metrics.frames.with_label_values(&["tracked"]).inc();
         self.context.metrics.frame_latency.with_label_values(&["rgbd"]).observe(latency_ms / 1e3);
@@ -373,7 +398,10 @@ impl Actor {
             }
             shared.info.last_durable_sequence = Some(result.sequence);
             shared.info.last_activity_unix_ms = unix_ms();
-            shared.trajectory.push(result);
+            match refreshed {
+                Some(trajectory) => shared.trajectory = trajectory,
+                None => shared.trajectory.push(result),
+            }
         }
         if self.context.events.receiver_count() > 0 {
             let event = v1::SessionEvent {

@@ -1,9 +1,11 @@
 //! One session's engine state: decoded frames in, poses out.
 //!
 //! [`Pipeline`] is the single entry point that the server's session actor and `scout run` call.
-//! It validates each frame before touching any state, tracks it against the current keyframe
-//! with [`DirectOdometry`], applies the keyframe policy, and records a [`FrameResult`] per frame.
-//! Memory stays bounded: only the current keyframe's selected points are kept, plus a small
+//! It validates each frame before touching any state, then tracks it with the configured
+//! tracker ([`TrackerKind`]): the dense direct odometry ([`DirectOdometry`], frame to keyframe)
+//! or the bundle-adjustment tracker ([`BundleTracker`], keyframe graph + dense BA, RGB-D or
+//! monocular), and records a [`FrameResult`] per frame. Memory stays bounded: the odometry keeps
+//! one keyframe; the BA tracker keeps its window dense and a compact history; plus a small
 //! result per frame.
 
 use std::time::Instant;
@@ -13,13 +15,30 @@ use nalgebra::Isometry3;
 use crate::EngineError;
 use crate::geom::PinholeCamera;
 use crate::image::{DepthImage, RgbImage};
+use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
+
+/// Which tracker a pipeline runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrackerKind {
+    /// Dense direct RGB-D odometry, frame to keyframe (needs depth).
+    #[default]
+    Odometry,
+    /// Keyframe graph with dense bundle adjustment (RGB-D, or monocular without depth).
+    Bundle,
+}
 
 /// Configuration of a [`Pipeline`].
 #[derive(Debug, Clone, Default)]
 pub struct PipelineConfig {
-    /// The tracker's tuning.
+    /// The tracker to run; monocular input always uses [`TrackerKind::Bundle`].
+    pub tracker: TrackerKind,
+    /// Ignore depth: scale-free monocular tracking (bundle tracker).
+    pub monocular: bool,
+    /// The odometry's tuning.
     pub odometry: OdometryConfig,
+    /// The bundle-adjustment tracker's tuning.
+    pub bundle: BundleConfig,
 }
 
 /// One decoded input frame.
@@ -59,10 +78,10 @@ pub struct FrameResult {
 }
 
 /// One session's tracking state.
-#[derive(Debug)]
 pub struct Pipeline {
     camera: PinholeCamera,
     config: PipelineConfig,
+    bundle: Option<BundleTracker>,
     odometry: DirectOdometry,
     world_from_keyframe: Isometry3<f64>,
     keyframe_count: usize,
@@ -75,12 +94,18 @@ impl Pipeline {
     pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
         camera.validate()?;
         let odometry = DirectOdometry::new(config.odometry.clone())?;
-        if camera.distortion.is_some_and(|d| !d.is_zero()) {
-            tracing::warn!("camera has lens distortion; the tracker assumes undistorted frames");
-        }
+        let bundle = if config.tracker == TrackerKind::Bundle || config.monocular {
+            Some(BundleTracker::new(&camera, config.bundle.clone(), config.monocular)?)
+        } else {
+            if camera.distortion.is_some_and(|d| !d.is_zero()) {
+                tracing::warn!("camera has lens distortion; the odometry assumes undistorted frames");
+            }
+            None
+        };
         Ok(Self {
             camera,
             config,
+            bundle,
             odometry,
             world_from_keyframe: Isometry3::identity(),
             keyframe_count: 0,
@@ -102,7 +127,12 @@ impl Pipeline {
     /// strictly greater than the last one, finite timestamp) BEFORE touching state, so a bad frame
     /// never corrupts the session; then tracks it.
     pub fn process(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
-        let depth = self.validate(&frame)?;
+        if self.bundle.is_some() {
+            return self.process_bundle(frame);
+        }
+        let depth = self
+            .validate(&frame)?
+            .ok_or_else(|| EngineError::InvalidInput("frame has no depth; the RGB-D tracker needs it".into()))?;
         let started = Instant::now();
         // Everything fallible happens before the first mutation below.
         let pyramid = self.odometry.build_pyramid(&self.camera, &frame.color, depth)?;
@@ -159,9 +189,53 @@ impl Pipeline {
         Ok(result)
     }
 
-    /// Every processed frame, in order.
-    pub fn trajectory(&self) -> &[FrameResult] {
-        &self.trajectory
+    fn process_bundle(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
+        let depth = self.validate(&frame)?;
+        let started = Instant::now();
+        let Some(bundle) = self.bundle.as_mut() else {
+            return Err(EngineError::InvalidInput("no bundle tracker configured".into()));
+        };
+        let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
+        self.keyframe_count = bundle.keyframe_count();
+        let result = FrameResult {
+            sequence: frame.sequence,
+            timestamp_s: frame.timestamp_s,
+            world_from_camera: tracked.world_from_camera,
+            is_keyframe: tracked.keyframe.is_some(),
+            keyframe_index: tracked.reference_keyframe as u32,
+            iterations: tracked.iterations,
+            inlier_ratio: tracked.inlier_ratio,
+            mean_flow_px: tracked.mean_flow_px,
+            compute_ms: started.elapsed().as_secs_f64() * 1e3,
+        };
+        self.trajectory.push(result.clone());
+        Ok(result)
+    }
+
+    /// Runs the final optimisation (the BA tracker's final global BA; nothing for the odometry).
+    /// Call once when the session ends; later frames are still accepted.
+    pub fn finish(&mut self) -> Result<(), EngineError> {
+        match self.bundle.as_mut() {
+            Some(bundle) => bundle.finish(),
+            None => Ok(()),
+        }
+    }
+
+    /// Every processed frame, in order, with its current best pose (the BA tracker refines poses
+    /// of earlier frames as its keyframes move).
+    pub fn trajectory(&self) -> Vec<FrameResult> {
+        let Some(bundle) = &self.bundle else {
+            return self.trajectory.clone();
+        };
+        self.trajectory
+            .iter()
+            .zip(bundle.trajectory())
+            .map(|(result, (_, world_from_camera, keyframe))| FrameResult {
+                world_from_camera,
+                is_keyframe: keyframe.is_some(),
+                ..result.clone()
+            })
+            .collect()
     }
 
     /// Number of frames processed successfully.
@@ -179,8 +253,9 @@ impl Pipeline {
         self.trajectory.last().map(|r| r.sequence)
     }
 
-    /// Checks a frame against the camera and the session; returns its depth.
-    fn validate<'a>(&self, frame: &'a InputFrame) -> Result<&'a DepthImage, EngineError> {
+    /// Checks a frame against the camera and the session; returns its depth (`None` for a
+    /// monocular pipeline, which ignores depth).
+    fn validate<'a>(&self, frame: &'a InputFrame) -> Result<Option<&'a DepthImage>, EngineError> {
         if let Some(last) = self.last_sequence()
             && frame.sequence <= last
         {
@@ -204,6 +279,9 @@ impl Pipeline {
                 pixels * 3
             )));
         }
+        if self.config.monocular {
+            return Ok(None);
+        }
         let depth = frame
             .depth
             .as_ref()
@@ -216,7 +294,7 @@ impl Pipeline {
                 depth.data.len()
             )));
         }
-        Ok(depth)
+        Ok(Some(depth))
     }
 
     /// Constant-velocity prediction of the new frame's `world_from_camera`: the last relative

@@ -148,14 +148,14 @@ async fn bad_requests_get_the_right_status() {
     no_intrinsics.intrinsics = None;
     let mut negative_scale = good.clone();
     negative_scale.depth_scale = -1.0;
-    let mut rgb = good.clone();
-    rgb.input_kind = v1::InputKind::Rgb as i32;
+    let mut no_kind = good.clone();
+    no_kind.input_kind = 0;
     for (what, request, code) in [
         ("NaN intrinsics", nan, Code::InvalidArgument),
         ("zero width", zero_size, Code::InvalidArgument),
         ("missing intrinsics", no_intrinsics, Code::InvalidArgument),
         ("negative depth scale", negative_scale, Code::InvalidArgument),
-        ("monocular session", rgb, Code::Unimplemented),
+        ("no input kind", no_kind, Code::InvalidArgument),
     ] {
         let status = client.create_session(request).await.unwrap_err();
         assert_eq!(status.code(), code, "{what}: {status:?}");

@@ -72,3 +72,24 @@ async fn eight_concurrent_sessions_all_track_identically() {
     assert_eq!(snapshot.waiting, [0, 0, 0]);
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn monocular_and_bundle_sessions_track_through_grpc() {
+    use scout_client::stream::{SessionOptions, close_session, create_session_with};
+    let server = start(test_config()).await;
+    let mut client = client(&server).await;
+    let source = small_scene("static_xyz", 30, 320, 240);
+    let gt = source.ground_truth().unwrap();
+    for (monocular, alignment, limit) in [(true, Alignment::Sim3, 0.05), (false, Alignment::Se3, 0.02)] {
+        let options = SessionOptions { monocular, tracker: Some(scout_proto::v1::TrackerKind::BundleAdjustment) };
+        let session = create_session_with(&mut client, source.as_ref(), "bundle", &options).await.unwrap();
+        let stream = StreamOptions { send_depth: !monocular, ..StreamOptions::default() };
+        let report = stream_session(&client, &session, Arc::clone(&source), &stream, &|_| {}).await.unwrap();
+        assert_eq!(report.trajectory.len(), 30);
+        let refined = close_session(&client, &session).await.unwrap();
+        assert_eq!(refined.len(), 30, "CloseSession returns every frame after the final BA");
+        let ate = absolute_trajectory_error(&gt, &refined, alignment, DEFAULT_MAX_DT_S).unwrap();
+        assert!(ate.rmse_m < limit, "monocular={monocular}: ATE {:.4} m", ate.rmse_m);
+    }
+    server.shutdown().await.unwrap();
+}

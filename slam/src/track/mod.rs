@@ -1,9 +1,16 @@
 //! Tracking: camera pose estimation from RGB-D frames.
 //!
-//! For now a dense direct RGB-D odometry, frame to keyframe ([`odometry`]); the dense bundle
-//! adjustment of the design replaces it later behind the same [`crate::pipeline::Pipeline`].
+//! Two trackers behind [`crate::pipeline::Pipeline`]:
+//! - [`bundle`]: the SCOUT/DROID-style tracker — a keyframe graph ([`graph`]) optimised by dense
+//!   bundle adjustment ([`dba`]) over flow targets from an update operator ([`flow`]), on frames
+//!   prepared by [`input`]; RGB-D or monocular.
+//! - [`odometry`]: dense direct RGB-D odometry, frame to keyframe (the first tracker, kept as a
+//!   baseline).
 
+pub mod bundle;
+pub mod dba;
 pub mod flow;
+pub mod graph;
 pub mod input;
 pub mod jacobian;
 pub mod keyframe;
@@ -15,6 +22,8 @@ pub use odometry::{DirectOdometry, OdometryConfig, TrackingResult};
 
 #[cfg(test)]
 mod alignment_tests;
+#[cfg(test)]
+mod bundle_tests;
 #[cfg(test)]
 mod synth_tests;
 #[cfg(test)]

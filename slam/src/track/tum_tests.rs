@@ -113,7 +113,7 @@ fn ate_rmse(pipeline: &Pipeline, gt: &[(f64, Isometry3<f64>)]) -> Result<f64, En
     let first = trajectory.first().ok_or_else(|| dataset_error("empty trajectory"))?;
     let anchor = ground_truth_at(gt, first.timestamp_s)?;
     let mut sum = 0.0;
-    for result in trajectory {
+    for result in &trajectory {
         let truth = ground_truth_at(gt, result.timestamp_s)?;
         let estimate = anchor * result.world_from_camera;
         let error = (estimate.translation.vector - truth.translation.vector).norm();

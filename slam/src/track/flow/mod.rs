@@ -92,6 +92,11 @@ impl FlowImage {
         self.levels.len()
     }
 
+    /// Approximate heap bytes held by the pyramid.
+    pub fn heap_bytes(&self) -> usize {
+        self.levels.iter().map(|l| l.gray.data.len() * 4).sum()
+    }
+
     pub(crate) fn level(&self, level: usize) -> &FlowLevel {
         &self.levels[level]
     }

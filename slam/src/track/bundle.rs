@@ -1,0 +1,663 @@
+//! The bundle-adjustment tracker (DESIGN §4.4): every frame is tracked by motion-only BA
+//! against the newest keyframes; keyframes join a graph whose 25-keyframe window is optimised
+//! by dense BA (poses and per-pixel inverse depths) after each new keyframe; a global BA runs
+//! every 20 keyframes and at the end.
+//!
+//! Flow targets come from an [`UpdateOperator`] (the classical patch aligner by default);
+//! keyframes are made when the mean flow to the last keyframe exceeds `keyframe_flow_px`
+//! (pixels of the 1/8 grid, as DROID's motion filter measures it) or every
+//! `max_frames_between_keyframes` frames, and a motion-made candidate that BA finds within
+//! `redundant_flow_px` of the previous keyframe is removed again.
+//!
+//! Non-keyframe poses are kept relative to the keyframe they were tracked against; when BA
+//! moves keyframes, the correction of the keyframes before and after a frame is interpolated on
+//! SE(3) by timestamp and applied to it, so every frame's pose follows the refined graph
+//! without keeping its image.
+
+use nalgebra::Isometry3;
+
+use super::dba::{self, BaConfig, BaProblem, DepthPrior};
+use super::flow::{ClassicalOperator, ClassicalOperatorConfig, FlowImage, UpdateOperator};
+use super::graph::{FrameGraph, KeyframeNode};
+use super::input::{InputConfig, PreparedFrame, Preprocessor};
+use crate::EngineError;
+use crate::geom::{PinholeCamera, se3};
+use crate::image::{DepthImage, RgbImage};
+
+/// Tuning of the tracker; the defaults are the constants of DESIGN §4.4.
+#[derive(Debug, Clone)]
+pub struct BundleConfig {
+    /// Processing size.
+    pub input: InputConfig,
+    /// Mean flow (grid pixels) to the last keyframe above which a frame becomes a keyframe.
+    pub keyframe_flow_px: f64,
+    /// A keyframe is forced after this many frames without one.
+    pub max_frames_between_keyframes: usize,
+    /// A motion-made keyframe closer than this (grid pixels, after BA) to the previous one is removed.
+    pub redundant_flow_px: f64,
+    /// Keyframes in the local BA window.
+    pub window: usize,
+    /// Edges in the window at most.
+    pub max_edges: usize,
+    /// Keyframes this close in index are always connected (both directions).
+    pub edge_radius: usize,
+    /// Other window keyframes within this mean flow (grid pixels) are connected too.
+    pub proximity_flow_px: f64,
+    /// Local BA iterations per new keyframe: before and after the redundancy check.
+    pub local_iterations: (u32, u32),
+    /// A global BA over all keyframes runs every this many keyframes (0: never).
+    pub global_every: usize,
+    /// Iterations of the periodic global BA.
+    pub global_iterations: u32,
+    /// Iterations of the final global BA: with the depth prior, then (if `final_without_prior`) without.
+    pub final_iterations: (u32, u32),
+    /// Drop the depth prior in the second final stage (DESIGN: "depth prior off at the end").
+    pub final_without_prior: bool,
+    /// Keyframes each frame is tracked against (motion-only BA).
+    pub motion_sources: usize,
+    /// Motion-only BA iterations per frame.
+    pub motion_iterations: u32,
+    /// Image pyramid levels for flow measurement.
+    pub pyramid_levels: usize,
+    /// An edge's flow is measured again when its prediction moved this much (grid pixels).
+    pub refresh_px: f32,
+    /// Solver settings (damping, prior weight μ, minimum depth).
+    pub ba: BaConfig,
+    /// The classical update operator's settings.
+    pub operator: ClassicalOperatorConfig,
+    /// Depth beyond this range (metres) is not used as a prior.
+    pub max_depth_m: f32,
+    /// Scale of flow confidences in the BA cost relative to the depth prior (DROID's BA kernel
+    /// multiplies its confidences by 0.001, which is what makes μ = 0.05 a strong prior).
+    pub flow_weight_scale: f32,
+}
+
+impl Default for BundleConfig {
+    fn default() -> Self {
+        Self {
+            input: InputConfig::default(),
+            keyframe_flow_px: 3.0,
+            max_frames_between_keyframes: 9,
+            redundant_flow_px: 3.0,
+            window: 25,
+            max_edges: 75,
+            edge_radius: 2,
+            proximity_flow_px: 16.0,
+            local_iterations: (8, 4),
+            global_every: 20,
+            global_iterations: 2,
+            final_iterations: (7, 12),
+            final_without_prior: true,
+            motion_sources: 2,
+            motion_iterations: 6,
+            pyramid_levels: 3,
+            refresh_px: 0.25,
+            ba: BaConfig::default(),
+            operator: ClassicalOperatorConfig::default(),
+            max_depth_m: 6.0,
+            flow_weight_scale: 0.001,
+        }
+    }
+}
+
+/// One tracked frame as the tracker remembers it (small: no image).
+#[derive(Debug, Clone)]
+struct FrameRecord {
+    timestamp_s: f64,
+    /// Keyframe the frame was tracked against.
+    reference: usize,
+    /// Its pose relative to that keyframe at tracking time.
+    reference_from_camera: Isometry3<f64>,
+    /// The reference keyframe's `camera_from_world` when the frame was tracked.
+    reference_at_tracking: Isometry3<f64>,
+    /// The keyframe this frame is, if any.
+    keyframe: Option<usize>,
+}
+
+/// What tracking one frame produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BundleResult {
+    /// The frame's pose now.
+    pub world_from_camera: Isometry3<f64>,
+    /// Index of the keyframe the frame became, if it did.
+    pub keyframe: Option<usize>,
+    /// Index of the keyframe it was tracked against (or is).
+    pub reference_keyframe: usize,
+    /// Mean flow to the last keyframe, grid pixels.
+    pub mean_flow_px: f64,
+    /// Fraction of the reference keyframe's grid pixels with a confident flow target.
+    pub inlier_ratio: f64,
+    /// BA iterations run for this frame (motion-only plus local BA).
+    pub iterations: u32,
+}
+
+/// The tracker's state for one session.
+pub struct BundleTracker {
+    config: BundleConfig,
+    prep: Preprocessor,
+    grid: PinholeCamera,
+    graph: FrameGraph,
+    operator: Box<dyn UpdateOperator>,
+    frames: Vec<FrameRecord>,
+    /// `camera_from_world` of the last two frames, for the constant-velocity prediction.
+    last_poses: [Option<Isometry3<f64>>; 2],
+    frames_since_keyframe: usize,
+    keyframes_since_global: usize,
+    monocular: bool,
+}
+
+impl BundleTracker {
+    /// A tracker for frames from `camera`; `monocular` ignores depth (scale-free).
+    pub fn new(camera: &PinholeCamera, config: BundleConfig, monocular: bool) -> Result<Self, EngineError> {
+        let prep = Preprocessor::new(camera, config.input)?;
+        let grid = prep.grid_camera();
+        let operator = Box::new(ClassicalOperator::new(config.operator));
+        Ok(Self {
+            config,
+            prep,
+            grid,
+            graph: FrameGraph::default(),
+            operator,
+            frames: Vec::new(),
+            last_poses: [None, None],
+            frames_since_keyframe: 0,
+            keyframes_since_global: 0,
+            monocular,
+        })
+    }
+
+    /// Replaces the update operator (e.g. with a learned one).
+    pub fn set_operator(&mut self, operator: Box<dyn UpdateOperator>) {
+        self.operator = operator;
+    }
+
+    /// The camera of the BA grid.
+    pub fn grid_camera(&self) -> PinholeCamera {
+        self.grid
+    }
+
+    /// Keyframes made so far.
+    pub fn keyframe_count(&self) -> usize {
+        self.graph.len()
+    }
+
+    /// Heap bytes held by the graph (images of the window, compact history).
+    pub fn graph_bytes(&self) -> usize {
+        self.graph.heap_bytes()
+    }
+
+    /// Tracks one frame. The caller has validated sizes; `depth` is ignored in monocular mode.
+    pub fn track(
+        &mut self,
+        timestamp_s: f64,
+        color: &RgbImage,
+        depth: Option<&DepthImage>,
+    ) -> Result<BundleResult, EngineError> {
+        let depth = if self.monocular { None } else { depth };
+        let prepared = self.prep.prepare(color, depth)?;
+        let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
+        if self.graph.is_empty() {
+            return Ok(self.first_keyframe(timestamp_s, &prepared, image));
+        }
+        let predicted = self.predict();
+        let (camera_from_world, inlier_ratio, motion_iterations) = self.track_motion(&image, predicted)?;
+        let last = self.graph.len() - 1;
+        let last_keyframe = &self.graph.keyframes[last];
+        let mean_flow_px = dba::mean_flow(
+            &self.grid,
+            &last_keyframe.camera_from_world,
+            &camera_from_world,
+            &last_keyframe.inverse_depth,
+        )
+        .unwrap_or(f64::INFINITY);
+        self.frames_since_keyframe += 1;
+        let forced = self.frames_since_keyframe >= self.config.max_frames_between_keyframes;
+        let mut iterations = motion_iterations;
+        let mut keyframe = None;
+        let mut pose = camera_from_world;
+        if mean_flow_px > self.config.keyframe_flow_px || forced {
+            let (kept, refined, local_iterations) =
+                self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced)?;
+            iterations += local_iterations;
+            pose = refined;
+            if kept.is_some() {
+                keyframe = kept;
+                self.frames_since_keyframe = 0;
+            }
+        }
+        let reference = keyframe.unwrap_or(self.graph.len() - 1);
+        let reference_pose = self.graph.keyframes[reference].camera_from_world;
+        self.frames.push(FrameRecord {
+            timestamp_s,
+            reference,
+            reference_from_camera: reference_pose * pose.inverse(),
+            reference_at_tracking: reference_pose,
+            keyframe,
+        });
+        self.last_poses = [self.last_poses[1], Some(pose)];
+        Ok(BundleResult {
+            world_from_camera: renormalized(pose.inverse()),
+            keyframe,
+            reference_keyframe: reference,
+            mean_flow_px,
+            inlier_ratio,
+            iterations,
+        })
+    }
+
+    fn first_keyframe(&mut self, timestamp_s: f64, prepared: &PreparedFrame, image: FlowImage) -> BundleResult {
+        let (inverse_depth, depth_prior) = self.initial_depth(prepared, None);
+        self.graph.keyframes.push(KeyframeNode {
+            frame_index: self.frames.len(),
+            timestamp_s,
+            camera_from_world: Isometry3::identity(),
+            inverse_depth,
+            depth_prior,
+            image: Some(image),
+            forced: true,
+        });
+        self.frames.push(FrameRecord {
+            timestamp_s,
+            reference: 0,
+            reference_from_camera: Isometry3::identity(),
+            reference_at_tracking: Isometry3::identity(),
+            keyframe: Some(0),
+        });
+        self.last_poses = [None, Some(Isometry3::identity())];
+        BundleResult {
+            world_from_camera: Isometry3::identity(),
+            keyframe: Some(0),
+            reference_keyframe: 0,
+            mean_flow_px: 0.0,
+            inlier_ratio: 1.0,
+            iterations: 0,
+        }
+    }
+
+    /// Constant-velocity prediction of the new frame's `camera_from_world`.
+    fn predict(&self) -> Isometry3<f64> {
+        match self.last_poses {
+            [Some(before), Some(last)] => renormalized(last * before.inverse() * last),
+            [_, Some(last)] => last,
+            _ => Isometry3::identity(),
+        }
+    }
+
+    /// Grid inverse depth and prior of a new keyframe: from depth where measured (RGB-D), else
+    /// the median of the reference's inverse depth (monocular, or holes).
+    fn initial_depth(
+        &self,
+        prepared: &PreparedFrame,
+        reference: Option<&KeyframeNode>,
+    ) -> (Vec<f32>, Option<DepthPrior>) {
+        let (gw, gh) = (self.grid.width as usize, self.grid.height as usize);
+        let fallback = reference.and_then(|k| median_positive(&k.inverse_depth)).unwrap_or(1.0);
+        let Some(depth) = &prepared.depth else {
+            return (vec![fallback; gw * gh], None);
+        };
+        let prior = grid_inverse_depth(depth, gw, gh, self.config.max_depth_m);
+        let fill = median_positive(&prior).unwrap_or(fallback);
+        let inverse_depth = prior.iter().map(|&d| if d > 0.0 { d } else { fill }).collect();
+        let weight = prior.iter().map(|&d| if d > 0.0 { 1.0 } else { 0.0 }).collect();
+        (inverse_depth, Some(DepthPrior { inverse_depth: prior, weight }))
+    }
+
+    /// Motion-only BA of the frame against the newest keyframes of the window.
+    fn track_motion(
+        &mut self,
+        image: &FlowImage,
+        predicted: Isometry3<f64>,
+    ) -> Result<(Isometry3<f64>, f64, u32), EngineError> {
+        let newest = self.graph.len();
+        let first = newest.saturating_sub(self.config.motion_sources).max(self.graph.window_start);
+        let sources: Vec<usize> = (first..newest).filter(|&k| self.graph.keyframes[k].image.is_some()).collect();
+        let mut pose = predicted;
+        let mut inlier_ratio = 0.0;
+        let mut iterations = 0;
+        // Two rounds: the second measures flow from the refined pose, which matters when the
+        // prediction was poor (sudden motion).
+        for _round in 0..2 {
+            let mut edges = Vec::with_capacity(sources.len());
+            let mut poses = Vec::with_capacity(sources.len() + 1);
+            let mut depths = Vec::with_capacity(sources.len() + 1);
+            let mut confident = 0usize;
+            let mut total = 0usize;
+            for (local, &k) in sources.iter().enumerate() {
+                let keyframe = &self.graph.keyframes[k];
+                let Some(source_image) = &keyframe.image else { continue };
+                let initial = dba::reproject(&self.grid, &keyframe.camera_from_world, &pose, &keyframe.inverse_depth);
+                let targets = self.operator.update(source_image, image, self.grid.width, self.grid.height, &initial);
+                confident += targets.weight.iter().filter(|w| w[0] > 0.5 && w[1] > 0.5).count();
+                total += targets.weight.len();
+                let scale = self.config.flow_weight_scale;
+                edges.push(dba::BaEdge {
+                    source: local,
+                    target: sources.len(),
+                    target_px: targets.target_px,
+                    weight: targets.weight.iter().map(|w| [w[0] * scale, w[1] * scale]).collect(),
+                });
+                poses.push(keyframe.camera_from_world);
+                depths.push(keyframe.inverse_depth.clone());
+            }
+            if edges.is_empty() {
+                return Ok((pose, 0.0, iterations));
+            }
+            poses.push(pose);
+            depths.push(vec![1.0; self.grid.width as usize * self.grid.height as usize]);
+            let fixed = poses.len() - 1;
+            let config = BaConfig {
+                iterations: self.config.motion_iterations,
+                optimize_depths: false,
+                min_depth_m: if self.monocular { None } else { self.config.ba.min_depth_m },
+                ..self.config.ba.clone()
+            };
+            let mut problem = BaProblem {
+                camera: self.grid,
+                camera_from_world: &mut poses,
+                inverse_depth: &mut depths,
+                depth_prior: &[],
+                edges: &edges,
+                fixed_poses: fixed,
+            };
+            let report = dba::solve(&mut problem, &config)?;
+            iterations += report.iterations;
+            let refined = renormalized(poses[fixed]);
+            let moved = se3::log(&(refined * pose.inverse())).norm();
+            pose = refined;
+            inlier_ratio = if total == 0 { 0.0 } else { confident as f64 / total as f64 };
+            if moved < 1e-3 {
+                break;
+            }
+        }
+        Ok((pose, inlier_ratio, iterations))
+    }
+
+    /// Adds a keyframe, connects it, runs local BA; returns the keyframe index (None when it
+    /// was removed as redundant), the frame's refined pose and the BA iterations run.
+    fn add_keyframe(
+        &mut self,
+        timestamp_s: f64,
+        prepared: &PreparedFrame,
+        image: FlowImage,
+        camera_from_world: Isometry3<f64>,
+        forced: bool,
+    ) -> Result<(Option<usize>, Isometry3<f64>, u32), EngineError> {
+        let previous = self.graph.len() - 1;
+        let (inverse_depth, depth_prior) = self.initial_depth(prepared, self.graph.keyframes.last());
+        let index = self.graph.len();
+        self.graph.keyframes.push(KeyframeNode {
+            frame_index: self.frames.len(),
+            timestamp_s,
+            camera_from_world,
+            inverse_depth,
+            depth_prior,
+            image: Some(image),
+            forced,
+        });
+        self.connect(index);
+        let mut iterations = self.local_ba(self.config.local_iterations.0)?;
+        if !forced {
+            let prev = &self.graph.keyframes[previous];
+            let new = &self.graph.keyframes[index];
+            let flow = dba::mean_flow(&self.grid, &prev.camera_from_world, &new.camera_from_world, &prev.inverse_depth)
+                .unwrap_or(f64::INFINITY);
+            if flow < self.config.redundant_flow_px {
+                let refined = self.graph.pop_keyframe().map_or(camera_from_world, |k| k.camera_from_world);
+                return Ok((None, refined, iterations));
+            }
+        }
+        iterations += self.local_ba(self.config.local_iterations.1)?;
+        self.graph.slide(self.config.window, self.config.max_edges, self.config.edge_radius);
+        self.keyframes_since_global += 1;
+        if self.config.global_every > 0 && self.keyframes_since_global >= self.config.global_every {
+            self.keyframes_since_global = 0;
+            iterations += self.global_ba(self.config.global_iterations, true)?;
+        }
+        let refined = self.graph.keyframes[index].camera_from_world;
+        Ok((Some(index), refined, iterations))
+    }
+
+    /// Edges of a new keyframe: to its `edge_radius` predecessors, and to other window
+    /// keyframes it sees with little flow, both directions, measured by the update operator.
+    fn connect(&mut self, new: usize) {
+        let start = self.graph.window_start;
+        let mut partners: Vec<(f64, usize)> = Vec::new();
+        for k in start..new {
+            if self.graph.keyframes[k].image.is_none() {
+                continue;
+            }
+            if new - k <= self.config.edge_radius {
+                partners.push((0.0, k));
+                continue;
+            }
+            let (a, b) = (&self.graph.keyframes[new], &self.graph.keyframes[k]);
+            if let Some(flow) = dba::mean_flow(&self.grid, &a.camera_from_world, &b.camera_from_world, &a.inverse_depth)
+                && flow < self.config.proximity_flow_px
+            {
+                partners.push((flow, k));
+            }
+        }
+        partners.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let budget = self.config.max_edges / 3;
+        for (_, k) in partners.into_iter().take(budget.max(2)) {
+            for (source, target) in [(new, k), (k, new)] {
+                if !self.graph.has_edge(source, target) {
+                    let (initial, targets) = self.measure(source, target);
+                    self.graph.add_edge(source, target, targets, initial);
+                }
+            }
+        }
+    }
+
+    /// Flow targets of `source → target` from the current estimate.
+    fn measure(&mut self, source: usize, target: usize) -> (Vec<[f32; 2]>, super::flow::FlowTargets) {
+        let (s, t) = (&self.graph.keyframes[source], &self.graph.keyframes[target]);
+        let initial = dba::reproject(&self.grid, &s.camera_from_world, &t.camera_from_world, &s.inverse_depth);
+        let mut targets = match (&s.image, &t.image) {
+            (Some(si), Some(ti)) => self.operator.update(si, ti, self.grid.width, self.grid.height, &initial),
+            _ => super::flow::FlowTargets { target_px: initial.clone(), weight: vec![[0.0; 2]; initial.len()] },
+        };
+        let scale = self.config.flow_weight_scale;
+        for w in &mut targets.weight {
+            *w = [w[0] * scale, w[1] * scale];
+        }
+        (initial, targets)
+    }
+
+    /// Re-measures edges whose prediction moved by more than `refresh_px` on average.
+    fn refresh_edges(&mut self) {
+        for e in 0..self.graph.active.len() {
+            let (source, target) = (self.graph.active[e].edge.source, self.graph.active[e].edge.target);
+            let (s, t) = (&self.graph.keyframes[source], &self.graph.keyframes[target]);
+            let now = dba::reproject(&self.grid, &s.camera_from_world, &t.camera_from_world, &s.inverse_depth);
+            let then = &self.graph.active[e].measured_from;
+            let (sum, count) = now.iter().zip(then).fold((0.0f32, 0usize), |(sum, n), (a, b)| {
+                let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+                if d.is_finite() { (sum + d, n + 1) } else { (sum, n) }
+            });
+            if count > 0 && sum / count as f32 > self.config.refresh_px {
+                let (initial, targets) = self.measure(source, target);
+                let active = &mut self.graph.active[e];
+                active.edge.target_px = targets.target_px;
+                active.edge.weight = targets.weight;
+                active.measured_from = initial;
+            }
+        }
+    }
+
+    /// Dense BA over the window; the oldest window keyframe holds the gauge.
+    fn local_ba(&mut self, iterations: u32) -> Result<u32, EngineError> {
+        if iterations == 0 {
+            return Ok(0);
+        }
+        let start = self.graph.window_start;
+        let mut done = 0;
+        // Flow is re-measured between halves, as DROID re-runs its update operator between BA calls.
+        for chunk in [iterations.div_ceil(2), iterations / 2] {
+            if chunk == 0 {
+                continue;
+            }
+            self.refresh_edges();
+            done += self.solve_range(start, chunk, true, false)?;
+        }
+        Ok(done)
+    }
+
+    /// Global BA over every keyframe with every kept edge.
+    fn global_ba(&mut self, iterations: u32, with_prior: bool) -> Result<u32, EngineError> {
+        if iterations == 0 || self.graph.len() < 2 {
+            return Ok(0);
+        }
+        self.solve_range(0, iterations, with_prior, true)
+    }
+
+    fn solve_range(
+        &mut self,
+        start: usize,
+        iterations: u32,
+        with_prior: bool,
+        all_edges: bool,
+    ) -> Result<u32, EngineError> {
+        let keyframes = &self.graph.keyframes[start..];
+        if keyframes.len() < 2 {
+            return Ok(0);
+        }
+        let mut poses: Vec<Isometry3<f64>> = keyframes.iter().map(|k| k.camera_from_world).collect();
+        let mut depths: Vec<Vec<f32>> = keyframes.iter().map(|k| k.inverse_depth.clone()).collect();
+        let priors: Vec<Option<DepthPrior>> = if with_prior {
+            keyframes.iter().map(|k| k.depth_prior.clone()).collect()
+        } else {
+            vec![None; keyframes.len()]
+        };
+        let source_edges =
+            if all_edges { self.graph.all_edges() } else { self.graph.active.iter().map(|e| e.edge.clone()).collect() };
+        let edges: Vec<dba::BaEdge> = source_edges
+            .into_iter()
+            .filter(|e| e.source >= start && e.target >= start)
+            .map(|mut e| {
+                e.source -= start;
+                e.target -= start;
+                e
+            })
+            .collect();
+        if edges.is_empty() {
+            return Ok(0);
+        }
+        let config = BaConfig {
+            iterations,
+            min_depth_m: if self.monocular { None } else { self.config.ba.min_depth_m },
+            ..self.config.ba.clone()
+        };
+        // Monocular BA has a scale gauge too: hold two poses until the window slides.
+        let fixed = if self.monocular && start == 0 { 2.min(poses.len() - 1) } else { 1 };
+        let mut problem = BaProblem {
+            camera: self.grid,
+            camera_from_world: &mut poses,
+            inverse_depth: &mut depths,
+            depth_prior: &priors,
+            edges: &edges,
+            fixed_poses: fixed,
+        };
+        let report = dba::solve(&mut problem, &config)?;
+        for ((keyframe, pose), depth) in self.graph.keyframes[start..].iter_mut().zip(poses).zip(depths) {
+            keyframe.camera_from_world = renormalized(pose);
+            keyframe.inverse_depth = depth;
+        }
+        Ok(report.iterations)
+    }
+
+    /// The final optimisation at session close: global BA with, then without, the depth prior.
+    pub fn finish(&mut self) -> Result<(), EngineError> {
+        let (with, without) = self.config.final_iterations;
+        self.global_ba(with, true)?;
+        self.global_ba(without, !self.config.final_without_prior)?;
+        Ok(())
+    }
+
+    /// `world_from_camera` of every frame under the current keyframe estimates: keyframes
+    /// directly; other frames through their reference keyframe, with the BA corrections of the
+    /// keyframes before and after them interpolated on SE(3) by time.
+    pub fn trajectory(&self) -> Vec<(f64, Isometry3<f64>, Option<usize>)> {
+        // World-frame correction of keyframe k since `at_tracking`: now · then⁻¹ (world from world).
+        let correction = |k: usize, then: &Isometry3<f64>| -> Isometry3<f64> {
+            self.graph.keyframes[k].camera_from_world.inverse() * *then
+        };
+        let mut next_keyframe: Vec<Option<usize>> = vec![None; self.frames.len()];
+        let mut upcoming = None;
+        for (i, frame) in self.frames.iter().enumerate().rev() {
+            next_keyframe[i] = upcoming;
+            if frame.keyframe.is_some() {
+                upcoming = Some(i);
+            }
+        }
+        self.frames
+            .iter()
+            .enumerate()
+            .map(|(i, frame)| {
+                if let Some(k) = frame.keyframe {
+                    return (
+                        frame.timestamp_s,
+                        renormalized(self.graph.keyframes[k].camera_from_world.inverse()),
+                        Some(k),
+                    );
+                }
+                let tracked = frame.reference_at_tracking.inverse() * frame.reference_from_camera;
+                let before = correction(frame.reference, &frame.reference_at_tracking);
+                let corrected = match next_keyframe[i].and_then(|n| self.frames[n].keyframe.map(|k| (n, k))) {
+                    Some((n, k)) if k != frame.reference => {
+                        let next = &self.frames[n];
+                        let after = correction(k, &next.reference_at_tracking);
+                        let t0 = self.frames[self.graph.keyframes[frame.reference].frame_index].timestamp_s;
+                        let span = next.timestamp_s - t0;
+                        let t = if span > 0.0 { ((frame.timestamp_s - t0) / span).clamp(0.0, 1.0) } else { 0.0 };
+                        se3::interpolate(&before, &after, t)
+                    }
+                    _ => before,
+                };
+                (frame.timestamp_s, renormalized(corrected * tracked), None)
+            })
+            .collect()
+    }
+}
+
+fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {
+    pose.rotation.renormalize();
+    pose
+}
+
+fn median_positive(values: &[f32]) -> Option<f32> {
+    let mut positive: Vec<f32> = values.iter().copied().filter(|v| *v > 0.0 && v.is_finite()).collect();
+    if positive.is_empty() {
+        return None;
+    }
+    let mid = positive.len() / 2;
+    positive.select_nth_unstable_by(mid, f32::total_cmp);
+    Some(positive[mid])
+}
+
+/// Inverse depth on the grid: the median of the valid depths in each 8×8 cell (0 where fewer
+/// than a quarter of the cell is measured).
+fn grid_inverse_depth(depth: &DepthImage, grid_width: usize, grid_height: usize, max_depth_m: f32) -> Vec<f32> {
+    let stride = depth.width as usize / grid_width;
+    let mut out = vec![0.0; grid_width * grid_height];
+    let mut cell = Vec::with_capacity(stride * stride);
+    for gy in 0..grid_height {
+        for gx in 0..grid_width {
+            cell.clear();
+            for y in gy * stride..(gy + 1) * stride {
+                for x in gx * stride..(gx + 1) * stride {
+                    let d = depth.at(x, y);
+                    if d > 0.1 && d < max_depth_m {
+                        cell.push(d);
+                    }
+                }
+            }
+            if cell.len() * 4 >= stride * stride {
+                let mid = cell.len() / 2;
+                cell.select_nth_unstable_by(mid, f32::total_cmp);
+                out[gy * grid_width + gx] = 1.0 / cell[mid];
+            }
+        }
+    }
+    out
+}
