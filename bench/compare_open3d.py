@@ -135,11 +135,11 @@ def read_calib(dataset: Path) -> tuple[float, float, float, float, list[float]]:
 # Scout
 
 
-def run_scout(scout: Path, dataset: Path, est: Path) -> tuple[float, float | None]:
+def run_scout(scout: Path, dataset: Path, est: Path, tracker: str) -> tuple[float, float | None]:
     """Runs `scout run`; returns (wall seconds, tracking ms/frame if printed)."""
     start = time.perf_counter()
     proc = subprocess.run(
-        [str(scout), "run", "--tum", str(dataset), "--out", str(est), "--quiet"],
+        [str(scout), "run", "--tum", str(dataset), "--out", str(est), "--quiet", "--tracker", tracker],
         capture_output=True,
         text=True,
     )
@@ -345,6 +345,9 @@ def main() -> None:
         "--synth", action="append", default=[], metavar="PRESET[:FRAMES]", help="generated sequence (repeatable)"
     )
     parser.add_argument("--out", type=Path, help="also write the markdown table here")
+    parser.add_argument(
+        "--tracker", choices=["odometry", "bundle"], default="odometry", help="Scout tracker (default odometry)"
+    )
     parser.add_argument("--work-dir", type=Path, help="where synthetic sequences and estimates go (default: a temp dir)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary work dir")
     parser.add_argument("--depth-trunc", type=float, default=5.0, help="Open3D depth truncation, metres (default 5)")
@@ -388,7 +391,7 @@ def main() -> None:
         stem = f"{index}_{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}"
         scout_est = work / f"{stem}.scout.txt"
         o3d_est = work / f"{stem}.open3d.txt"
-        scout_wall, scout_ms = run_scout(scout, dataset, scout_est)
+        scout_wall, scout_ms = run_scout(scout, dataset, scout_est, args.tracker)
         frames, o3d_ms, o3d_wall, failures = run_open3d(dataset, o3d_est, args.depth_trunc, args.o3d_init)
         result = Result(
             name=name,

@@ -24,6 +24,10 @@ use crate::EngineError;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::{DepthImage, RgbImage};
 
+/// Motion-only tracking measures flow a second time when its pose correction moves pixels by
+/// more than this (grid pixels).
+const REMEASURE_PX: f64 = 0.5;
+
 /// Tuning of the tracker; the defaults are the constants of DESIGN §4.4.
 #[derive(Debug, Clone)]
 pub struct BundleConfig {
@@ -67,6 +71,9 @@ pub struct BundleConfig {
     pub operator: ClassicalOperatorConfig,
     /// Depth beyond this range (metres) is not used as a prior.
     pub max_depth_m: f32,
+    /// Flow targets farther than this (grid pixels) from the current reprojection are
+    /// down-weighted (Huber).
+    pub huber_px: f32,
     /// Scale of flow confidences in the BA cost relative to the depth prior (DROID's BA kernel
     /// multiplies its confidences by 0.001, which is what makes μ = 0.05 a strong prior).
     pub flow_weight_scale: f32,
@@ -96,6 +103,7 @@ impl Default for BundleConfig {
             operator: ClassicalOperatorConfig::default(),
             max_depth_m: 6.0,
             flow_weight_scale: 0.001,
+            huber_px: 0.05,
         }
     }
 }
@@ -361,11 +369,25 @@ impl BundleTracker {
             };
             let report = dba::solve(&mut problem, &config)?;
             iterations += report.iterations;
+            let robust = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+            let mut problem = BaProblem {
+                camera: self.grid,
+                camera_from_world: &mut poses,
+                inverse_depth: &mut depths,
+                depth_prior: &[],
+                edges: &robust,
+                fixed_poses: fixed,
+            };
+            iterations += dba::solve(&mut problem, &config)?.iterations;
             let refined = renormalized(poses[fixed]);
-            let moved = se3::log(&(refined * pose.inverse())).norm();
+            // How far the refined pose moves the newest keyframe's pixels from where the flow
+            // was measured: the patch aligner converges from about a grid pixel off, so only a
+            // larger correction is worth a second measurement.
+            let newest = &self.graph.keyframes[newest - 1];
+            let moved_px = dba::mean_flow(&self.grid, &pose, &refined, &newest.inverse_depth).unwrap_or(f64::INFINITY);
             pose = refined;
             inlier_ratio = if total == 0 { 0.0 } else { confident as f64 / total as f64 };
-            if moved < 1e-3 {
+            if moved_px < REMEASURE_PX {
                 break;
             }
         }
@@ -540,6 +562,7 @@ impl BundleTracker {
                 e
             })
             .collect();
+        let edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
         if edges.is_empty() {
             return Ok(0);
         }
@@ -618,6 +641,48 @@ impl BundleTracker {
             })
             .collect()
     }
+}
+
+/// Huber reweighting of flow targets against the current reprojection: a target more than
+/// `threshold_px` (grid pixels) from where the estimate puts the pixel keeps weight
+/// `threshold / distance`, so the patch aligner's occasional wrong matches (and pixels that
+/// straddle depth edges) cannot pull the solution; DROID's learned confidence plays this role.
+fn huber_reweighted(edge: &dba::BaEdge, predicted: &[[f32; 2]], threshold_px: f32) -> dba::BaEdge {
+    let weight = edge
+        .weight
+        .iter()
+        .zip(&edge.target_px)
+        .zip(predicted)
+        .map(|((w, t), p)| {
+            let distance = (t[0] - p[0]).hypot(t[1] - p[1]);
+            if distance.is_finite() && distance > threshold_px {
+                let scale = threshold_px / distance;
+                [w[0] * scale, w[1] * scale]
+            } else if distance.is_finite() {
+                *w
+            } else {
+                [0.0, 0.0]
+            }
+        })
+        .collect();
+    dba::BaEdge { source: edge.source, target: edge.target, target_px: edge.target_px.clone(), weight }
+}
+
+/// Reweights every edge of a problem against the reprojection under the given estimate.
+fn reweight_edges(
+    camera: &PinholeCamera,
+    edges: &[dba::BaEdge],
+    poses: &[Isometry3<f64>],
+    depths: &[Vec<f32>],
+    threshold_px: f32,
+) -> Vec<dba::BaEdge> {
+    edges
+        .iter()
+        .map(|edge| {
+            let predicted = dba::reproject(camera, &poses[edge.source], &poses[edge.target], &depths[edge.source]);
+            huber_reweighted(edge, &predicted, threshold_px)
+        })
+        .collect()
 }
 
 fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {

@@ -1,0 +1,66 @@
+//! Long-run memory check: tracks a long generated sequence with the bundle-adjustment tracker,
+//! rendering each frame on demand, and prints the peak resident memory and the graph's size
+//! every `STEP` frames, so a flat curve after warm-up shows memory is bounded.
+//!
+//! `cargo run --release -p scout-slam --example long_run_memory -- [FRAMES] [PRESET]`
+
+use std::time::Instant;
+
+use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
+use scout_slam::io::TrajectoryEntry;
+use scout_slam::pipeline::{InputFrame, Pipeline, PipelineConfig, TrackerKind};
+use scout_slam::synth::{SynthConfig, Synthesizer};
+
+const STEP: usize = 250;
+
+fn rss_mb(field: &str) -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with(field)).map(str::to_owned))
+        .and_then(|l| l.split_whitespace().nth(1).and_then(|kb| kb.parse::<f64>().ok()))
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let frames: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(3000);
+    let preset = args.next().unwrap_or_else(|| "static_xyz".into());
+    let mut config = SynthConfig::preset(&preset).expect("known preset");
+    config.frames = frames;
+    let synth = Synthesizer::new(config).expect("valid scene");
+    let pipeline_config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+    let mut pipeline = Pipeline::new(synth.camera(), pipeline_config).expect("valid camera");
+    let mut truth = Vec::with_capacity(frames);
+    let started = Instant::now();
+    println!("frames | keyframes | RSS now (MB) | peak RSS (MB) | elapsed (s)");
+    for i in 0..frames {
+        let f = synth.frame(i);
+        truth.push(TrajectoryEntry { timestamp_s: f.timestamp_s, world_from_camera: f.world_from_camera });
+        pipeline
+            .process(InputFrame {
+                sequence: i as u64,
+                timestamp_s: f.timestamp_s,
+                color: f.color,
+                depth: Some(f.depth),
+            })
+            .expect("frame tracks");
+        if (i + 1) % STEP == 0 || i + 1 == frames {
+            println!(
+                "{} | {} | {:.0} | {:.0} | {:.0}",
+                i + 1,
+                pipeline.keyframe_count(),
+                rss_mb("VmRSS:"),
+                rss_mb("VmHWM:"),
+                started.elapsed().as_secs_f64()
+            );
+        }
+    }
+    pipeline.finish().expect("final optimisation");
+    let estimate: Vec<TrajectoryEntry> = pipeline
+        .trajectory()
+        .iter()
+        .map(|r| TrajectoryEntry { timestamp_s: r.timestamp_s, world_from_camera: r.world_from_camera })
+        .collect();
+    let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
+    println!("final: ATE {:.4} m over {} frames, peak RSS {:.0} MB", ate.rmse_m, ate.matched, rss_mb("VmHWM:"));
+}
