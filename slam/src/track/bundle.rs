@@ -367,7 +367,14 @@ impl BundleTracker {
                 edges: &edges,
                 fixed_poses: fixed,
             };
-            let report = dba::solve(&mut problem, &config)?;
+            // A numerical failure must not fail the frame: keep the prediction and go on.
+            let report = match dba::solve(&mut problem, &config) {
+                Ok(report) => report,
+                Err(error) => {
+                    tracing::warn!(%error, "motion-only BA failed; keeping the predicted pose");
+                    return Ok((pose, 0.0, iterations));
+                }
+            };
             iterations += report.iterations;
             let robust = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
             let mut problem = BaProblem {
@@ -378,7 +385,13 @@ impl BundleTracker {
                 edges: &robust,
                 fixed_poses: fixed,
             };
-            iterations += dba::solve(&mut problem, &config)?.iterations;
+            match dba::solve(&mut problem, &config) {
+                Ok(report) => iterations += report.iterations,
+                Err(error) => {
+                    tracing::warn!(%error, "robust motion-only BA failed; keeping the predicted pose");
+                    return Ok((pose, 0.0, iterations));
+                }
+            }
             let refined = renormalized(poses[fixed]);
             // How far the refined pose moves the newest keyframe's pixels from where the flow
             // was measured: the patch aligner converges from about a grid pixel off, so only a
@@ -581,7 +594,15 @@ impl BundleTracker {
             edges: &edges,
             fixed_poses: fixed,
         };
-        let report = dba::solve(&mut problem, &config)?;
+        // The estimate is written back only after a successful solve, so a failure leaves the
+        // graph as it was and tracking goes on.
+        let report = match dba::solve(&mut problem, &config) {
+            Ok(report) => report,
+            Err(error) => {
+                tracing::warn!(%error, start, "bundle adjustment failed; keeping the current estimate");
+                return Ok(0);
+            }
+        };
         for ((keyframe, pose), depth) in self.graph.keyframes[start..].iter_mut().zip(poses).zip(depths) {
             keyframe.camera_from_world = renormalized(pose);
             keyframe.inverse_depth = depth;
