@@ -14,6 +14,7 @@ use nalgebra::Isometry3;
 
 use crate::EngineError;
 use crate::geom::PinholeCamera;
+use crate::geom::se3::renormalized;
 use crate::image::{DepthImage, RgbImage};
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
@@ -309,15 +310,6 @@ impl Pipeline {
             [] => Isometry3::identity(),
         }
     }
-}
-
-/// nalgebra composes and inverts unit quaternions without renormalising, and the constant-velocity
-/// prediction feeds each pose back into the next, so rounding error in the norm would grow
-/// geometrically (about ×2.4 per frame) until rotations scale points. Renormalise every pose the
-/// pipeline keeps.
-fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {
-    pose.rotation.renormalize();
-    pose
 }
 
 #[cfg(test)]

@@ -40,6 +40,15 @@ pub fn exp(xi: &Vector6<f64>) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(translation), rotation)
 }
 
+/// The pose with its rotation quaternion renormalised. nalgebra composes and inverts unit
+/// quaternions without renormalising; where poses feed back into each other (a constant-velocity
+/// prediction, repeated BA updates) the norm error grows geometrically until rotations scale
+/// points, so every pose an estimator keeps goes through this.
+pub fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {
+    pose.rotation.renormalize();
+    pose
+}
+
 /// Logarithm map, the inverse of [`exp`] for rotation angles below π.
 pub fn log(pose: &Isometry3<f64>) -> Vector6<f64> {
     let omega = so3::log(&pose.rotation);

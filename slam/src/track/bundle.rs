@@ -21,6 +21,7 @@ use super::flow::{ClassicalOperator, ClassicalOperatorConfig, FlowImage, UpdateO
 use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{InputConfig, PreparedFrame, Preprocessor};
 use crate::EngineError;
+use crate::geom::se3::renormalized;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::{DepthImage, RgbImage};
 
@@ -704,11 +705,6 @@ fn reweight_edges(
             huber_reweighted(edge, &predicted, threshold_px)
         })
         .collect()
-}
-
-fn renormalized(mut pose: Isometry3<f64>) -> Isometry3<f64> {
-    pose.rotation.renormalize();
-    pose
 }
 
 fn median_positive(values: &[f32]) -> Option<f32> {
