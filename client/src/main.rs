@@ -139,11 +139,27 @@ impl CameraArgs {
     }
 }
 
+/// Where the server is and how to authenticate.
 #[derive(Debug, Args)]
-struct StreamArgs {
+struct ServerArgs {
     /// Server URL.
     #[arg(long, default_value = "http://127.0.0.1:50051", env = "SCOUT_SERVER")]
     server: String,
+    /// Bearer token when the server has auth enabled.
+    #[arg(long, env = "SCOUT_TOKEN")]
+    token: Option<String>,
+}
+
+impl ServerArgs {
+    async fn connect(&self) -> anyhow::Result<scout_client::connect::ScoutClient> {
+        connect(&self.server, self.token.as_deref()).await
+    }
+}
+
+#[derive(Debug, Args)]
+struct StreamArgs {
+    #[command(flatten)]
+    server: ServerArgs,
     /// Dataset folder in TUM layout (rgb.txt, depth.txt or associations.txt).
     #[arg(long)]
     tum: PathBuf,
@@ -156,9 +172,6 @@ struct StreamArgs {
     /// Pace frames at their recorded timestamps instead of as fast as the server takes them.
     #[arg(long)]
     realtime: bool,
-    /// Bearer token when the server has auth enabled.
-    #[arg(long, env = "SCOUT_TOKEN")]
-    token: Option<String>,
     #[command(flatten)]
     camera: CameraArgs,
     #[command(flatten)]
@@ -203,12 +216,8 @@ struct EvalArgs {
 
 #[derive(Debug, Args)]
 struct SessionsArgs {
-    /// Server URL.
-    #[arg(long, default_value = "http://127.0.0.1:50051", env = "SCOUT_SERVER")]
-    server: String,
-    /// Bearer token when the server has auth enabled.
-    #[arg(long, env = "SCOUT_TOKEN")]
-    token: Option<String>,
+    #[command(flatten)]
+    server: ServerArgs,
 }
 
 #[derive(Debug, Args)]
@@ -303,7 +312,7 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
     }
     let source: Arc<dyn FrameSource> =
         Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
-    let client = connect(&args.server, args.token.as_deref()).await?;
+    let client = args.server.connect().await?;
     let session_options = args.tracker.session_options();
     let stream_options =
         StreamOptions { realtime: args.realtime, send_depth: !args.tracker.mono, ..StreamOptions::default() };
@@ -391,7 +400,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 async fn sessions(args: SessionsArgs) -> anyhow::Result<()> {
-    let mut client = connect(&args.server, args.token.as_deref()).await?;
+    let mut client = args.server.connect().await?;
     let sessions = client
         .list_sessions(scout_proto::v1::ListSessionsRequest {})
         .await
@@ -399,7 +408,7 @@ async fn sessions(args: SessionsArgs) -> anyhow::Result<()> {
         .into_inner()
         .sessions;
     if sessions.is_empty() {
-        println!("no open sessions on {}", args.server);
+        println!("no open sessions on {}", args.server.server);
         return Ok(());
     }
     println!("{:<32}  {:<24}  {:>9}  {:>7}  {:>9}  {:>6}", "ID", "NAME", "SIZE", "FRAMES", "KEYFRAMES", "STREAM");
