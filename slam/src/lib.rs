@@ -11,6 +11,7 @@
 
 pub mod error;
 pub mod eval;
+pub mod features;
 pub mod geom;
 pub mod image;
 pub mod io;
