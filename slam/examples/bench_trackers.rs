@@ -3,7 +3,7 @@
 //! keyframe), keyframes, graph memory and the process's peak resident memory.
 //!
 //! `cargo run --release -p scout-slam --example bench_trackers -- [FRAMES] [PRESET...]`
-//! Frames are rendered before timing starts. Monocular runs use Sim(3) alignment.
+//! Frames are rendered before timing starts; `BENCH_CASES=RGB-D` or `BENCH_CASES=mono` picks cases. Monocular runs use Sim(3) alignment.
 
 use std::time::Instant;
 
@@ -70,6 +70,10 @@ fn main() {
     if presets.is_empty() {
         presets = ["static_xyz", "static_halfsphere", "static_rpy", "dynamic_walk"].map(String::from).to_vec();
     }
+    // `BENCH_CASES=RGB-D` (or `mono`) runs only the bundle cases whose name contains it.
+    let cases_wanted: Vec<String> = std::env::var("BENCH_CASES")
+        .map(|v| v.split(',').map(str::to_owned).collect())
+        .unwrap_or_else(|_| vec![String::new()]);
     println!(
         "machine: {} logical cores; {frames} frames per sequence",
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -104,6 +108,9 @@ fn main() {
             ),
         ];
         for (name, config) in cases {
+            if config.is_some() && !cases_wanted.iter().any(|w| name.contains(w.as_str())) {
+                continue;
+            }
             let outcome = match config {
                 None => Outcome { ..baseline_copy(&baseline) },
                 Some(config) => run(&inputs, &truth, &synth, config),

@@ -16,13 +16,16 @@
 
 use nalgebra::Isometry3;
 
+use super::consistency::{ConsistencyConfig, PriorView, consistency_mask};
 use super::dba::{self, BaConfig, BaProblem, DepthPrior};
 use super::flow::{ClassicalOperator, ClassicalOperatorConfig, FlowImage, UpdateOperator};
 use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{InputConfig, PreparedFrame, Preprocessor};
+use super::odometry::{DirectOdometry, OdometryConfig};
 use crate::EngineError;
 use crate::geom::se3::renormalized;
 use crate::geom::{PinholeCamera, se3};
+use crate::image::pyramid::{RgbdPyramid, clean_depth};
 use crate::image::{DepthImage, RgbImage};
 
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
@@ -54,6 +57,12 @@ pub struct BundleConfig {
     pub global_every: usize,
     /// Iterations of the periodic global BA.
     pub global_iterations: u32,
+    /// Keyframes a global BA optimises at once, at most: the periodic one takes the newest this
+    /// many (the oldest of them holds the gauge, older ones stay put); the final one sweeps the
+    /// whole graph in half-overlapping spans of this size. The solver's memory grows with the
+    /// keyframes and edges it holds (about 150 KB per edge at the 48×64 grid, plus the dense
+    /// 6K × 6K pose system), so this bounds the peak on long sessions. 0: no bound.
+    pub global_window: usize,
     /// Iterations of the final global BA: with the depth prior, then (if `final_without_prior`) without.
     pub final_iterations: (u32, u32),
     /// Drop the depth prior in the second final stage (DESIGN: "depth prior off at the end").
@@ -78,6 +87,38 @@ pub struct BundleConfig {
     /// Scale of flow confidences in the BA cost relative to the depth prior (DROID's BA kernel
     /// multiplies its confidences by 0.001, which is what makes μ = 0.05 a strong prior).
     pub flow_weight_scale: f32,
+    /// RGB-D: after motion-only BA, refine each frame's pose against the newest keyframe by dense
+    /// photometric + depth alignment at the processing size (WildGS-SLAM's photometric pose
+    /// refinement of non-keyframes). The 1/8-grid flow decides where the frame is; the full
+    /// resolution decides the last millimetres.
+    pub photometric_refinement: Option<PhotometricRefinement>,
+    /// The multi-view depth-consistency mask `M_i` of the depth prior; `None` uses every prior pixel.
+    pub consistency: Option<ConsistencyConfig>,
+}
+
+/// Settings of the dense pose refinement (see [`BundleConfig::photometric_refinement`]).
+#[derive(Debug, Clone)]
+pub struct PhotometricRefinement {
+    /// The dense aligner's tuning (its keyframe policy is not used: keyframes are the graph's).
+    pub odometry: OdometryConfig,
+    /// The refined pose is kept only if the aligner's inlier ratio is at least this.
+    pub min_inlier_ratio: f64,
+    /// ... and it moved the motion-only BA pose by less than this (metres); a larger move means
+    /// one of the two diverged, and the flow-based estimate is the safer one.
+    pub max_correction_m: f64,
+    /// ... and by less than this rotation (radians).
+    pub max_correction_rad: f64,
+}
+
+impl Default for PhotometricRefinement {
+    fn default() -> Self {
+        Self {
+            odometry: OdometryConfig { pyramid_levels: 3, ..OdometryConfig::default() },
+            min_inlier_ratio: 0.5,
+            max_correction_m: 0.03,
+            max_correction_rad: 0.03,
+        }
+    }
 }
 
 impl Default for BundleConfig {
@@ -94,6 +135,7 @@ impl Default for BundleConfig {
             local_iterations: (8, 4),
             global_every: 20,
             global_iterations: 2,
+            global_window: 100,
             final_iterations: (7, 12),
             final_without_prior: true,
             motion_sources: 2,
@@ -105,6 +147,8 @@ impl Default for BundleConfig {
             max_depth_m: 6.0,
             flow_weight_scale: 0.001,
             huber_px: 0.05,
+            photometric_refinement: None,
+            consistency: Some(ConsistencyConfig::default()),
         }
     }
 }
@@ -153,6 +197,8 @@ pub struct BundleTracker {
     frames_since_keyframe: usize,
     keyframes_since_global: usize,
     monocular: bool,
+    /// The dense aligner of the photometric refinement, holding the newest keyframe (RGB-D only).
+    refiner: Option<DirectOdometry>,
 }
 
 impl BundleTracker {
@@ -161,7 +207,12 @@ impl BundleTracker {
         let prep = Preprocessor::new(camera, config.input)?;
         let grid = prep.grid_camera();
         let operator = Box::new(ClassicalOperator::new(config.operator));
+        let refiner = match (&config.photometric_refinement, monocular) {
+            (Some(refinement), false) => Some(DirectOdometry::new(refinement.odometry.clone())?),
+            _ => None,
+        };
         Ok(Self {
+            refiner,
             config,
             prep,
             grid,
@@ -205,11 +256,16 @@ impl BundleTracker {
         let depth = if self.monocular { None } else { depth };
         let prepared = self.prep.prepare(color, depth)?;
         let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
+        let dense = self.dense_pyramid(&prepared)?;
         if self.graph.is_empty() {
+            if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
+                refiner.set_keyframe(pyramid);
+            }
             return Ok(self.first_keyframe(timestamp_s, &prepared, image));
         }
         let predicted = self.predict();
         let (camera_from_world, inlier_ratio, motion_iterations) = self.track_motion(&image, predicted)?;
+        let (camera_from_world, camera_from_reference) = self.refine(dense.as_ref(), camera_from_world);
         let last = self.graph.len() - 1;
         let last_keyframe = &self.graph.keyframes[last];
         let mean_flow_px = dba::mean_flow(
@@ -232,6 +288,12 @@ impl BundleTracker {
             if kept.is_some() {
                 keyframe = kept;
                 self.frames_since_keyframe = 0;
+                if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
+                    match camera_from_reference {
+                        Some(tracked) => refiner.set_keyframe_tracked(pyramid, &tracked),
+                        None => refiner.set_keyframe(pyramid),
+                    }
+                }
             }
         }
         let reference = keyframe.unwrap_or(self.graph.len() - 1);
@@ -255,7 +317,7 @@ impl BundleTracker {
     }
 
     fn first_keyframe(&mut self, timestamp_s: f64, prepared: &PreparedFrame, image: FlowImage) -> BundleResult {
-        let (inverse_depth, depth_prior) = self.initial_depth(prepared, None);
+        let (inverse_depth, depth_prior) = self.initial_depth(prepared, None, &Isometry3::identity());
         self.graph.keyframes.push(KeyframeNode {
             frame_index: self.frames.len(),
             timestamp_s,
@@ -264,6 +326,7 @@ impl BundleTracker {
             depth_prior,
             image: Some(image),
             forced: true,
+            features: None,
         });
         self.frames.push(FrameRecord {
             timestamp_s,
@@ -283,6 +346,48 @@ impl BundleTracker {
         }
     }
 
+    /// The frame as the dense aligner needs it, when the photometric refinement is on and the
+    /// frame has depth.
+    fn dense_pyramid(&self, prepared: &PreparedFrame) -> Result<Option<RgbdPyramid>, EngineError> {
+        let (Some(refinement), Some(depth), Some(_)) =
+            (&self.config.photometric_refinement, &prepared.depth, &self.refiner)
+        else {
+            return Ok(None);
+        };
+        let o = &refinement.odometry;
+        let depth = clean_depth(depth, o.min_depth_m as f32, o.max_depth_m as f32);
+        RgbdPyramid::new(&self.prep.processing_camera(), prepared.gray.clone(), depth, o.pyramid_levels).map(Some)
+    }
+
+    /// Dense refinement of a motion-only BA pose against the newest keyframe. Returns the pose to
+    /// use and, when the aligner ran, its `camera_from_keyframe` (for the next keyframe's
+    /// static-pixel check).
+    fn refine(
+        &mut self,
+        dense: Option<&RgbdPyramid>,
+        camera_from_world: Isometry3<f64>,
+    ) -> (Isometry3<f64>, Option<Isometry3<f64>>) {
+        let (Some(refiner), Some(pyramid), Some(refinement), Some(newest)) =
+            (&mut self.refiner, dense, &self.config.photometric_refinement, self.graph.keyframes.last())
+        else {
+            return (camera_from_world, None);
+        };
+        let keyframe_pose = newest.camera_from_world;
+        let initial = camera_from_world * keyframe_pose.inverse();
+        let Ok(tracked) = refiner.track(pyramid, &initial) else {
+            return (camera_from_world, None);
+        };
+        let correction = tracked.camera_from_keyframe * initial.inverse();
+        let accepted = tracked.inlier_ratio >= refinement.min_inlier_ratio
+            && correction.translation.vector.norm() < refinement.max_correction_m
+            && correction.rotation.angle() < refinement.max_correction_rad;
+        if accepted {
+            (renormalized(tracked.camera_from_keyframe * keyframe_pose), Some(tracked.camera_from_keyframe))
+        } else {
+            (camera_from_world, Some(initial))
+        }
+    }
+
     /// Constant-velocity prediction of the new frame's `camera_from_world`.
     fn predict(&self) -> Isometry3<f64> {
         match self.last_poses {
@@ -292,21 +397,26 @@ impl BundleTracker {
         }
     }
 
-    /// Grid inverse depth and prior of a new keyframe: from depth where measured (RGB-D), else
-    /// the median of the reference's inverse depth (monocular, or holes).
+    /// Grid inverse depth and prior of a new keyframe at `camera_from_world`: from depth where
+    /// measured (RGB-D); elsewhere (monocular, or holes) the reference keyframe's inverse depth
+    /// moved into the new view, and where that sees nothing, its median.
     fn initial_depth(
         &self,
         prepared: &PreparedFrame,
         reference: Option<&KeyframeNode>,
+        camera_from_world: &Isometry3<f64>,
     ) -> (Vec<f32>, Option<DepthPrior>) {
         let (gw, gh) = (self.grid.width as usize, self.grid.height as usize);
         let fallback = reference.and_then(|k| median_positive(&k.inverse_depth)).unwrap_or(1.0);
+        let warped = reference
+            .map(|k| warp_inverse_depth(&self.grid, &k.camera_from_world, &k.inverse_depth, camera_from_world));
+        let guess = |i: usize, fill: f32| warped.as_ref().map_or(fill, |w| if w[i] > 0.0 { w[i] } else { fill });
         let Some(depth) = &prepared.depth else {
-            return (vec![fallback; gw * gh], None);
+            return ((0..gw * gh).map(|i| guess(i, fallback)).collect(), None);
         };
         let prior = grid_inverse_depth(depth, gw, gh, self.config.max_depth_m);
         let fill = median_positive(&prior).unwrap_or(fallback);
-        let inverse_depth = prior.iter().map(|&d| if d > 0.0 { d } else { fill }).collect();
+        let inverse_depth = prior.iter().enumerate().map(|(i, &d)| if d > 0.0 { d } else { guess(i, fill) }).collect();
         let weight = prior.iter().map(|&d| if d > 0.0 { 1.0 } else { 0.0 }).collect();
         (inverse_depth, Some(DepthPrior { inverse_depth: prior, weight }))
     }
@@ -419,7 +529,8 @@ impl BundleTracker {
         forced: bool,
     ) -> Result<(Option<usize>, Isometry3<f64>, u32), EngineError> {
         let previous = self.graph.len() - 1;
-        let (inverse_depth, depth_prior) = self.initial_depth(prepared, self.graph.keyframes.last());
+        let (inverse_depth, depth_prior) =
+            self.initial_depth(prepared, self.graph.keyframes.last(), &camera_from_world);
         let index = self.graph.len();
         self.graph.keyframes.push(KeyframeNode {
             frame_index: self.frames.len(),
@@ -429,7 +540,9 @@ impl BundleTracker {
             depth_prior,
             image: Some(image),
             forced,
+            features: None,
         });
+        self.mask_prior(index);
         self.connect(index);
         let mut iterations = self.local_ba(self.config.local_iterations.0)?;
         if !forced {
@@ -451,6 +564,36 @@ impl BundleTracker {
         }
         let refined = self.graph.keyframes[index].camera_from_world;
         Ok((Some(index), refined, iterations))
+    }
+
+    /// Applies the depth-consistency mask `M_i` to a new keyframe's prior, against the newest
+    /// earlier keyframes that have one.
+    fn mask_prior(&mut self, index: usize) {
+        let Some(config) = self.config.consistency else { return };
+        let Some(prior) = &self.graph.keyframes[index].depth_prior else { return };
+        fn view(k: &KeyframeNode) -> Option<PriorView<'_>> {
+            k.depth_prior.as_ref().map(|p| PriorView {
+                camera_from_world: &k.camera_from_world,
+                prior_inverse_depth: &p.inverse_depth,
+                features: k.features.as_ref(),
+            })
+        }
+        let neighbours: Vec<PriorView<'_>> =
+            self.graph.keyframes[..index].iter().rev().filter_map(view).take(config.neighbours).collect();
+        if neighbours.is_empty() {
+            return;
+        }
+        let keyframe = &self.graph.keyframes[index];
+        let own = PriorView {
+            camera_from_world: &keyframe.camera_from_world,
+            prior_inverse_depth: &prior.inverse_depth,
+            features: keyframe.features.as_ref(),
+        };
+        let (keep, stats) = consistency_mask(&self.grid, &own, &neighbours, &config);
+        tracing::debug!(keyframe = index, dropped = stats.dropped, of = stats.prior_pixels, "depth-consistency mask");
+        if let Some(prior) = &mut self.graph.keyframes[index].depth_prior {
+            prior.weight.iter_mut().zip(keep).filter(|(_, k)| !k).for_each(|(w, _)| *w = 0.0);
+        }
     }
 
     /// Edges of a new keyframe: to its `edge_radius` predecessors, and to other window
@@ -539,12 +682,40 @@ impl BundleTracker {
         Ok(done)
     }
 
-    /// Global BA over every keyframe with every kept edge.
+    /// Periodic global BA: the newest [`BundleConfig::global_window`] keyframes with every kept
+    /// edge between them.
     fn global_ba(&mut self, iterations: u32, with_prior: bool) -> Result<u32, EngineError> {
         if iterations == 0 || self.graph.len() < 2 {
             return Ok(0);
         }
-        self.solve_range(0, iterations, with_prior, true)
+        let span = self.global_span();
+        self.solve_range(self.graph.len().saturating_sub(span), iterations, with_prior, true)
+    }
+
+    /// Final global BA: spans of [`BundleConfig::global_window`] keyframes, oldest first, each
+    /// overlapping the previous by half and anchored on its refined keyframes.
+    fn sweep_ba(&mut self, iterations: u32, with_prior: bool) -> Result<u32, EngineError> {
+        let count = self.graph.len();
+        if iterations == 0 || count < 2 {
+            return Ok(0);
+        }
+        let span = self.global_span();
+        let mut done = 0;
+        let mut start = 0;
+        loop {
+            let end = (start + span).min(count);
+            // Two anchors fix a monocular span's scale to its already-refined predecessor's.
+            let fixed = if self.monocular { 2 } else { 1 };
+            done += self.solve_slice(start, end, fixed, iterations, with_prior, true)?;
+            if end == count {
+                return Ok(done);
+            }
+            start += (span / 2).max(1);
+        }
+    }
+
+    fn global_span(&self) -> usize {
+        if self.config.global_window == 0 { usize::MAX } else { self.config.global_window.max(2) }
     }
 
     fn solve_range(
@@ -554,7 +725,23 @@ impl BundleTracker {
         with_prior: bool,
         all_edges: bool,
     ) -> Result<u32, EngineError> {
-        let keyframes = &self.graph.keyframes[start..];
+        // Monocular BA has a scale gauge too: hold two poses until the window slides.
+        let fixed = if self.monocular && start == 0 { 2 } else { 1 };
+        self.solve_slice(start, self.graph.len(), fixed, iterations, with_prior, all_edges)
+    }
+
+    /// Dense BA over keyframes `start..end` and the edges between them; the first `fixed` of
+    /// them hold the gauge.
+    fn solve_slice(
+        &mut self,
+        start: usize,
+        end: usize,
+        fixed: usize,
+        iterations: u32,
+        with_prior: bool,
+        all_edges: bool,
+    ) -> Result<u32, EngineError> {
+        let keyframes = &self.graph.keyframes[start..end];
         if keyframes.len() < 2 {
             return Ok(0);
         }
@@ -569,7 +756,7 @@ impl BundleTracker {
             if all_edges { self.graph.all_edges() } else { self.graph.active.iter().map(|e| e.edge.clone()).collect() };
         let edges: Vec<dba::BaEdge> = source_edges
             .into_iter()
-            .filter(|e| e.source >= start && e.target >= start)
+            .filter(|e| (start..end).contains(&e.source) && (start..end).contains(&e.target))
             .map(|mut e| {
                 e.source -= start;
                 e.target -= start;
@@ -585,8 +772,7 @@ impl BundleTracker {
             min_depth_m: if self.monocular { None } else { self.config.ba.min_depth_m },
             ..self.config.ba.clone()
         };
-        // Monocular BA has a scale gauge too: hold two poses until the window slides.
-        let fixed = if self.monocular && start == 0 { 2.min(poses.len() - 1) } else { 1 };
+        let fixed = fixed.clamp(1, poses.len() - 1);
         let mut problem = BaProblem {
             camera: self.grid,
             camera_from_world: &mut poses,
@@ -604,7 +790,7 @@ impl BundleTracker {
                 return Ok(0);
             }
         };
-        for ((keyframe, pose), depth) in self.graph.keyframes[start..].iter_mut().zip(poses).zip(depths) {
+        for ((keyframe, pose), depth) in self.graph.keyframes[start..end].iter_mut().zip(poses).zip(depths) {
             keyframe.camera_from_world = renormalized(pose);
             keyframe.inverse_depth = depth;
         }
@@ -614,8 +800,8 @@ impl BundleTracker {
     /// The final optimisation at session close: global BA with, then without, the depth prior.
     pub fn finish(&mut self) -> Result<(), EngineError> {
         let (with, without) = self.config.final_iterations;
-        self.global_ba(with, true)?;
-        self.global_ba(without, !self.config.final_without_prior)?;
+        self.sweep_ba(with, true)?;
+        self.sweep_ba(without, !self.config.final_without_prior)?;
         Ok(())
     }
 
@@ -705,6 +891,36 @@ fn reweight_edges(
             huber_reweighted(edge, &predicted, threshold_px)
         })
         .collect()
+}
+
+/// `source`'s inverse depth seen from `camera_from_world`: each grid pixel lifted, moved and
+/// splatted to its nearest cell, the nearest surface winning; 0 where nothing lands.
+fn warp_inverse_depth(
+    grid: &PinholeCamera,
+    source_from_world: &Isometry3<f64>,
+    source_inverse_depth: &[f32],
+    camera_from_world: &Isometry3<f64>,
+) -> Vec<f32> {
+    let (width, height) = (grid.width as usize, grid.height as usize);
+    let camera_from_source = camera_from_world * source_from_world.inverse();
+    let mut out = vec![0.0f32; width * height];
+    for v in 0..height {
+        for u in 0..width {
+            let d = source_inverse_depth[v * width + u];
+            if !(d.is_finite() && d > 0.0) {
+                continue;
+            }
+            let point = camera_from_source * grid.unproject(u as f64, v as f64, 1.0 / f64::from(d));
+            let Some(pixel) = grid.project(&point) else { continue };
+            let (x, y) = (pixel.x.round(), pixel.y.round());
+            if x < 0.0 || y < 0.0 || x >= width as f64 || y >= height as f64 {
+                continue;
+            }
+            let cell = &mut out[y as usize * width + x as usize];
+            *cell = cell.max((1.0 / point.z) as f32);
+        }
+    }
+    out
 }
 
 fn median_positive(values: &[f32]) -> Option<f32> {

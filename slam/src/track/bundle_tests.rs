@@ -17,10 +17,14 @@ fn config(reduced: bool) -> BundleConfig {
 }
 
 fn run(preset: &str, frames: usize, monocular: bool, reduced: bool) -> (f64, f64, usize) {
+    run_with(preset, frames, monocular, config(reduced))
+}
+
+fn run_with(preset: &str, frames: usize, monocular: bool, config: BundleConfig) -> (f64, f64, usize) {
     let mut synth_config = SynthConfig::preset(preset).unwrap();
     synth_config.frames = frames;
     let synth = Synthesizer::new(synth_config).unwrap();
-    let mut tracker = BundleTracker::new(&synth.camera(), config(reduced), monocular).unwrap();
+    let mut tracker = BundleTracker::new(&synth.camera(), config, monocular).unwrap();
     let mut truth = Vec::new();
     for i in 0..frames {
         let frame = synth.frame(i);
@@ -52,5 +56,30 @@ fn rgbd_static_sequence_is_tracked_to_a_centimetre() {
 #[test]
 fn monocular_static_sequence_is_tracked_up_to_scale() {
     let (_, final_ate, _) = run("static_xyz", 40, true, true);
+    assert!(final_ate < 0.03, "Sim(3) ATE {final_ate:.4} m");
+}
+
+#[test]
+fn a_bounded_global_window_sweeps_the_whole_graph() {
+    // Spans of 3 keyframes: the periodic global BA covers only the newest three, and the final
+    // one sweeps the graph in overlapping spans; accuracy must not suffer on a static scene.
+    let config = BundleConfig { global_window: 3, global_every: 2, ..config(true) };
+    let (online, final_ate, keyframes) = run_with("static_xyz", 40, false, config);
+    assert!(keyframes > 3, "{keyframes} keyframes: more than one span");
+    assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
+}
+
+#[test]
+fn photometric_refinement_tracks_an_rgbd_sequence() {
+    let config = BundleConfig { photometric_refinement: Some(Default::default()), ..config(true) };
+    let (online, final_ate, _) = run_with("static_xyz", 40, false, config);
+    assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
+}
+
+#[test]
+fn monocular_halfsphere_keeps_its_scale_from_warped_depth() {
+    // The camera orbits the scene: a new keyframe's depth initialised from the previous one's
+    // (moved into its view) keeps the scale consistent along the orbit.
+    let (_, final_ate, _) = run("static_halfsphere", 60, true, true);
     assert!(final_ate < 0.03, "Sim(3) ATE {final_ate:.4} m");
 }

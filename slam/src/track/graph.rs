@@ -10,6 +10,7 @@ use nalgebra::Isometry3;
 
 use super::dba::{BaEdge, DepthPrior};
 use super::flow::{FlowImage, FlowTargets};
+use crate::features::FeatureMap;
 
 /// One keyframe.
 pub struct KeyframeNode {
@@ -27,6 +28,9 @@ pub struct KeyframeNode {
     pub image: Option<FlowImage>,
     /// Made because the frame limit was reached rather than by motion; never removed as redundant.
     pub forced: bool,
+    /// L2-normalised features at the grid resolution, when a feature extractor runs (for the
+    /// depth-consistency mask and the tracking adapter); dropped with the image.
+    pub features: Option<FeatureMap>,
 }
 
 /// An edge whose targets are kept for global BA after one of its keyframes left the window.

@@ -47,6 +47,9 @@ pub struct ClassicalOperatorConfig {
     /// of the translation covariance's diagonal (so an edge-like patch is confident across the
     /// edge and not along it).
     pub texture_scale: f32,
+    /// Threads one update spreads its grid rows over (the cells are independent); 1 measures
+    /// on the caller's thread only.
+    pub threads: usize,
 }
 
 impl Default for ClassicalOperatorConfig {
@@ -67,6 +70,7 @@ impl Default for ClassicalOperatorConfig {
             // 8-bit quantisation and sensor noise dominate the gradient.
             min_eigenvalue: 1e-5,
             texture_scale: 1e-4,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()).min(4),
         }
     }
 }
@@ -123,6 +127,8 @@ pub struct ClassicalOperator {
     forward: Template,
     backward: Template,
     stats: OperatorStats,
+    /// Operators with their own scratch for the other threads of an update.
+    helpers: Vec<ClassicalOperator>,
 }
 
 impl ClassicalOperator {
@@ -141,6 +147,7 @@ impl ClassicalOperator {
             forward: Template::new(side, config.levels),
             backward: Template::new(side, config.levels),
             stats: OperatorStats::default(),
+            helpers: Vec::new(),
         }
     }
 
@@ -223,24 +230,22 @@ impl ClassicalOperator {
     }
 }
 
-impl UpdateOperator for ClassicalOperator {
-    fn update(
+impl ClassicalOperator {
+    /// Measures the cells of grid rows `rows`, appending to `out`.
+    fn measure_rows(
         &mut self,
         source: &FlowImage,
         target: &FlowImage,
+        levels: usize,
         grid_width: u32,
-        grid_height: u32,
+        rows: std::ops::Range<u32>,
         initial: &[[f32; 2]],
-    ) -> FlowTargets {
-        let cells = grid_width as usize * grid_height as usize;
-        if initial.len() != cells {
-            tracing::warn!(expected = cells, got = initial.len(), "flow initial prediction has the wrong size");
-        }
-        let levels = self.config.levels.min(source.level_count()).min(target.level_count());
-        let mut stats = OperatorStats { cells, ..Default::default() };
-        let mut out = FlowTargets { target_px: Vec::with_capacity(cells), weight: Vec::with_capacity(cells) };
-        for v in 0..grid_height {
+        out: &mut FlowTargets,
+    ) -> OperatorStats {
+        let mut stats = OperatorStats::default();
+        for v in rows {
             for u in 0..grid_width {
+                stats.cells += 1;
                 let index = v as usize * grid_width as usize + u as usize;
                 let prediction = initial.get(index).copied().unwrap_or([f32::NAN; 2]);
                 if !(prediction[0].is_finite() && prediction[1].is_finite()) {
@@ -269,6 +274,85 @@ impl UpdateOperator for ClassicalOperator {
                         out.weight.push([0.0; 2]);
                     }
                 }
+            }
+        }
+        stats
+    }
+}
+
+impl OperatorStats {
+    fn add(&mut self, other: &OperatorStats) {
+        self.cells += other.cells;
+        self.accepted += other.accepted;
+        self.no_prediction += other.no_prediction;
+        self.outside += other.outside;
+        self.textureless += other.textureless;
+        self.diverged += other.diverged;
+        self.residual += other.residual;
+        self.forward_backward += other.forward_backward;
+    }
+}
+
+impl UpdateOperator for ClassicalOperator {
+    fn update(
+        &mut self,
+        source: &FlowImage,
+        target: &FlowImage,
+        grid_width: u32,
+        grid_height: u32,
+        initial: &[[f32; 2]],
+    ) -> FlowTargets {
+        let cells = grid_width as usize * grid_height as usize;
+        if initial.len() != cells {
+            tracing::warn!(expected = cells, got = initial.len(), "flow initial prediction has the wrong size");
+        }
+        let levels = self.config.levels.min(source.level_count()).min(target.level_count());
+        let threads = self.config.threads.clamp(1, grid_height.max(1) as usize);
+        let mut out = FlowTargets { target_px: Vec::with_capacity(cells), weight: Vec::with_capacity(cells) };
+        if threads == 1 {
+            self.stats = self.measure_rows(source, target, levels, grid_width, 0..grid_height, initial, &mut out);
+            return out;
+        }
+        if self.helpers.len() != threads - 1 {
+            let mut template = self.clone();
+            template.helpers.clear();
+            self.helpers = vec![template; threads - 1];
+        }
+        // Contiguous row bands, one per thread, concatenated in order afterwards.
+        let band = grid_height.div_ceil(threads as u32);
+        let bands: Vec<std::ops::Range<u32>> =
+            (0..threads as u32).map(|t| (t * band).min(grid_height)..((t + 1) * band).min(grid_height)).collect();
+        let mut helpers = std::mem::take(&mut self.helpers);
+        let (mut stats, rest) = std::thread::scope(|scope| {
+            let handles: Vec<_> = helpers
+                .iter_mut()
+                .zip(&bands[1..])
+                .map(|(helper, rows)| {
+                    let rows = rows.clone();
+                    scope.spawn(move || {
+                        let mut part = FlowTargets {
+                            target_px: Vec::with_capacity(rows.len() * grid_width as usize),
+                            weight: Vec::with_capacity(rows.len() * grid_width as usize),
+                        };
+                        let stats = helper.measure_rows(source, target, levels, grid_width, rows, initial, &mut part);
+                        (stats, part)
+                    })
+                })
+                .collect();
+            let stats = self.measure_rows(source, target, levels, grid_width, bands[0].clone(), initial, &mut out);
+            let rest: Vec<_> = handles.into_iter().map(|h| h.join()).collect();
+            (stats, rest)
+        });
+        self.helpers = helpers;
+        for part in rest {
+            match part {
+                Ok((part_stats, part)) => {
+                    stats.add(&part_stats);
+                    out.target_px.extend(part.target_px);
+                    out.weight.extend(part.weight);
+                }
+                // A panicking helper is a bug; re-raise it on the caller's thread.
+                Err(panic) => std::panic::resume_unwind(panic),
             }
         }
         self.stats = stats;

@@ -434,3 +434,14 @@ fn timing_one_edge_at_processing_resolution() {
 fn thread_cpu_ns() -> Option<u64> {
     std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
 }
+
+#[test]
+fn threads_split_the_grid_without_changing_any_cell() {
+    let edge = homography_edge(1.5);
+    let one = run_edge(&edge, ClassicalOperatorConfig { threads: 1, ..ClassicalOperatorConfig::default() });
+    for threads in [2, 3, 7] {
+        let many = run_edge(&edge, ClassicalOperatorConfig { threads, ..ClassicalOperatorConfig::default() });
+        assert_eq!(many.targets, one.targets, "{threads} threads");
+        assert_eq!(many.stats, one.stats, "{threads} threads");
+    }
+}
