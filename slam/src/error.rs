@@ -28,6 +28,11 @@ pub enum EngineError {
     /// A numerical routine failed (singular system, no convergence) in a way the caller should see.
     #[error("numerical failure: {0}")]
     Numerical(String),
+    /// A learned model (an ONNX network or the runtime that runs it) could not be loaded or run:
+    /// missing or corrupt file, inputs/outputs other than the documented contract, no ONNX Runtime
+    /// library. The message names the file and what to change.
+    #[error("model error: {0}")]
+    Model(String),
 }
 
 impl EngineError {

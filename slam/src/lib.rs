@@ -15,6 +15,7 @@ pub mod features;
 pub mod geom;
 pub mod image;
 pub mod io;
+pub mod onnx;
 pub mod pipeline;
 pub mod synth;
 pub mod track;
