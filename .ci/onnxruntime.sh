@@ -23,11 +23,21 @@ EOF
 }
 
 library=""
-if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c "import onnxruntime, sys; sys.exit(onnxruntime.__version__ != '$version')" 2>/dev/null; then
+installed_version() {
+  "$venv/bin/python" -c "import onnxruntime; print(onnxruntime.__version__)" 2>/dev/null || true
+}
+if [ -x "$venv/bin/python" ] && [ "$(installed_version)" = "$version" ]; then
   library="$(find_library)"
 fi
 if [ -z "$library" ]; then
   echo "== installing onnxruntime==$version into $venv" >&2
+  # A bare CI image may have no Python: install Debian's when we can (root with apt-get).
+  if ! "$python" -c "import venv, ensurepip" 2>/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "== installing python3-venv" >&2
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3 python3-venv >&2
+    python=python3
+  fi
   # Debian's python3 needs python3-venv for `-m venv`; say so instead of failing obscurely.
   if ! "$python" -m venv "$venv" >&2; then
     echo "error: '$python -m venv' failed; install python3-venv (apt-get install python3-venv)" >&2

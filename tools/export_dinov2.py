@@ -66,8 +66,7 @@ def load_backbone(args) -> torch.nn.Module:
         cleaned = {}
         for name, value in state.items():
             for prefix in prefixes:
-                if name.startswith(prefix):
-                    name = name[len(prefix) :]
+                name = name.removeprefix(prefix)
             cleaned[name] = value
         # As strict as `strict=True` (a checkpoint for another architecture must stop the export),
         # but with a message that says what is wrong.
@@ -125,12 +124,12 @@ class PatchTokens(torch.nn.Module):
 
 
 def export(wrapper, args, sample):
-    kwargs = dict(
-        input_names=["pixel_values"],
-        output_names=["patch_tokens"],
-        opset_version=17,
-        do_constant_folding=True,
-    )
+    kwargs = {
+        "input_names": ["pixel_values"],
+        "output_names": ["patch_tokens"],
+        "opset_version": 17,
+        "do_constant_folding": True,
+    }
     if args.fixed_size is None:
         kwargs["dynamic_axes"] = {"pixel_values": {2: "height", 3: "width"}, "patch_tokens": {1: "patches"}}
     # torch >= 2.9 defaults to the dynamo exporter; `dynamic_axes` belongs to the TorchScript one.

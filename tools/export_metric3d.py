@@ -64,7 +64,12 @@ def main():
     rgb = torch.rand(1, 3, INPUT_HEIGHT, INPUT_WIDTH, generator=generator)
     sample = (rgb - torch.tensor(MEAN).view(1, 3, 1, 1)) / torch.tensor(STD).view(1, 3, 1, 1)
 
-    kwargs = dict(input_names=["image"], output_names=["predicted_depth"], opset_version=17, do_constant_folding=True)
+    kwargs = {
+        "input_names": ["image"],
+        "output_names": ["predicted_depth"],
+        "opset_version": 17,
+        "do_constant_folding": True,
+    }
     # torch >= 2.9 defaults to the dynamo exporter; this export was laid out for the TorchScript one.
     if "dynamo" in inspect.signature(torch.onnx.export).parameters:
         kwargs["dynamo"] = False

@@ -235,8 +235,7 @@ def verify_with_onnxruntime(out: pathlib.Path) -> None:
     full = bilinear(metric[:, :, None].astype(np.float64), IMAGE_H, IMAGE_W)[::8, ::8, 0]
     expected_depth = np.fromfile(out / "tiny_depth_expected.bin", dtype="<f4").reshape(IMAGE_H // 8, IMAGE_W // 8)
     print(
-        "onnxruntime vs numpy, max |diff|: tokens %.2e, nchw %.2e, depth %.2e"
-        % (np.abs(got - expected).max(), np.abs(got_nchw - expected).max(), np.abs(full - expected_depth).max())
+        f"onnxruntime vs numpy, max |diff|: tokens {np.abs(got - expected).max():.2e}, nchw {np.abs(got_nchw - expected).max():.2e}, depth {np.abs(full - expected_depth).max():.2e}"
     )
 
 
