@@ -61,6 +61,8 @@ impl ServerError {
             ServerError::Engine(EngineError::InvalidInput(_) | EngineError::InvalidCamera(_)) => Code::InvalidArgument,
             ServerError::Engine(EngineError::Numerical(_)) => Code::Internal,
             ServerError::Engine(EngineError::Dataset(_) | EngineError::Io { .. }) => Code::Internal,
+            // A model that will not load or run is a deployment problem the operator must fix.
+            ServerError::Engine(EngineError::Model(_)) => Code::FailedPrecondition,
             ServerError::Conversion(_) | ServerError::InvalidArgument(_) => Code::InvalidArgument,
             ServerError::SessionNotFound(_) => Code::NotFound,
             ServerError::ResourceExhausted(_) => Code::ResourceExhausted,
