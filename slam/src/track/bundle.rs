@@ -23,6 +23,7 @@ use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{InputConfig, PreparedFrame, Preprocessor};
 use super::odometry::{DirectOdometry, OdometryConfig};
 use crate::EngineError;
+use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geom::se3::renormalized;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::pyramid::{RgbdPyramid, clean_depth};
@@ -199,6 +200,8 @@ pub struct BundleTracker {
     monocular: bool,
     /// The dense aligner of the photometric refinement, holding the newest keyframe (RGB-D only).
     refiner: Option<DirectOdometry>,
+    /// Keyframe features (DINOv2 or the classical descriptor), when configured.
+    extractor: Option<Box<dyn FeatureExtractor>>,
 }
 
 impl BundleTracker {
@@ -213,6 +216,7 @@ impl BundleTracker {
         };
         Ok(Self {
             refiner,
+            extractor: None,
             config,
             prep,
             grid,
@@ -229,6 +233,12 @@ impl BundleTracker {
     /// Replaces the update operator (e.g. with a learned one).
     pub fn set_operator(&mut self, operator: Box<dyn UpdateOperator>) {
         self.operator = operator;
+    }
+
+    /// Sets the keyframe feature extractor (used by the depth-consistency mask and the tracking
+    /// adapter); keyframes made before keep none.
+    pub fn set_feature_extractor(&mut self, extractor: Box<dyn FeatureExtractor>) {
+        self.extractor = Some(extractor);
     }
 
     /// The camera of the BA grid.
@@ -261,7 +271,7 @@ impl BundleTracker {
             if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                 refiner.set_keyframe(pyramid);
             }
-            return Ok(self.first_keyframe(timestamp_s, &prepared, image));
+            return self.first_keyframe(timestamp_s, color, &prepared, image);
         }
         let predicted = self.predict();
         let (camera_from_world, inlier_ratio, motion_iterations) = self.track_motion(&image, predicted)?;
@@ -282,7 +292,7 @@ impl BundleTracker {
         let mut pose = camera_from_world;
         if mean_flow_px > self.config.keyframe_flow_px || forced {
             let (kept, refined, local_iterations) =
-                self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced)?;
+                self.add_keyframe(timestamp_s, color, &prepared, image, camera_from_world, forced)?;
             iterations += local_iterations;
             pose = refined;
             if kept.is_some() {
@@ -316,7 +326,14 @@ impl BundleTracker {
         })
     }
 
-    fn first_keyframe(&mut self, timestamp_s: f64, prepared: &PreparedFrame, image: FlowImage) -> BundleResult {
+    fn first_keyframe(
+        &mut self,
+        timestamp_s: f64,
+        color: &RgbImage,
+        prepared: &PreparedFrame,
+        image: FlowImage,
+    ) -> Result<BundleResult, EngineError> {
+        let (features, patch_features) = self.extract_features(color)?;
         let (inverse_depth, depth_prior) = self.initial_depth(prepared, None, &Isometry3::identity());
         self.graph.keyframes.push(KeyframeNode {
             frame_index: self.frames.len(),
@@ -326,7 +343,8 @@ impl BundleTracker {
             depth_prior,
             image: Some(image),
             forced: true,
-            features: None,
+            features,
+            patch_features,
         });
         self.frames.push(FrameRecord {
             timestamp_s,
@@ -336,14 +354,26 @@ impl BundleTracker {
             keyframe: Some(0),
         });
         self.last_poses = [None, Some(Isometry3::identity())];
-        BundleResult {
+        Ok(BundleResult {
             world_from_camera: Isometry3::identity(),
             keyframe: Some(0),
             reference_keyframe: 0,
             mean_flow_px: 0.0,
             inlier_ratio: 1.0,
             iterations: 0,
-        }
+        })
+    }
+
+    /// A keyframe's features, at the grid and at the extractor's resolution, when an extractor
+    /// is set.
+    fn extract_features(&mut self, color: &RgbImage) -> Result<(Option<FeatureMap>, Option<FeatureMap>), EngineError> {
+        let Some(extractor) = &mut self.extractor else {
+            return Ok((None, None));
+        };
+        let prepared = self.prep.prepare_color(color)?;
+        let patch = extractor.extract(&prepared)?;
+        let grid = patch.resized(self.grid.width as usize, self.grid.height as usize);
+        Ok((Some(grid), Some(patch)))
     }
 
     /// The frame as the dense aligner needs it, when the photometric refinement is on and the
@@ -523,12 +553,14 @@ impl BundleTracker {
     fn add_keyframe(
         &mut self,
         timestamp_s: f64,
+        color: &RgbImage,
         prepared: &PreparedFrame,
         image: FlowImage,
         camera_from_world: Isometry3<f64>,
         forced: bool,
     ) -> Result<(Option<usize>, Isometry3<f64>, u32), EngineError> {
         let previous = self.graph.len() - 1;
+        let (features, patch_features) = self.extract_features(color)?;
         let (inverse_depth, depth_prior) =
             self.initial_depth(prepared, self.graph.keyframes.last(), &camera_from_world);
         let index = self.graph.len();
@@ -540,7 +572,8 @@ impl BundleTracker {
             depth_prior,
             image: Some(image),
             forced,
-            features: None,
+            features,
+            patch_features,
         });
         self.mask_prior(index);
         self.connect(index);

@@ -29,8 +29,10 @@ pub struct KeyframeNode {
     /// Made because the frame limit was reached rather than by motion; never removed as redundant.
     pub forced: bool,
     /// L2-normalised features at the grid resolution, when a feature extractor runs (for the
-    /// depth-consistency mask and the tracking adapter); dropped with the image.
+    /// depth-consistency mask and the tracking adapter's feature consistency); dropped with the image.
     pub features: Option<FeatureMap>,
+    /// The extractor's own (patch-resolution) features, MUNet's input; dropped with the image.
+    pub patch_features: Option<FeatureMap>,
 }
 
 /// An edge whose targets are kept for global BA after one of its keyframes left the window.
@@ -148,6 +150,8 @@ impl FrameGraph {
         if new_start > self.window_start {
             for keyframe in &mut self.keyframes[self.window_start..new_start] {
                 keyframe.image = None;
+                keyframe.features = None;
+                keyframe.patch_features = None;
             }
             self.window_start = new_start;
         }
@@ -188,6 +192,11 @@ impl FrameGraph {
                 k.inverse_depth.len() * 4
                     + k.depth_prior.as_ref().map_or(0, |p| p.inverse_depth.len() * 8)
                     + k.image.as_ref().map_or(0, FlowImage::heap_bytes)
+                    + [&k.features, &k.patch_features]
+                        .iter()
+                        .filter_map(|f| f.as_ref())
+                        .map(|f| f.data.len() * 4)
+                        .sum::<usize>()
             })
             .sum();
         let active: usize = self.active.iter().map(|e| e.edge.target_px.len() * 24).sum();

@@ -3,7 +3,7 @@
 
 use crate::EngineError;
 use crate::geom::PinholeCamera;
-use crate::image::resize::{crop, resize_depth, resize_f32};
+use crate::image::resize::{crop, resize_crop_rgb, resize_depth, resize_f32};
 use crate::image::undistort::Undistorter;
 use crate::image::{DepthImage, ImageF32, RgbImage};
 
@@ -91,6 +91,22 @@ impl Preprocessor {
     /// The camera raw frames arrive with.
     pub fn input_camera(&self) -> PinholeCamera {
         self.input
+    }
+
+    /// The colour image at the processing size (undistorted, resized, cropped like
+    /// [`Self::prepare`]'s intensity), for feature extractors.
+    pub fn prepare_color(&self, color: &RgbImage) -> Result<RgbImage, EngineError> {
+        let rectified;
+        let color = match &self.undistorter {
+            Some(u) => {
+                rectified = u.undistort_rgb(color)?;
+                &rectified
+            }
+            None => color,
+        };
+        let (resized_w, resized_h) =
+            (self.config.width + 2 * self.config.crop_px, self.config.height + 2 * self.config.crop_px);
+        Ok(resize_crop_rgb(color, resized_w, resized_h, self.config.crop_px))
     }
 
     /// Undistorts, resizes and crops one frame.
