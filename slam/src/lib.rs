@@ -13,6 +13,7 @@ pub mod error;
 pub mod eval;
 pub mod features;
 pub mod geom;
+pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod pipeline;

@@ -1,0 +1,248 @@
+//! Projection of 3D Gaussians to screen-space splats (EWA splatting, Zwicker et al. 2002, as in
+//! 3DGS) and its vector-Jacobian product, including the camera-pose gradient.
+//!
+//! Forward: `t = R p + τ` (camera frame), `Σ₃ = (Q S)(Q S)ᵀ` with `Q` the rotation of the
+//! normalised quaternion and `S = diag(exp(log_scale))`, `Σ₂ = (J R) Σ₃ (J R)ᵀ + 0.3 I` with `J`
+//! the Jacobian of the perspective projection at `t`, conic `= Σ₂⁻¹`.
+
+use nalgebra::{Isometry3, Matrix2, Matrix2x3, Matrix3, Point3, Vector2, Vector3, Vector6};
+
+use super::{Projected, ProjectedGrad, Splat};
+use crate::geom::PinholeCamera;
+use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, NEAR_PLANE_M, TILE_SIZE};
+
+/// Everything the forward projection computes that the backward pass needs again.
+struct Geometry {
+    /// Camera-frame centre.
+    t: Vector3<f64>,
+    /// `camera_from_world` rotation.
+    w: Matrix3<f64>,
+    /// Normalised quaternion `[w, x, y, z]` and the norm it had.
+    q_unit: [f64; 4],
+    q_norm: f64,
+    /// Rotation matrix of `q_unit`.
+    rq: Matrix3<f64>,
+    /// `exp(log_scale)`.
+    scale: Vector3<f64>,
+    /// `rq · diag(scale)`.
+    m: Matrix3<f64>,
+    /// World-frame covariance.
+    sigma3: Matrix3<f64>,
+    /// Projection Jacobian at `t`.
+    j: Matrix2x3<f64>,
+    /// Conic as a symmetric matrix.
+    conic: Matrix2<f64>,
+    projected: Projected,
+}
+
+/// The rotation matrix of a unit quaternion `[w, x, y, z]`.
+fn quat_to_matrix(q: &[f64; 4]) -> Matrix3<f64> {
+    let [w, x, y, z] = *q;
+    Matrix3::new(
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+}
+
+/// `∂L/∂q` given `G = ∂L/∂R` for `R = quat_to_matrix(q)` (q treated as free, not unit).
+fn quat_to_matrix_vjp(q: &[f64; 4], g: &Matrix3<f64>) -> [f64; 4] {
+    let [w, x, y, z] = *q;
+    let gw = 2.0 * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
+    let gx = 2.0
+        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)] + z * g[(2, 0)]
+            + w * g[(2, 1)]
+            - 2.0 * x * g[(2, 2)]);
+    let gy = 2.0
+        * (-2.0 * y * g[(0, 0)] + x * g[(0, 1)] + w * g[(0, 2)] + x * g[(1, 0)] + z * g[(1, 2)] - w * g[(2, 0)]
+            + z * g[(2, 1)]
+            - 2.0 * y * g[(2, 2)]);
+    let gz = 2.0
+        * (-2.0 * z * g[(0, 0)] - w * g[(0, 1)] + x * g[(0, 2)] + w * g[(1, 0)] - 2.0 * z * g[(1, 1)]
+            + y * g[(1, 2)]
+            + x * g[(2, 0)]
+            + y * g[(2, 1)]);
+    [gw, gx, gy, gz]
+}
+
+fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The tile index range `[first, one past last)` along one axis covering `[centre - r, centre + r]`,
+/// clamped to `[0, tiles]`.
+fn tile_span(centre: f64, radius: f64, tiles: u32) -> (u32, u32) {
+    let size = f64::from(TILE_SIZE);
+    let clamp = |v: f64| v.clamp(0.0, f64::from(tiles)) as u32;
+    (clamp(((centre - radius) / size).floor()), clamp(((centre + radius) / size).floor() + 1.0))
+}
+
+fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3<f64>) -> Option<Geometry> {
+    if !splat.to_array().iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let t = (camera_from_world * Point3::from(splat.mean)).coords;
+    if !(t.z > NEAR_PLANE_M) {
+        return None;
+    }
+    let (fx, fy) = (camera.fx, camera.fy);
+    let (width, height) = (f64::from(camera.width), f64::from(camera.height));
+    let mean2d = Vector2::new(fx * t.x / t.z + camera.cx, fy * t.y / t.z + camera.cy);
+    let outside = |v: f64, size: f64| v < -GUARD_BAND * size || v > (1.0 + GUARD_BAND) * size;
+    if outside(mean2d.x, width) || outside(mean2d.y, height) {
+        return None;
+    }
+    let q = splat.rotation;
+    let q_norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+    // A zero quaternion has no rotation to normalise to; an underflowing one would divide to Inf.
+    if !(q_norm > 1e-12) {
+        return None;
+    }
+    let q_unit = q.map(|c| c / q_norm);
+    let rq = quat_to_matrix(&q_unit);
+    let scale = splat.log_scale.map(f64::exp);
+    let m = rq * Matrix3::from_diagonal(&scale);
+    let sigma3 = m * m.transpose();
+    let w = camera_from_world.rotation.to_rotation_matrix().into_inner();
+    let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
+    let tm = j * w;
+    let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2;
+    let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
+    let det = a * c - b * b;
+    if !(det > 0.0) || !det.is_finite() {
+        return None;
+    }
+    let conic = [c / det, -b / det, a / det];
+    let opacity = sigmoid(splat.opacity_logit);
+    // Where even the centre is below the alpha threshold the splat is invisible everywhere.
+    let extent = 2.0 * (opacity / ALPHA_MIN).ln();
+    if !(extent > 0.0) {
+        return None;
+    }
+    let mid = 0.5 * (a + c);
+    let lambda_max = mid + (0.25 * (a - c) * (a - c) + b * b).sqrt();
+    let radius = (extent * lambda_max).sqrt();
+    if !radius.is_finite() {
+        return None;
+    }
+    let tiles_x = camera.width.div_ceil(TILE_SIZE);
+    let tiles_y = camera.height.div_ceil(TILE_SIZE);
+    let (x0, x1) = tile_span(mean2d.x, radius, tiles_x);
+    let (y0, y1) = tile_span(mean2d.y, radius, tiles_y);
+    if x0 >= x1 || y0 >= y1 {
+        return None;
+    }
+    let projected = Projected {
+        mean2d,
+        conic,
+        opacity,
+        depth: t.z,
+        color: splat.color,
+        radius,
+        tile_min: [x0, y0],
+        tile_max: [x1, y1],
+    };
+    let conic = Matrix2::new(conic[0], conic[1], conic[1], conic[2]);
+    Some(Geometry { t, w, q_unit, q_norm, rq, scale, m, sigma3, j, conic, projected })
+}
+
+/// Projects one Gaussian; `None` when it is culled (non-finite parameters, behind the near plane,
+/// centre outside the guard band, degenerate covariance, too transparent to ever reach
+/// [`ALPHA_MIN`], or no tile covered).
+pub fn project_splat(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3<f64>) -> Option<Projected> {
+    geometry(splat, camera, camera_from_world).map(|g| g.projected)
+}
+
+/// [`project_splat`] for every Gaussian.
+pub fn project(splats: &[Splat], camera: &PinholeCamera, camera_from_world: &Isometry3<f64>) -> Vec<Option<Projected>> {
+    splats.iter().map(|s| project_splat(s, camera, camera_from_world)).collect()
+}
+
+/// The vector-Jacobian product of [`project_splat`]: given `grad` (dL/d of the projected values),
+/// returns dL/d the Gaussian's parameters and this splat's contribution to dL/dδ for
+/// `camera_from_world ← exp(δ) · camera_from_world`. Zero for a culled splat.
+pub fn project_splat_backward(
+    splat: &Splat,
+    camera: &PinholeCamera,
+    camera_from_world: &Isometry3<f64>,
+    grad: &ProjectedGrad,
+) -> (Splat, Vector6<f64>) {
+    let Some(g) = geometry(splat, camera, camera_from_world) else {
+        return (Splat::default(), Vector6::zeros());
+    };
+    let (fx, fy) = (camera.fx, camera.fy);
+    let (x, y, z) = (g.t.x, g.t.y, g.t.z);
+    let tm = g.j * g.w;
+
+    // Conic K = Σ₂⁻¹. B appears twice in the symmetric matrix, so its scalar gradient splits.
+    let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
+    let g_sigma2 = -(g.conic * g_k * g.conic);
+    let g_sigma3 = tm.transpose() * g_sigma2 * tm;
+    let g_tm = 2.0 * g_sigma2 * tm * g.sigma3;
+    let g_j = g_tm * g.w.transpose();
+    let g_w = g.j.transpose() * g_tm;
+
+    // Camera-frame centre: through the 2D mean, the depth, and the Jacobian's dependence on t.
+    let mut g_t = g.j.transpose() * grad.mean2d;
+    let iz2 = 1.0 / (z * z);
+    let iz3 = iz2 / z;
+    g_t.x += g_j[(0, 2)] * (-fx * iz2);
+    g_t.y += g_j[(1, 2)] * (-fy * iz2);
+    g_t.z += grad.depth
+        + g_j[(0, 0)] * (-fx * iz2)
+        + g_j[(0, 2)] * (2.0 * fx * x * iz3)
+        + g_j[(1, 1)] * (-fy * iz2)
+        + g_j[(1, 2)] * (2.0 * fy * y * iz3);
+    let g_mean = g.w.transpose() * g_t;
+
+    // Σ₃ = M Mᵀ with M = Q diag(s).
+    let g_m = 2.0 * g_sigma3 * g.m;
+    let g_rq = g_m * Matrix3::from_diagonal(&g.scale);
+    let g_s = (g.rq.transpose() * g_m).diagonal();
+    let g_log_scale = g_s.component_mul(&g.scale);
+    let g_q_unit = quat_to_matrix_vjp(&g.q_unit, &g_rq);
+    // Through q / |q|: remove the radial component, scale by 1/|q|.
+    let radial: f64 = (0..4).map(|i| g.q_unit[i] * g_q_unit[i]).sum();
+    let g_q: [f64; 4] = std::array::from_fn(|i| (g_q_unit[i] - g.q_unit[i] * radial) / g.q_norm);
+
+    let o = g.projected.opacity;
+    let grads = Splat {
+        mean: g_mean,
+        log_scale: g_log_scale,
+        rotation: g_q,
+        opacity_logit: grad.opacity * o * (1.0 - o),
+        color: grad.color,
+    };
+
+    // Left perturbation: t ← t + ρ + ω × t and R ← (I + [ω]×) R to first order.
+    let a = g_w * g.w.transpose();
+    let g_omega = g.t.cross(&g_t) + Vector3::new(a[(2, 1)] - a[(1, 2)], a[(0, 2)] - a[(2, 0)], a[(1, 0)] - a[(0, 1)]);
+    let twist = Vector6::new(g_t.x, g_t.y, g_t.z, g_omega.x, g_omega.y, g_omega.z);
+    (grads, twist)
+}
+
+/// [`project_splat_backward`] for every Gaussian, with the pose gradient summed over them.
+pub fn project_backward(
+    splats: &[Splat],
+    camera: &PinholeCamera,
+    camera_from_world: &Isometry3<f64>,
+    grads: &[ProjectedGrad],
+) -> (Vec<Splat>, Vector6<f64>) {
+    let mut twist = Vector6::zeros();
+    let out = splats
+        .iter()
+        .zip(grads)
+        .map(|(s, g)| {
+            let (gs, tw) = project_splat_backward(s, camera, camera_from_world, g);
+            twist += tw;
+            gs
+        })
+        .collect();
+    (out, twist)
+}
