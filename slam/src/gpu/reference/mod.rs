@@ -22,7 +22,7 @@ mod raster;
 mod tiles;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 pub use adam::{AdamState, adam_step};
 pub use project::{project, project_backward, project_splat, project_splat_backward};

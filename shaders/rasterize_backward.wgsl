@@ -1,0 +1,128 @@
+// rasterize_backward: one workgroup per 16x16 tile (dispatch tiles_x x tiles_y), one thread per
+// pixel. Walks the tile's splats back to front in batches of 256 through workgroup memory,
+// starting at each pixel's last contributor, recovering the transmittance in front of each splat
+// by dividing out (1 - alpha) (alpha <= 0.99, so the division is safe). Each pixel adds its share
+// of a splat's gradient with one float atomic per value; `accumulate` is either the native
+// atomic<f32> add (SHADER_FLOAT32_ATOMIC) or a compare-exchange loop on the u32 bits, spliced in
+// by the host at the ACCUMULATE marker below (atomic_native.wgsl / atomic_cas.wgsl).
+// CPU reference: rasterize_backward in slam/src/gpu/reference/raster.rs (AlphaCutoff::Hard).
+//
+// grad_accum[10 i ..] = dL/d mean2d.xy, conic ABC, opacity, rgb, depth of splat i.
+
+struct Params {
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+}
+
+@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(1) var<storage, read> ranges: array<u32>;
+@group(0) @binding(2) var<storage, read> splat_ids: array<u32>;
+@group(0) @binding(3) var<storage, read> proj: array<f32>;
+@group(0) @binding(4) var<storage, read> out: array<f32>;
+@group(0) @binding(5) var<storage, read> last: array<u32>;
+// dL/d r, g, b, depth, alpha per pixel.
+@group(0) @binding(6) var<storage, read> cotangents: array<f32>;
+//ACCUMULATE
+
+const BATCH: u32 = 256u;
+
+var<workgroup> s_id: array<u32, BATCH>;
+var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
+var<workgroup> s_conic: array<vec4<f32>, BATCH>;
+var<workgroup> s_color: array<vec4<f32>, BATCH>;
+
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
+        @builtin(local_invocation_index) lidx: u32) {
+    let tile = wid.y * u.tiles_x + wid.x;
+    let px = wid.x * TILE_SIZE + lid.x;
+    let py = wid.y * TILE_SIZE + lid.y;
+    let inside = px < u.width && py < u.height;
+    let pixel = vec2<f32>(f32(px), f32(py));
+    let start = ranges[2u * tile];
+    let end = ranges[2u * tile + 1u];
+
+    var t = 1.0;
+    var t_final = 1.0;
+    var stop = start;
+    var g_rgb = vec3<f32>(0.0);
+    var g_depth = 0.0;
+    var g_alpha = 0.0;
+    if inside {
+        let p = py * u.width + px;
+        t = out[6u * p + 5u];
+        t_final = t;
+        stop = last[p];
+        g_rgb = vec3<f32>(cotangents[5u * p], cotangents[5u * p + 1u], cotangents[5u * p + 2u]);
+        g_depth = cotangents[5u * p + 3u];
+        g_alpha = cotangents[5u * p + 4u];
+    }
+    var rgb_behind = vec3<f32>(0.0);
+    var depth_behind = 0.0;
+    let count = end - start;
+    let batches = (count + BATCH - 1u) / BATCH;
+    for (var b = 0u; b < batches; b++) {
+        let batch_end = end - b * BATCH;
+        let size = min(BATCH, batch_end - start);
+        let batch_start = batch_end - size;
+        workgroupBarrier();
+        if lidx < size {
+            let id = splat_ids[batch_start + lidx];
+            let o = id * PROJ_STRIDE;
+            s_id[lidx] = id;
+            s_mean_opacity[lidx] = vec4<f32>(proj[o], proj[o + 1u], proj[o + 5u], proj[o + 6u]);
+            s_conic[lidx] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], 0.0);
+            s_color[lidx] = vec4<f32>(proj[o + 7u], proj[o + 8u], proj[o + 9u], 0.0);
+        }
+        workgroupBarrier();
+        if !inside {
+            continue;
+        }
+        for (var jj = size; jj > 0u; jj--) {
+            let j = jj - 1u;
+            if batch_start + j >= stop {
+                continue;
+            }
+            let mo = s_mean_opacity[j];
+            let conic = s_conic[j].xyz;
+            let d = mo.xy - pixel;
+            let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
+            let gauss = exp(power);
+            let raw = mo.z * gauss;
+            if !(raw >= ALPHA_MIN) {
+                continue;
+            }
+            var alpha = raw;
+            var dalpha_draw = 1.0;
+            if raw > ALPHA_MAX {
+                alpha = ALPHA_MAX;
+                dalpha_draw = 0.0;
+            }
+            let one_minus = 1.0 - alpha;
+            let t_before = t / one_minus;
+            let color = s_color[j].xyz;
+            let weight = alpha * t_before;
+            let g_a = dot(g_rgb, color * t_before - rgb_behind / one_minus)
+                + g_depth * (mo.w * t_before - depth_behind / one_minus)
+                + g_alpha * t_final / one_minus;
+            let g_raw = g_a * dalpha_draw;
+            let g_power = g_raw * raw;
+            let base = s_id[j] * RASTER_GRAD_STRIDE;
+            accumulate(base, g_power * -(conic.x * d.x + conic.y * d.y));
+            accumulate(base + 1u, g_power * -(conic.z * d.y + conic.y * d.x));
+            accumulate(base + 2u, g_power * (-0.5 * d.x * d.x));
+            accumulate(base + 3u, g_power * (-d.x * d.y));
+            accumulate(base + 4u, g_power * (-0.5 * d.y * d.y));
+            accumulate(base + 5u, g_raw * gauss);
+            accumulate(base + 6u, g_rgb.x * weight);
+            accumulate(base + 7u, g_rgb.y * weight);
+            accumulate(base + 8u, g_rgb.z * weight);
+            accumulate(base + 9u, g_depth * weight);
+            rgb_behind += color * weight;
+            depth_behind += mo.w * weight;
+            t = t_before;
+        }
+    }
+}

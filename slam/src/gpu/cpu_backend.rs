@@ -1,0 +1,116 @@
+//! The CPU backend: the `f64` reference behind the rasteriser API, single-threaded. The fallback
+//! where no GPU adapter exists, and the baseline the GPU is tested against.
+
+use nalgebra::Isometry3;
+
+use super::context::RasterError;
+use super::reference::{self, AdamState, AlphaCutoff, Image64, Projected, Splat, TileBins};
+use super::types::{AdamConfig, Gaussian, Gradients, PixelCotangents, RenderOutput, flatten, unflatten};
+use crate::geom::PinholeCamera;
+
+/// What backward needs of the last forward.
+#[derive(Debug, Clone)]
+struct Frame {
+    splats: Vec<Splat>,
+    camera: PinholeCamera,
+    camera_from_world: Isometry3<f64>,
+    projected: Vec<Option<Projected>>,
+    bins: TileBins,
+}
+
+/// The reference rasteriser with the same API as [`super::GpuRasterizer`].
+#[derive(Debug, Clone, Default)]
+pub struct CpuRasterizer {
+    cutoff: AlphaCutoff,
+    frame: Option<Frame>,
+    adam: AdamState,
+}
+
+fn narrow(values: &[f64]) -> Vec<f32> {
+    values.iter().map(|v| *v as f32).collect()
+}
+
+fn widen(values: &[f32]) -> Vec<f64> {
+    values.iter().map(|v| f64::from(*v)).collect()
+}
+
+impl CpuRasterizer {
+    /// A rasteriser with the GPU's hard alpha cut-off.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A rasteriser with the given alpha cut-off ([`AlphaCutoff::Smooth`] for gradient checks).
+    pub fn with_cutoff(cutoff: AlphaCutoff) -> Self {
+        Self { cutoff, ..Self::default() }
+    }
+
+    /// See [`super::GpuRasterizer::forward`].
+    pub fn forward(
+        &mut self,
+        gaussians: &[Gaussian],
+        camera: &PinholeCamera,
+        camera_from_world: &Isometry3<f64>,
+    ) -> Result<RenderOutput, RasterError> {
+        camera.validate().map_err(|e| RasterError::InvalidInput(e.to_string()))?;
+        let splats: Vec<Splat> = gaussians.iter().map(Splat::from_gaussian).collect();
+        let projected = reference::project(&splats, camera, camera_from_world);
+        let bins = reference::bin_tiles(&projected, camera);
+        let image = reference::rasterize_forward(&projected, &bins, camera.width, camera.height, self.cutoff);
+        self.frame = Some(Frame { splats, camera: *camera, camera_from_world: *camera_from_world, projected, bins });
+        Ok(RenderOutput {
+            width: image.width,
+            height: image.height,
+            rgb: narrow(&image.rgb),
+            depth: narrow(&image.depth),
+            alpha: narrow(&image.alpha),
+        })
+    }
+
+    /// See [`super::GpuRasterizer::backward`].
+    pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
+        let frame = self.frame.as_ref().ok_or_else(|| RasterError::InvalidInput("backward before forward".into()))?;
+        let (width, height) = (frame.camera.width, frame.camera.height);
+        let n = width as usize * height as usize;
+        if cotangents.rgb.len() != 3 * n || cotangents.depth.len() != n || cotangents.alpha.len() != n {
+            return Err(RasterError::InvalidInput(format!("cotangents do not match the {width}x{height} render")));
+        }
+        let cot = Image64 {
+            width,
+            height,
+            rgb: widen(&cotangents.rgb),
+            depth: widen(&cotangents.depth),
+            alpha: widen(&cotangents.alpha),
+        };
+        let raster = reference::rasterize_backward(&frame.projected, &frame.bins, &cot, self.cutoff);
+        let (grads, twist) = reference::project_backward(&frame.splats, &frame.camera, &frame.camera_from_world, &raster);
+        Ok(Gradients {
+            gaussians: grads.iter().map(Splat::to_gaussian).collect(),
+            mean2d: raster.iter().map(|g| [g.mean2d.x as f32, g.mean2d.y as f32]).collect(),
+            camera_twist: twist,
+        })
+    }
+
+    /// See [`super::GpuRasterizer::adam_step`].
+    pub fn adam_step(
+        &mut self,
+        gaussians: &mut [Gaussian],
+        grads: &[Gaussian],
+        config: &AdamConfig,
+    ) -> Result<(), RasterError> {
+        if grads.len() != gaussians.len() {
+            return Err(RasterError::InvalidInput(format!(
+                "{} gradients for {} Gaussians",
+                grads.len(),
+                gaussians.len()
+            )));
+        }
+        let mut params = flatten(gaussians);
+        if self.adam.m.len() != params.len() {
+            self.adam = AdamState::new(params.len());
+        }
+        reference::adam_step(&mut params, &flatten(grads), &mut self.adam, config);
+        gaussians.copy_from_slice(&unflatten(&params));
+        Ok(())
+    }
+}
