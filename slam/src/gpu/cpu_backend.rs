@@ -83,7 +83,8 @@ impl CpuRasterizer {
             alpha: widen(&cotangents.alpha),
         };
         let raster = reference::rasterize_backward(&frame.projected, &frame.bins, &cot, self.cutoff);
-        let (grads, twist) = reference::project_backward(&frame.splats, &frame.camera, &frame.camera_from_world, &raster);
+        let (grads, twist) =
+            reference::project_backward(&frame.splats, &frame.camera, &frame.camera_from_world, &raster);
         Ok(Gradients {
             gaussians: grads.iter().map(Splat::to_gaussian).collect(),
             mean2d: raster.iter().map(|g| [g.mean2d.x as f32, g.mean2d.y as f32]).collect(),

@@ -9,8 +9,8 @@
 use std::sync::mpsc::sync_channel;
 
 use super::context::{GpuContext, RasterError};
-use super::types::{ALPHA_MAX, ALPHA_MIN, COV_DILATION_PX2, GAUSSIAN_PARAMS, GUARD_BAND, NEAR_PLANE_M, TILE_SIZE};
 use super::types::TRANSMITTANCE_MIN;
+use super::types::{ALPHA_MAX, ALPHA_MIN, COV_DILATION_PX2, GAUSSIAN_PARAMS, GUARD_BAND, NEAR_PLANE_M, TILE_SIZE};
 
 /// Threads per workgroup of every 1D kernel.
 pub(crate) const WORKGROUP_SIZE: u32 = 256;
@@ -255,7 +255,14 @@ impl<'a> Recorder<'a> {
     }
 
     /// Records a buffer-to-buffer copy of `bytes` (a multiple of 4).
-    pub(crate) fn copy(&mut self, src: &wgpu::Buffer, src_offset: u64, dst: &wgpu::Buffer, dst_offset: u64, bytes: u64) {
+    pub(crate) fn copy(
+        &mut self,
+        src: &wgpu::Buffer,
+        src_offset: u64,
+        dst: &wgpu::Buffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
         if bytes > 0 {
             self.encoder.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, bytes);
         }
@@ -263,10 +270,8 @@ impl<'a> Recorder<'a> {
 
     /// Submits what was recorded and starts a new encoder.
     pub(crate) fn submit(&mut self) {
-        let encoder = self
-            .ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("rasteriser") });
+        let encoder =
+            self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("rasteriser") });
         let done = std::mem::replace(&mut self.encoder, encoder);
         self.ctx.queue.submit([done.finish()]);
         self.next_slot = 0;

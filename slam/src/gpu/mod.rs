@@ -38,7 +38,7 @@ use crate::geom::PinholeCamera;
 #[derive(Debug)]
 pub enum Rasterizer {
     /// The `f64` reference on the CPU.
-    Cpu(CpuRasterizer),
+    Cpu(Box<CpuRasterizer>),
     /// The WGSL kernels on a wgpu device.
     Gpu(Box<GpuRasterizer>),
 }
@@ -50,7 +50,7 @@ impl Rasterizer {
             Ok(gpu) => Self::Gpu(Box::new(gpu)),
             Err(e) => {
                 tracing::warn!(error = %e, "GPU rasteriser unavailable; using the CPU reference");
-                Self::Cpu(CpuRasterizer::new())
+                Self::Cpu(Box::default())
             }
         }
     }

@@ -42,7 +42,12 @@ impl Sorter {
     }
 
     /// Records an in-place exclusive prefix sum of the first `n` (> 0) words of `data`.
-    pub(crate) fn prefix_sum(&mut self, rec: &mut Recorder<'_>, data: &wgpu::Buffer, n: u32) -> Result<Total, RasterError> {
+    pub(crate) fn prefix_sum(
+        &mut self,
+        rec: &mut Recorder<'_>,
+        data: &wgpu::Buffer,
+        n: u32,
+    ) -> Result<Total, RasterError> {
         self.prefix_sum_level(rec, data, n, 0)
     }
 

@@ -102,7 +102,10 @@ fn gpu_projection_and_bins_match_the_reference() {
                 // f32 against f64: positions to 1e-3 px, everything else to 1e-4 relative.
                 assert!((f64::from(p[0]) - e.mean2d.x).abs() < 1e-3 && (f64::from(p[1]) - e.mean2d.y).abs() < 1e-3);
                 for (k, c) in e.conic.iter().enumerate() {
-                    assert!((f64::from(p[2 + k]) - c).abs() <= 1e-4 * (e.conic[0].abs() + e.conic[2].abs()), "conic {i}");
+                    assert!(
+                        (f64::from(p[2 + k]) - c).abs() <= 1e-4 * (e.conic[0].abs() + e.conic[2].abs()),
+                        "conic {i}"
+                    );
                 }
                 assert!((f64::from(p[5]) - e.opacity).abs() < 1e-6, "opacity {i}");
                 assert!((f64::from(p[6]) - e.depth).abs() < 1e-5 * e.depth, "depth {i}");
@@ -118,8 +121,10 @@ fn gpu_projection_and_bins_match_the_reference() {
     assert_eq!(got.sorted_splats, bins.splat_ids);
 }
 
-/// Forward: f32 kernels against the f64 reference; 1e-4 covers rounding over a handful of
-/// composited splats (values are O(1)).
+/// Forward: f32 kernels against the f64 reference. Observed on lavapipe: ≤ 1e-6 for rgb and
+/// alpha, ≤ 4e-6 for depth (values ~3 m); the tolerances leave 20× for other f32 `exp`s. A splat
+/// whose alpha rounds across 1/255 differently in f32 would break this (by ~4e-3 at one pixel);
+/// these seeds have none.
 #[test]
 fn gpu_forward_matches_the_reference() {
     let Some(ctx) = test_context() else { return };
@@ -131,9 +136,9 @@ fn gpu_forward_matches_the_reference() {
         let g = gpu.forward(&gaussians, &camera, &pose).unwrap();
         let c = cpu.forward(&gaussians, &camera, &pose).unwrap();
         assert!(max_abs(&c.alpha) > 0.3, "seed {seed}: the scene should be visible");
-        assert!(max_abs_diff(&g.rgb, &c.rgb) < 1e-4, "rgb seed {seed}: {}", max_abs_diff(&g.rgb, &c.rgb));
-        assert!(max_abs_diff(&g.depth, &c.depth) < 4e-4, "depth seed {seed}: {}", max_abs_diff(&g.depth, &c.depth));
-        assert!(max_abs_diff(&g.alpha, &c.alpha) < 1e-4, "alpha seed {seed}: {}", max_abs_diff(&g.alpha, &c.alpha));
+        assert!(max_abs_diff(&g.rgb, &c.rgb) < 2e-5, "rgb seed {seed}: {}", max_abs_diff(&g.rgb, &c.rgb));
+        assert!(max_abs_diff(&g.depth, &c.depth) < 1e-4, "depth seed {seed}: {}", max_abs_diff(&g.depth, &c.depth));
+        assert!(max_abs_diff(&g.alpha, &c.alpha) < 2e-5, "alpha seed {seed}: {}", max_abs_diff(&g.alpha, &c.alpha));
     }
 }
 
@@ -153,8 +158,9 @@ fn gradient_vectors(g: &Gradients) -> Vec<f32> {
     g.gaussians.iter().flat_map(|x| x.to_array()).collect()
 }
 
-/// Backward: random cotangents; gradients within 1e-3 of the largest reference gradient (f32
-/// atomics sum hundreds of per-pixel terms in arbitrary order; T is recovered by division).
+/// Backward: random cotangents; every gradient within 5e-5 × (largest reference gradient + its
+/// own size). Observed on lavapipe: ≤ 7e-7; f32 atomics sum hundreds of per-pixel terms in
+/// arbitrary order and T is recovered by division, hence the margin.
 #[test]
 fn gpu_backward_matches_the_reference() {
     let Some(ctx) = test_context() else { return };
@@ -168,11 +174,11 @@ fn gpu_backward_matches_the_reference() {
         cpu.forward(&gaussians, &camera, &pose).unwrap();
         let g = gpu.backward(&cot).unwrap();
         let c = cpu.backward(&cot).unwrap();
-        assert_grads_close(&format!("params seed {seed}"), &gradient_vectors(&g), &gradient_vectors(&c), 1e-3);
+        assert_grads_close(&format!("params seed {seed}"), &gradient_vectors(&g), &gradient_vectors(&c), 5e-5);
         let m2 = |x: &Gradients| x.mean2d.iter().flatten().copied().collect::<Vec<f32>>();
-        assert_grads_close(&format!("mean2d seed {seed}"), &m2(&g), &m2(&c), 1e-3);
+        assert_grads_close(&format!("mean2d seed {seed}"), &m2(&g), &m2(&c), 5e-5);
         let tw = |x: &Gradients| x.camera_twist.iter().map(|v| *v as f32).collect::<Vec<f32>>();
-        assert_grads_close(&format!("twist seed {seed}"), &tw(&g), &tw(&c), 1e-3);
+        assert_grads_close(&format!("twist seed {seed}"), &tw(&g), &tw(&c), 5e-5);
     }
 }
 
@@ -240,9 +246,8 @@ fn gpu_adam_matches_the_reference() {
     let mut params = types::flatten(&gaussians);
     let mut state = AdamState::new(params.len());
     for _ in 0..3 {
-        let grads: Vec<Gaussian> = (0..gaussians.len())
-            .map(|_| Gaussian::from_array(&std::array::from_fn(|_| rng.normal() as f32)))
-            .collect();
+        let grads: Vec<Gaussian> =
+            (0..gaussians.len()).map(|_| Gaussian::from_array(&std::array::from_fn(|_| rng.normal() as f32))).collect();
         gpu.adam_step(&mut gaussians, &grads, &config).unwrap();
         reference::adam_step(&mut params, &types::flatten(&grads), &mut state, &config);
     }
@@ -290,7 +295,7 @@ fn fit(rasterizer: &mut Rasterizer, iterations: usize) -> (f64, f64) {
 
 #[test]
 fn gpu_reference_optimisation_reduces_the_loss() {
-    let mut cpu = Rasterizer::Cpu(CpuRasterizer::new());
+    let mut cpu = Rasterizer::Cpu(Box::default());
     let (first, last) = fit(&mut cpu, 150);
     assert!(last < 0.1 * first, "CPU fit: loss {first} -> {last}");
 }

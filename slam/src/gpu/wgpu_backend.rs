@@ -225,16 +225,16 @@ impl GpuRasterizer {
         let mut rec = Recorder::new(&ctx, &mut self.uniform_slots);
         let (intersections, depth_sorted) =
             ctx.checked("forward pass (projection and depth sort)", || -> Result<(u32, usize), RasterError> {
-            if n == 0 {
-                return Ok((0, 0));
-            }
-            rec.dispatch_1d(&k.project, &cam, &[&params, &proj, &rects, &counts, &keys[0], &order[0]], n);
-            let sorted = self.sorter.radix_sort(&mut rec, [&keys[0], &keys[1]], [&order[0], &order[1]], n, 32)?;
-            rec.dispatch_1d(&k.gather, &[n, 0, 0, 0], &[&counts, &order[sorted], &offsets], n);
-            let total = self.sorter.prefix_sum(&mut rec, &offsets, n)?;
-            let read = self.readback.read(&mut rec, &[(&total, 4)])?;
-            Ok((read.first().and_then(|w| w.first()).copied().unwrap_or(0), sorted))
-        })??;
+                if n == 0 {
+                    return Ok((0, 0));
+                }
+                rec.dispatch_1d(&k.project, &cam, &[&params, &proj, &rects, &counts, &keys[0], &order[0]], n);
+                let sorted = self.sorter.radix_sort(&mut rec, [&keys[0], &keys[1]], [&order[0], &order[1]], n, 32)?;
+                rec.dispatch_1d(&k.gather, &[n, 0, 0, 0], &[&counts, &order[sorted], &offsets], n);
+                let total = self.sorter.prefix_sum(&mut rec, &offsets, n)?;
+                let read = self.readback.read(&mut rec, &[(&total, 4)])?;
+                Ok((read.first().and_then(|w| w.first()).copied().unwrap_or(0), sorted))
+            })??;
         let depth_order = &order[depth_sorted];
 
         let m = intersections as usize;
@@ -258,9 +258,19 @@ impl GpuRasterizer {
                     intersections,
                     bits_for(num_tiles),
                 )?;
-                rec.dispatch_1d(&k.tile_ranges, &[intersections, 0, 0, 0], &[&tile_ids[sorted], &ranges], intersections);
+                rec.dispatch_1d(
+                    &k.tile_ranges,
+                    &[intersections, 0, 0, 0],
+                    &[&tile_ids[sorted], &ranges],
+                    intersections,
+                );
             }
-            rec.dispatch(&k.forward, &raster, &[&ranges, &splat_ids[sorted], &proj, &pixels, &last], [tiles_x, tiles_y]);
+            rec.dispatch(
+                &k.forward,
+                &raster,
+                &[&ranges, &splat_ids[sorted], &proj, &pixels, &last],
+                [tiles_x, tiles_y],
+            );
             let out = self.readback.read(&mut rec, &[(&pixels, words(num_pixels * PIXEL_STRIDE as usize))])?;
             Ok::<_, RasterError>((out, splat_ids[sorted].clone()))
         })??;
@@ -278,8 +288,7 @@ impl GpuRasterizer {
             render.depth.push(px[3]);
             render.alpha.push(px[4]);
         }
-        self.frame =
-            Some(Frame {
+        self.frame = Some(Frame {
             camera_words: cam,
             raster_words: raster,
             num_splats: n,
@@ -350,10 +359,7 @@ impl GpuRasterizer {
         })??;
         let [param_words, raster_words, partial_words] = <[Vec<u32>; 3]>::try_from(out)
             .map_err(|_| RasterError::Gpu("readback returned the wrong number of buffers".into()))?;
-        let mean2d = as_f32(&raster_words)
-            .chunks_exact(RASTER_GRAD_STRIDE as usize)
-            .map(|g| [g[0], g[1]])
-            .collect();
+        let mean2d = as_f32(&raster_words).chunks_exact(RASTER_GRAD_STRIDE as usize).map(|g| [g[0], g[1]]).collect();
         let mut camera_twist = Vector6::zeros();
         for chunk in as_f32(&partial_words).chunks_exact(6) {
             for (c, v) in chunk.iter().enumerate() {

@@ -35,7 +35,8 @@ pub fn adam_step(params: &mut [f32], grads: &[f32], state: &mut AdamState, confi
         let v = b2 * f64::from(state.v[k]) + (1.0 - b2) * g * g;
         state.m[k] = m as f32;
         state.v[k] = v as f32;
-        let step = f64::from(lr[k % GAUSSIAN_PARAMS]) * (m / correction1) / ((v / correction2).sqrt() + f64::from(config.eps));
+        let step =
+            f64::from(lr[k % GAUSSIAN_PARAMS]) * (m / correction1) / ((v / correction2).sqrt() + f64::from(config.eps));
         *p = (f64::from(*p) - step) as f32;
     }
 }

@@ -56,7 +56,8 @@ fn quat_to_matrix_vjp(q: &[f64; 4], g: &Matrix3<f64>) -> [f64; 4] {
     let [w, x, y, z] = *q;
     let gw = 2.0 * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
     let gx = 2.0
-        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)] + z * g[(2, 0)]
+        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)]
+            + z * g[(2, 0)]
             + w * g[(2, 1)]
             - 2.0 * x * g[(2, 2)]);
     let gy = 2.0
@@ -88,7 +89,7 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
         return None;
     }
     let t = (camera_from_world * Point3::from(splat.mean)).coords;
-    if !(t.z > NEAR_PLANE_M) {
+    if t.z.is_nan() || t.z <= NEAR_PLANE_M {
         return None;
     }
     let (fx, fy) = (camera.fx, camera.fy);
@@ -101,7 +102,7 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
     let q = splat.rotation;
     let q_norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
     // A zero quaternion has no rotation to normalise to; an underflowing one would divide to Inf.
-    if !(q_norm > 1e-12) {
+    if !q_norm.is_finite() || q_norm <= 1e-12 {
         return None;
     }
     let q_unit = q.map(|c| c / q_norm);
@@ -115,14 +116,14 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
     let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2;
     let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
     let det = a * c - b * b;
-    if !(det > 0.0) || !det.is_finite() {
+    if !det.is_finite() || det <= 0.0 {
         return None;
     }
     let conic = [c / det, -b / det, a / det];
     let opacity = sigmoid(splat.opacity_logit);
     // Where even the centre is below the alpha threshold the splat is invisible everywhere.
     let extent = 2.0 * (opacity / ALPHA_MIN).ln();
-    if !(extent > 0.0) {
+    if extent.is_nan() || extent <= 0.0 {
         return None;
     }
     let mid = 0.5 * (a + c);

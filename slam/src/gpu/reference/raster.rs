@@ -31,7 +31,7 @@ fn eval_alpha(p: &Projected, pixel: Vector2<f64>, cutoff: AlphaCutoff) -> Option
     let power = -0.5 * (a * d.x * d.x + c * d.y * d.y) - b * d.x * d.y;
     let gauss = power.exp();
     let raw = p.opacity * gauss;
-    if !(raw >= ALPHA_MIN) {
+    if raw.is_nan() || raw < ALPHA_MIN {
         return None;
     }
     let (weighted, dweighted) = match cutoff {

@@ -26,7 +26,12 @@ pub(crate) fn test_pose(rng: &mut SplitMix64) -> Isometry3<f64> {
 }
 
 /// `n` Gaussians 2.5–4 m in front of the camera `pose`, inside the image, a few pixels across.
-pub(crate) fn random_splats(rng: &mut SplitMix64, n: usize, camera: &PinholeCamera, pose: &Isometry3<f64>) -> Vec<Splat> {
+pub(crate) fn random_splats(
+    rng: &mut SplitMix64,
+    n: usize,
+    camera: &PinholeCamera,
+    pose: &Isometry3<f64>,
+) -> Vec<Splat> {
     let world_from_camera = pose.inverse();
     (0..n)
         .map(|_| {
@@ -153,15 +158,7 @@ fn raster_backward_matches_finite_differences_of_projected_values() {
     let mut numeric = Vec::new();
     for (i, g) in grads.iter().enumerate() {
         let values = [
-            g.mean2d.x,
-            g.mean2d.y,
-            g.conic[0],
-            g.conic[1],
-            g.conic[2],
-            g.opacity,
-            g.color.x,
-            g.color.y,
-            g.color.z,
+            g.mean2d.x, g.mean2d.y, g.conic[0], g.conic[1], g.conic[2], g.opacity, g.color.x, g.color.y, g.color.z,
             g.depth,
         ];
         for (k, v) in values.iter().enumerate() {
