@@ -24,10 +24,11 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> last: array<u32>;
 
 const BATCH: u32 = 256u;
+const POWER_CULL_MARGIN: f32 = 1e-3;
 
 // mean2d.xy, opacity, depth
 var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
-// conic A, B, C
+// conic A, B, C and the power cut-off
 var<workgroup> s_conic: array<vec4<f32>, BATCH>;
 var<workgroup> s_color: array<vec4<f32>, BATCH>;
 
@@ -53,7 +54,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         if k_load < end {
             let o = splat_ids[k_load] * PROJ_STRIDE;
             s_mean_opacity[lidx] = vec4<f32>(proj[o], proj[o + 1u], proj[o + 5u], proj[o + 6u]);
-            s_conic[lidx] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], 0.0);
+            // w: the power below which alpha < ALPHA_MIN, ln(ALPHA_MIN / opacity), so that most
+            // pixels outside a splat's footprint skip the exp.
+            s_conic[lidx] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], log(ALPHA_MIN / proj[o + 5u]));
             s_color[lidx] = vec4<f32>(proj[o + 7u], proj[o + 8u], proj[o + 9u], 0.0);
         }
         workgroupBarrier();
@@ -63,6 +66,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             let conic = s_conic[j].xyz;
             let d = mo.xy - pixel;
             let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
+            // A margin far above f32 rounding, so the exact test below still decides every pixel.
+            if power < s_conic[j].w - POWER_CULL_MARGIN {
+                continue;
+            }
             let raw = mo.z * exp(power);
             if !(raw >= ALPHA_MIN) {
                 continue;

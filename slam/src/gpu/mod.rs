@@ -7,6 +7,9 @@
 //! `backward(per-pixel cotangents)` → gradients for every Gaussian parameter and the 6-DoF camera
 //! pose (left perturbation, `[ρ; ω]` as in [`crate::geom::se3`]); `adam_step` updates the
 //! Gaussians. [`Rasterizer::auto`] takes the GPU when an adapter exists and the CPU otherwise.
+//! The camera is an ideal pinhole: [`PinholeCamera::distortion`] is ignored, so renders are
+//! compared with undistorted images. The GPU computes in `f32`, pose included: keep the scene
+//! within a few hundred metres of the world origin.
 //!
 //! Stages, each with a kernel and a reference: project (cull, EWA covariance with the perspective
 //! Jacobian, +0.3 px² dilation, opacity-aware extent `√(2 ln(255 o) λ_max)`, 16×16 tile counts),

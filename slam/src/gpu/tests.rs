@@ -297,6 +297,7 @@ fn fit(rasterizer: &mut Rasterizer, iterations: usize) -> (f64, f64) {
 fn gpu_reference_optimisation_reduces_the_loss() {
     let mut cpu = Rasterizer::Cpu(Box::default());
     let (first, last) = fit(&mut cpu, 150);
+    eprintln!("CPU fit: loss {first:.4} -> {last:.4}");
     assert!(last < 0.1 * first, "CPU fit: loss {first} -> {last}");
 }
 
@@ -305,5 +306,65 @@ fn gpu_optimisation_reduces_the_loss() {
     let Some(ctx) = test_context() else { return };
     let mut gpu = Rasterizer::Gpu(Box::new(GpuRasterizer::new(ctx).unwrap()));
     let (first, last) = fit(&mut gpu, 150);
+    eprintln!("GPU fit: loss {first:.4} -> {last:.4}");
     assert!(last < 0.1 * first, "GPU fit: loss {first} -> {last}");
+}
+
+/// Ad hoc timings (not a test): `cargo test --release -p scout-slam --lib gpu_timing -- --ignored --nocapture`.
+#[test]
+#[ignore = "timing report, run by hand in release"]
+fn gpu_timing_report() {
+    use std::time::Instant;
+    let Some(ctx) = test_context() else { return };
+    eprintln!(
+        "adapter: {} ({:?}, {:?})",
+        ctx.adapter_info().name,
+        ctx.adapter_info().backend,
+        ctx.adapter_info().device_type
+    );
+    let mut gpu = GpuRasterizer::new(ctx).unwrap();
+    let mut cpu = CpuRasterizer::new();
+    for (width, height, n) in [(64u32, 64u32, 2_000usize), (320, 240, 2_000), (320, 240, 20_000)] {
+        let f = f64::from(width);
+        let camera =
+            PinholeCamera::new(f, f, f64::from(width) / 2.0 - 0.5, f64::from(height) / 2.0 - 0.5, width, height)
+                .unwrap();
+        let mut rng = SplitMix64::new(77);
+        let pose = Isometry3::identity();
+        let splats: Vec<Gaussian> = random_splats(&mut rng, n, &camera, &pose)
+            .iter()
+            .map(|s| {
+                // About 1-3 % of the image width across, as a mapped scene's Gaussians are.
+                let mut s = *s;
+                s.log_scale = Vector3::new(rng.uniform(-4.0, -3.0), rng.uniform(-4.0, -3.0), rng.uniform(-4.0, -3.0));
+                s.to_gaussian()
+            })
+            .collect();
+        let cot = random_cotangents(5, &camera);
+        let time = |f: &mut dyn FnMut()| {
+            f();
+            let start = Instant::now();
+            for _ in 0..3 {
+                f();
+            }
+            start.elapsed().as_secs_f64() * 1e3 / 3.0
+        };
+        let fwd = time(&mut || {
+            gpu.forward(&splats, &camera, &pose).unwrap();
+        });
+        let bwd = time(&mut || {
+            gpu.backward(&cot).unwrap();
+        });
+        let m = gpu.last_intersection_count().unwrap_or(0);
+        let start = Instant::now();
+        cpu.forward(&splats, &camera, &pose).unwrap();
+        let cpu_fwd = start.elapsed().as_secs_f64() * 1e3;
+        let start = Instant::now();
+        cpu.backward(&cot).unwrap();
+        let cpu_bwd = start.elapsed().as_secs_f64() * 1e3;
+        eprintln!(
+            "{width}x{height}, {n} Gaussians, {m} intersections: gpu forward {fwd:.1} ms, backward {bwd:.1} ms; \
+             cpu reference forward {cpu_fwd:.1} ms, backward {cpu_bwd:.1} ms"
+        );
+    }
 }
