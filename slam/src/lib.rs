@@ -18,5 +18,6 @@ pub mod io;
 pub mod pipeline;
 pub mod synth;
 pub mod track;
+pub mod uncertainty;
 
 pub use error::EngineError;

@@ -4,6 +4,8 @@
 //! the tracking adapter, at the 1/8 bundle-adjustment grid, and MUNet, at the extractor's own patch
 //! resolution. Every extractor returns L2-normalised vectors so a dot product is a cosine.
 
+pub mod classical;
+
 use crate::EngineError;
 use crate::image::RgbImage;
 

@@ -1,0 +1,4 @@
+//! Uncertainty (placeholder, filled in below).
+
+pub mod mlp;
+pub mod rng;
