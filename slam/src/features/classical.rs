@@ -16,13 +16,13 @@
 //!    with soft edges: descriptors change smoothly under sub-cell shifts, which is what keeps
 //!    the bilinearly sampled feature of a nearby view close to the source's.
 //! 4. A cell's descriptor reads the 4×4 sub-block samples around its centre (samples 7 px apart,
-//!    about ±28 px of support):
+//!    about ±28 px of support); its blocks are weighted ([`ORIENTATION_WEIGHT`] …) and the
+//!    178-vector is L2-normalised:
 //!    - orientation layout (16 × 8): mean-subtracted, divided by `max(norm, τ)` so that
 //!      low-contrast noise cannot be blown up to a unit vector ([`ORIENTATION_FLOOR`]);
 //!    - luminance layout (16): mean-subtracted, contrast-normalised the same way;
 //!    - chroma layout (16 × 2): absolute opponent colour;
 //!    - window mean luminance and luminance contrast (2).
-//!    The blocks are weighted ([`ORIENTATION_WEIGHT`] …) and the 178-vector is L2-normalised.
 //! 5. A fixed seeded random projection with orthonormal columns maps it to 384 channels. An
 //!    orthonormal projection preserves every dot product exactly, so it adds no information and
 //!    loses none: it only spreads the descriptor over all channels so MUNet's first layer sees
@@ -104,7 +104,7 @@ pub struct ClassicalExtractor {
 impl ClassicalExtractor {
     /// Builds the extractor and its fixed projection.
     pub fn new(config: ClassicalConfig) -> Result<Self, EngineError> {
-        if config.cell_px < 4 || config.cell_px % 2 != 0 {
+        if config.cell_px < 4 || !config.cell_px.is_multiple_of(2) {
             return Err(EngineError::InvalidInput(format!(
                 "classical feature cell size {} px must be even and at least 4",
                 config.cell_px

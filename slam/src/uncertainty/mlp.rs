@@ -210,7 +210,7 @@ impl Mlp {
     /// The input batch as an `in × N` matrix.
     fn batch(&self, inputs: &[f32]) -> Result<DMatrix<f32>, EngineError> {
         let width = self.inputs();
-        if inputs.len() % width != 0 {
+        if !inputs.len().is_multiple_of(width) {
             return Err(EngineError::InvalidInput(format!(
                 "{} input values are not a whole number of {width}-channel cells",
                 inputs.len()
