@@ -530,6 +530,22 @@ mod tests {
         }
     }
 
+    /// Timing of one 384×512 extraction; meaningful in release:
+    /// `cargo test --release -p scout-slam --lib classical_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing, run by hand in release"]
+    fn classical_timing() {
+        let image = image_from(512, 384, texture);
+        let mut extractor = ClassicalExtractor::with_defaults();
+        extractor.extract(&image).unwrap();
+        let runs = 20;
+        let start = std::time::Instant::now();
+        for _ in 0..runs {
+            std::hint::black_box(extractor.extract(std::hint::black_box(&image)).unwrap());
+        }
+        println!("classical extract 384x512: {:.2} ms", start.elapsed().as_secs_f64() * 1e3 / f64::from(runs));
+    }
+
     #[test]
     fn is_deterministic() {
         let image = image_from(100, 80, texture);

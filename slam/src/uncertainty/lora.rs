@@ -6,8 +6,9 @@
 //! that is `8·(384+64) + 8·(64+64) + 8·(64+1) = 5,128` trainable parameters.
 //!
 //! The forward pass builds the effective weights once (`out·r·in` multiply-adds per layer, far
-//! less than a batch) and runs the plain [`Mlp`] on them; the backward pass takes that network's
-//! full weight gradient `G = ∂L/∂W` and maps it to `∂L/∂A = Bᵀ G` and `∂L/∂B = G Aᵀ`.
+//! less than a batch) and runs the plain [`Mlp`] on them; the backward pass maps the weight
+//! gradient `G = ∂L/∂W` to `∂L/∂A = Bᵀ G` and `∂L/∂B = G Aᵀ` without forming `G` (see
+//! [`Lora::backward`]).
 
 use nalgebra::DMatrix;
 
@@ -135,13 +136,20 @@ impl Lora {
 
     /// Gradients with respect to every `A_l` and `B_l` (in [`Self::parameters`] order), given
     /// `∂L/∂u` per cell of the batch of `forward`.
+    ///
+    /// With `Δ_l = ∂L/∂z_l` and layer input `X_l`, `∂L/∂W_l = Δ_l X_lᵀ`, so
+    /// `∂L/∂A_l = (B_lᵀ Δ_l) X_lᵀ` and `∂L/∂B_l = Δ_l (A_l X_l)ᵀ`: computed in that order the
+    /// full `out × in` weight gradient is never formed (for MUNet's first layer that is 7 M
+    /// instead of 24 M multiply-adds per 972 cells).
     pub fn backward(&self, forward: &LoraForward, du: &[f32]) -> Result<Vec<f32>, EngineError> {
-        let full = forward.effective.backward(&forward.forward, du)?;
+        let dz = forward.effective.pre_activation_gradients(&forward.forward, du)?;
         let mut out = Vec::with_capacity(self.parameter_count());
         for l in 0..3 {
-            let g = &full.layers[l].weight;
-            let da = self.b[l].tr_mul(g);
-            let db = g * self.a[l].transpose();
+            let x = forward.forward.layer_input(l);
+            let q = self.b[l].transpose() * &dz[l];
+            let da = (x * q.transpose()).transpose();
+            let ax = &self.a[l] * x;
+            let db = &dz[l] * ax.transpose();
             out.extend_from_slice(da.as_slice());
             out.extend_from_slice(db.as_slice());
         }

@@ -137,7 +137,6 @@ pub fn edge_mfc(
     let (max_u, max_v) = ((w - 1) as f64, (h - 1) as f64);
     let mut error = vec![0.0f32; w * h];
     let mut valid = vec![false; w * h];
-    let mut sample = vec![0.0f32; target_frame.grid_features.channels];
     for y in 0..h {
         for x in 0..w {
             let index = y * w + x;
@@ -158,17 +157,42 @@ pub fn edge_mfc(
             if !(u >= 0.0 && u <= max_u && v >= 0.0 && v <= max_v) {
                 continue;
             }
-            if target_frame.grid_features.sample(u as f32, v as f32, &mut sample).is_none() {
-                continue;
-            }
-            let cosine: f32 = own.iter().zip(&sample).map(|(a, b)| a * b).sum();
-            let cosine = cosine.clamp(0.0, 1.0);
+            let cosine = bilinear_dot(target_frame.grid_features, u as f32, v as f32, own).clamp(0.0, 1.0);
             let cosine = if cosine < config.cosine_threshold { 0.0 } else { cosine };
             error[index] = 1.0 - cosine;
             valid[index] = true;
         }
     }
     Ok(MfcEdge { source, target, error, valid })
+}
+
+/// `⟨own, bilinear(map, u, v)⟩` for `(u, v)` inside `[0, W−1] × [0, H−1]`, as four dot products
+/// with the corner cells (the same value as sampling first, without the temporary vector).
+fn bilinear_dot(map: &FeatureMap, u: f32, v: f32, own: &[f32]) -> f32 {
+    // The same corner choice as `FeatureMap::sample`: the last column/row interpolates from the
+    // one before it with weight 1.
+    let x0 = (u.floor() as usize).min(map.width.saturating_sub(2));
+    let y0 = (v.floor() as usize).min(map.height.saturating_sub(2));
+    let x1 = (x0 + 1).min(map.width - 1);
+    let y1 = (y0 + 1).min(map.height - 1);
+    let (tx, ty) = (u - x0 as f32, v - y0 as f32);
+    let weights = [(1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty];
+    let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
+    weights.iter().zip(corners).filter(|(w, _)| **w != 0.0).map(|(w, (x, y))| w * dot(own, map.cell(x, y))).sum()
+}
+
+/// A dot product with eight independent partial sums, so the compiler can vectorise it (a
+/// single running sum is one long dependency chain).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a8.remainder().iter().zip(b8.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in a8.zip(b8) {
+        for k in 0..8 {
+            lanes[k] += x[k] * y[k];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
 /// The NLL of one source keyframe and its gradient.

@@ -92,6 +92,15 @@ pub struct MlpForward {
 }
 
 impl MlpForward {
+    /// The input of layer `l` (`in_l × N`): the batch, then the hidden activations.
+    pub(crate) fn layer_input(&self, l: usize) -> &DMatrix<f32> {
+        match l {
+            0 => &self.input,
+            1 => &self.hidden[0],
+            _ => &self.hidden[1],
+        }
+    }
+
     /// Cells in the batch.
     pub fn len(&self) -> usize {
         self.u.len()
@@ -254,6 +263,17 @@ impl Mlp {
     /// Gradients of a loss `L` with respect to every parameter, given `∂L/∂u` per cell of the
     /// batch `forward` was computed on (by this same network).
     pub fn backward(&self, forward: &MlpForward, du: &[f32]) -> Result<MlpGradients, EngineError> {
+        let dz = self.pre_activation_gradients(forward, du)?;
+        let layers = [0, 1, 2].map(|l| layer_gradients(&dz[l], forward.layer_input(l)));
+        Ok(MlpGradients { layers })
+    }
+
+    /// `∂L/∂z_l` (`out_l × N`) of every layer's pre-activation, given `∂L/∂u` per cell.
+    pub(crate) fn pre_activation_gradients(
+        &self,
+        forward: &MlpForward,
+        du: &[f32],
+    ) -> Result<[DMatrix<f32>; 3], EngineError> {
         if du.len() != forward.len() {
             return Err(EngineError::InvalidInput(format!(
                 "{} gradients for a batch of {} cells",
@@ -265,12 +285,9 @@ impl Mlp {
         // Output layer: ∂L/∂z = ∂L/∂u · σ(z).
         let dz2 =
             DMatrix::from_iterator(1, n, forward.pre[2].iter().zip(du).map(|(&z, &g)| g * softplus_derivative(z)));
-        let g2 = layer_gradients(&dz2, &forward.hidden[1]);
-        let dz1 = relu_backward(self.layers[2].weight.tr_mul(&dz2), &forward.pre[1]);
-        let g1 = layer_gradients(&dz1, &forward.hidden[0]);
-        let dz0 = relu_backward(self.layers[1].weight.tr_mul(&dz1), &forward.pre[0]);
-        let g0 = layer_gradients(&dz0, &forward.input);
-        Ok(MlpGradients { layers: [g0, g1, g2] })
+        let dz1 = relu_backward(self.layers[2].weight.transpose() * &dz2, &forward.pre[1]);
+        let dz0 = relu_backward(self.layers[1].weight.transpose() * &dz1, &forward.pre[0]);
+        Ok([dz0, dz1, dz2])
     }
 }
 

@@ -457,4 +457,61 @@ mod tests {
         assert!(object1 / static1 > 1.5 * (object0 / static0), "ratio {} -> {}", object0 / static0, object1 / static1);
         assert!(object1 > 2.0 * static1, "object {object1}, static {static1}");
     }
+
+    /// Timing of one training step at the default size (384×512 input: 27×36 patches, 48×64
+    /// grid) for 2 source keyframes with 4 edges each; meaningful in release:
+    /// `cargo test --release -p scout-slam --lib tua_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing, run by hand in release"]
+    fn tua_timing() {
+        let mut rng = SplitMix64::new(3);
+        let keyframes = 5;
+        let patch: Vec<FeatureMap> = (0..keyframes)
+            .map(|k| {
+                let mut map = FeatureMap { width: 36, height: 27, channels: 384, data: random_batch(972, 384, 10 + k) };
+                map.normalize();
+                map
+            })
+            .collect();
+        let grid: Vec<FeatureMap> = patch.iter().map(|p| p.resized(64, 48)).collect();
+        let camera = PinholeCamera::new(517.3 / 8.0 * 0.8, 516.5 / 8.0 * 0.8, 31.5, 23.5, 64, 48).unwrap();
+        let poses: Vec<Isometry3<f64>> =
+            (0..keyframes).map(|k| Isometry3::translation(0.01 * k as f64, 0.0, 0.0)).collect();
+        let depth: Vec<Vec<f32>> =
+            (0..keyframes).map(|_| (0..3072).map(|_| rng.uniform(0.3, 1.0) as f32).collect()).collect();
+        let patch_refs: Vec<&FeatureMap> = patch.iter().collect();
+        let grid_refs: Vec<&FeatureMap> = grid.iter().collect();
+        let munet = Mlp::munet(1);
+        let mut adapter = TrackingAdapter::new(&munet, TuaConfig::default()).unwrap();
+        for (label, edges) in [
+            ("2 sources x 4 edges", vec![(0, 1), (0, 2), (0, 3), (0, 4), (1, 0), (1, 2), (1, 3), (1, 4)]),
+            ("2 sources x 1 edge", vec![(0, 1), (1, 0)]),
+            (
+                "5 sources x 4 edges",
+                (0..5).flat_map(|i| (0..5).filter(move |&j| j != i).map(move |j| (i, j))).collect(),
+            ),
+        ] {
+            let inputs = TuaInputs {
+                grid_camera: &camera,
+                camera_from_world: &poses,
+                inverse_depth: &depth,
+                patch_features: &patch_refs,
+                grid_features: &grid_refs,
+                edges: &edges,
+            };
+            adapter.train_step(&munet, &inputs).unwrap();
+            let runs = 20;
+            let start = std::time::Instant::now();
+            for _ in 0..runs {
+                std::hint::black_box(adapter.train_step(&munet, &inputs).unwrap());
+            }
+            let step_ms = start.elapsed().as_secs_f64() * 1e3 / f64::from(runs);
+            let start = std::time::Instant::now();
+            for _ in 0..runs {
+                std::hint::black_box(adapter.edge_errors(&inputs).unwrap());
+            }
+            let mfc_ms = start.elapsed().as_secs_f64() * 1e3 / f64::from(runs);
+            println!("TUA step, {label}: {step_ms:.2} ms (of which MFC maps {mfc_ms:.2} ms)");
+        }
+    }
 }
