@@ -20,5 +20,6 @@ pub mod onnx;
 pub mod pipeline;
 pub mod synth;
 pub mod track;
+pub mod uncertainty;
 
 pub use error::EngineError;
