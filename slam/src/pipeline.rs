@@ -8,6 +8,7 @@
 //! one keyframe; the BA tracker keeps its window dense and a compact history; plus a small
 //! result per frame.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use nalgebra::Isometry3;
@@ -15,7 +16,10 @@ use nalgebra::Isometry3;
 use crate::EngineError;
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
-use crate::image::{DepthImage, RgbImage};
+use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
+use crate::image::{DepthImage, ImageF32, RgbImage};
+use crate::onnx::OnnxRuntimeConfig;
+use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
 
@@ -40,6 +44,20 @@ pub struct PipelineConfig {
     pub odometry: OdometryConfig,
     /// The bundle-adjustment tracker's tuning.
     pub bundle: BundleConfig,
+    /// Learned models over ONNX Runtime; each one absent falls back (see [`ModelPaths`]).
+    pub models: ModelPaths,
+}
+
+/// Paths of the optional learned models. Without DINOv2 the BA tracker's uncertainty uses the
+/// classical descriptor; without a metric depth model a monocular session is scale-free.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModelPaths {
+    /// `libonnxruntime.so`; when absent, `ORT_DYLIB_PATH` is used.
+    pub onnxruntime_library: Option<PathBuf>,
+    /// DINOv2 ViT-S/14 (with registers) exported by `tools/export_dinov2.py`.
+    pub dinov2: Option<PathBuf>,
+    /// A metric depth network (Metric3D v2 style, `tools/export_metric3d.py`) for monocular sessions.
+    pub metric_depth: Option<PathBuf>,
 }
 
 /// One decoded input frame.
@@ -76,6 +94,9 @@ pub struct FrameResult {
     pub mean_flow_px: f64,
     /// Wall time spent in [`Pipeline::process`] for this frame, milliseconds.
     pub compute_ms: f64,
+    /// `u_track` of the keyframe this frame became (patch resolution), when the tracker computes
+    /// uncertainty; not kept in [`Pipeline::trajectory`].
+    pub u_track: Option<ImageF32>,
 }
 
 /// One session's tracking state.
@@ -87,6 +108,8 @@ pub struct Pipeline {
     world_from_keyframe: Isometry3<f64>,
     keyframe_count: usize,
     trajectory: Vec<FrameResult>,
+    /// The metric depth network of a monocular session, when configured.
+    depth_model: Option<MetricDepthModel>,
 }
 
 impl Pipeline {
@@ -95,8 +118,34 @@ impl Pipeline {
     pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
         camera.validate()?;
         let odometry = DirectOdometry::new(config.odometry.clone())?;
+        let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
+        let depth_model = match (&config.models.metric_depth, config.monocular) {
+            (Some(path), true) => {
+                let model = MetricDepthModel::load(&MetricDepthConfig { runtime: runtime.clone(), ..MetricDepthConfig::metric3d(path) })?;
+                tracing::info!(path = %path.display(), "monocular depth prior: metric depth network");
+                Some(model)
+            }
+            (None, true) => {
+                tracing::info!("monocular depth prior: none (no metric_depth model configured); scale-free, evaluate with Sim(3)");
+                None
+            }
+            _ => None,
+        };
         let bundle = if config.tracker == TrackerKind::Bundle || config.monocular {
-            Some(BundleTracker::new(&camera, config.bundle.clone(), config.monocular)?)
+            // With a depth network the tracker gets metric depth priors: it runs as RGB-D.
+            let scale_free = config.monocular && depth_model.is_none();
+            let mut bundle = BundleTracker::new(&camera, config.bundle.clone(), scale_free)?;
+            if config.bundle.uncertainty.is_some() {
+                match &config.models.dinov2 {
+                    Some(path) => {
+                        let extractor = Dinov2Extractor::load(&Dinov2Config { runtime: runtime.clone(), ..Dinov2Config::new(path) })?;
+                        bundle.set_feature_extractor(Box::new(extractor))?;
+                        tracing::info!(path = %path.display(), "keyframe features: DINOv2 over ONNX Runtime");
+                    }
+                    None => tracing::info!("keyframe features: classical descriptor (no DINOv2 model configured)"),
+                }
+            }
+            Some(bundle)
         } else {
             if camera.distortion.is_some_and(|d| !d.is_zero()) {
                 tracing::warn!("camera has lens distortion; the odometry assumes undistorted frames");
@@ -111,6 +160,7 @@ impl Pipeline {
             world_from_keyframe: Isometry3::identity(),
             keyframe_count: 0,
             trajectory: Vec::new(),
+            depth_model,
         })
     }
 
@@ -151,6 +201,7 @@ impl Pipeline {
                 inlier_ratio: 1.0,
                 mean_flow_px: 0.0,
                 compute_ms: 0.0,
+                u_track: None,
             }
         } else {
             let world_from_predicted = self.predict();
@@ -174,6 +225,7 @@ impl Pipeline {
                 inlier_ratio: tracked.inlier_ratio,
                 mean_flow_px: tracked.mean_flow_px,
                 compute_ms: 0.0,
+                u_track: None,
             }
         };
         let result = FrameResult { compute_ms: started.elapsed().as_secs_f64() * 1e3, ..result };
@@ -196,8 +248,18 @@ impl Pipeline {
         let Some(bundle) = self.bundle.as_mut() else {
             return Err(EngineError::InvalidInput("no bundle tracker configured".into()));
         };
+        let predicted;
+        // A monocular session with a depth network ignores any sensor depth and uses the network's.
+        let depth = match &mut self.depth_model {
+            Some(model) => {
+                predicted = model.predict(&frame.color, self.camera.fx)?;
+                Some(&predicted)
+            }
+            None => depth,
+        };
         let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
         self.keyframe_count = bundle.keyframe_count();
+        let u_track = tracked.keyframe.and_then(|k| bundle.u_track(k).cloned());
         let result = FrameResult {
             sequence: frame.sequence,
             timestamp_s: frame.timestamp_s,
@@ -208,8 +270,9 @@ impl Pipeline {
             inlier_ratio: tracked.inlier_ratio,
             mean_flow_px: tracked.mean_flow_px,
             compute_ms: started.elapsed().as_secs_f64() * 1e3,
+            u_track,
         };
-        self.trajectory.push(result.clone());
+        self.trajectory.push(FrameResult { u_track: None, ..result.clone() });
         Ok(result)
     }
 
@@ -316,6 +379,7 @@ impl Pipeline {
 mod tests {
     use super::*;
     use crate::track::test_scene::{Scene, pose, pose_error, small_camera};
+    use std::path::Path;
 
     fn frame(sequence: u64, world_from_camera: &Isometry3<f64>) -> Result<InputFrame, EngineError> {
         let (color, depth) = Scene::room().render(&small_camera()?, world_from_camera);
@@ -415,6 +479,72 @@ mod tests {
             // Non-keyframes stay within the flow threshold of their keyframe.
             assert!(pair[1].is_keyframe || pair[1].mean_flow_px <= 3.0);
         }
+        Ok(())
+    }
+
+    fn onnx_model(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/onnx").join(name)
+    }
+
+    fn bundle_config() -> PipelineConfig {
+        let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
+        config
+    }
+
+    fn moved(i: u64) -> Isometry3<f64> {
+        pose([0.004 * i as f64, 0.0, 0.0], [0.0, 0.0, 0.0])
+    }
+
+    #[test]
+    fn keyframes_carry_u_track_when_uncertainty_is_on() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, bundle_config())?;
+        let mut keyframe_maps = 0;
+        for i in 0..12u64 {
+            let result = pipeline.process(frame(i, &moved(i))?)?;
+            if let Some(u) = &result.u_track {
+                assert!(result.is_keyframe);
+                assert!(u.data.iter().all(|v| v.is_finite() && *v > 0.0));
+                keyframe_maps += 1;
+            }
+        }
+        assert!(keyframe_maps >= 1, "no keyframe carried u_track");
+        assert!(pipeline.trajectory().iter().all(|r| r.u_track.is_none()), "the trajectory keeps no maps");
+        Ok(())
+    }
+
+    #[test]
+    fn a_feature_model_must_match_munet_channels() -> Result<(), EngineError> {
+        let Some(runtime) = crate::onnx::tests::ort_config("a_feature_model_must_match_munet_channels") else {
+            return Ok(());
+        };
+        let mut config = bundle_config();
+        config.models.dinov2 = Some(onnx_model("tiny_vit_tokens.onnx"));
+        config.models.onnxruntime_library = runtime.library_path;
+        match Pipeline::new(small_camera()?, config) {
+            Err(EngineError::InvalidInput(message)) => assert!(message.contains("MUNet takes 384"), "{message}"),
+            other => panic!("expected a channel mismatch, got {:?}", other.map(|_| ())),
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_monocular_session_with_a_depth_network_tracks_with_its_depth() -> Result<(), EngineError> {
+        let Some(runtime) = crate::onnx::tests::ort_config("a_monocular_session_with_a_depth_network") else {
+            return Ok(());
+        };
+        let mut config = PipelineConfig { monocular: true, ..bundle_config() };
+        config.models.metric_depth = Some(onnx_model("tiny_depth.onnx"));
+        config.models.onnxruntime_library = runtime.library_path;
+        let mut pipeline = Pipeline::new(small_camera()?, config)?;
+        assert!(pipeline.depth_model.is_some());
+        for i in 0..3u64 {
+            let mut input = frame(i, &moved(i))?;
+            input.depth = None;
+            let result = pipeline.process(input)?;
+            assert!(result.world_from_camera.translation.vector.iter().all(|v| v.is_finite()));
+        }
+        assert_eq!(pipeline.frames_tracked(), 3);
         Ok(())
     }
 }

@@ -18,7 +18,7 @@
 pub mod depth;
 pub(crate) mod preprocess;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 use std::ffi::OsString;
 use std::fmt;

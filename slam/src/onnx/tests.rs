@@ -45,7 +45,7 @@ fn test_image() -> RgbImage {
 }
 
 /// The runtime configuration for tests that need ONNX Runtime, or `None` (after a note) to skip.
-fn ort_config(test: &str) -> Option<OnnxRuntimeConfig> {
+pub(crate) fn ort_config(test: &str) -> Option<OnnxRuntimeConfig> {
     if std::env::var_os(LIBRARY_ENV).is_some_and(|v| !v.is_empty()) {
         // One thread: the CI machine has two cores shared with the build.
         return Some(OnnxRuntimeConfig { library_path: None, intra_threads: 1 });

@@ -22,12 +22,15 @@ use super::flow::{ClassicalOperator, ClassicalOperatorConfig, FlowImage, UpdateO
 use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{InputConfig, PreparedFrame, Preprocessor};
 use super::odometry::{DirectOdometry, OdometryConfig};
+use super::uncertainty::{TrackUncertainty, TrackUncertaintyConfig, has_features};
+use crate::uncertainty::tua::TuaInputs;
 use crate::EngineError;
+use crate::features::classical::ClassicalExtractor;
 use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geom::se3::renormalized;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::pyramid::{RgbdPyramid, clean_depth};
-use crate::image::{DepthImage, RgbImage};
+use crate::image::{DepthImage, ImageF32, RgbImage};
 
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
@@ -95,6 +98,8 @@ pub struct BundleConfig {
     pub photometric_refinement: Option<PhotometricRefinement>,
     /// The multi-view depth-consistency mask `M_i` of the depth prior; `None` uses every prior pixel.
     pub consistency: Option<ConsistencyConfig>,
+    /// Uncertainty-weighted BA (MUNet + TUA on keyframe features); `None`: uniform weights 1.
+    pub uncertainty: Option<TrackUncertaintyConfig>,
 }
 
 /// Settings of the dense pose refinement (see [`BundleConfig::photometric_refinement`]).
@@ -150,6 +155,7 @@ impl Default for BundleConfig {
             huber_px: 0.05,
             photometric_refinement: None,
             consistency: Some(ConsistencyConfig::default()),
+            uncertainty: Some(TrackUncertaintyConfig::default()),
         }
     }
 }
@@ -202,6 +208,8 @@ pub struct BundleTracker {
     refiner: Option<DirectOdometry>,
     /// Keyframe features (DINOv2 or the classical descriptor), when configured.
     extractor: Option<Box<dyn FeatureExtractor>>,
+    /// MUNet and the TUA, when uncertainty weighting is on.
+    uncertainty: Option<TrackUncertainty>,
 }
 
 impl BundleTracker {
@@ -214,9 +222,17 @@ impl BundleTracker {
             (Some(refinement), false) => Some(DirectOdometry::new(refinement.odometry.clone())?),
             _ => None,
         };
+        let uncertainty = config.uncertainty.map(TrackUncertainty::new).transpose()?;
+        // Uncertainty needs features; without a configured model the classical descriptor is
+        // the documented fallback (`set_feature_extractor` replaces it).
+        let extractor: Option<Box<dyn FeatureExtractor>> = match &uncertainty {
+            Some(_) => Some(Box::new(ClassicalExtractor::with_defaults())),
+            None => None,
+        };
         Ok(Self {
             refiner,
-            extractor: None,
+            extractor,
+            uncertainty,
             config,
             prep,
             grid,
@@ -237,8 +253,38 @@ impl BundleTracker {
 
     /// Sets the keyframe feature extractor (used by the depth-consistency mask and the tracking
     /// adapter); keyframes made before keep none.
-    pub fn set_feature_extractor(&mut self, extractor: Box<dyn FeatureExtractor>) {
+    pub fn set_feature_extractor(&mut self, extractor: Box<dyn FeatureExtractor>) -> Result<(), EngineError> {
+        if let Some(uncertainty) = &self.uncertainty
+            && extractor.channels() != uncertainty.channels()
+        {
+            return Err(EngineError::InvalidInput(format!(
+                "feature extractor {} gives {} channels; MUNet takes {}",
+                extractor.name(),
+                extractor.channels(),
+                uncertainty.channels()
+            )));
+        }
         self.extractor = Some(extractor);
+        Ok(())
+    }
+
+    /// MUNet as the mapper trained it: the TUA adapts it from now on (the tracker's own
+    /// bootstrap training stops).
+    pub fn set_munet(&mut self, munet: &crate::uncertainty::mlp::Mlp) -> Result<(), EngineError> {
+        match &mut self.uncertainty {
+            Some(uncertainty) => uncertainty.set_munet(munet),
+            None => Ok(()),
+        }
+    }
+
+    /// The MUNet the tracker's adapter currently adapts, when uncertainty is on.
+    pub fn munet(&self) -> Option<&crate::uncertainty::mlp::Mlp> {
+        self.uncertainty.as_ref().map(TrackUncertainty::munet)
+    }
+
+    /// `u_track` (patch resolution) of keyframe `index`, while it is in the window.
+    pub fn u_track(&self, index: usize) -> Option<&ImageF32> {
+        self.graph.keyframes.get(index).and_then(|k| k.u_track.as_ref())
     }
 
     /// The camera of the BA grid.
@@ -345,6 +391,8 @@ impl BundleTracker {
             forced: true,
             features,
             patch_features,
+            confidence: None,
+            u_track: None,
         });
         self.frames.push(FrameRecord {
             timestamp_s,
@@ -479,12 +527,9 @@ impl BundleTracker {
                 confident += targets.weight.iter().filter(|w| w[0] > 0.5 && w[1] > 0.5).count();
                 total += targets.weight.len();
                 let scale = self.config.flow_weight_scale;
-                edges.push(dba::BaEdge {
-                    source: local,
-                    target: sources.len(),
-                    target_px: targets.target_px,
-                    weight: targets.weight.iter().map(|w| [w[0] * scale, w[1] * scale]).collect(),
-                });
+                let mut weight: Vec<[f32; 2]> = targets.weight.iter().map(|w| [w[0] * scale, w[1] * scale]).collect();
+                self.apply_confidence(k, &mut weight);
+                edges.push(dba::BaEdge { source: local, target: sources.len(), target_px: targets.target_px, weight });
                 poses.push(keyframe.camera_from_world);
                 depths.push(keyframe.inverse_depth.clone());
             }
@@ -574,6 +619,8 @@ impl BundleTracker {
             forced,
             features,
             patch_features,
+            confidence: None,
+            u_track: None,
         });
         self.mask_prior(index);
         self.connect(index);
@@ -597,6 +644,71 @@ impl BundleTracker {
         }
         let refined = self.graph.keyframes[index].camera_from_world;
         Ok((Some(index), refined, iterations))
+    }
+
+    /// Multiplies an outgoing edge's weights of keyframe `source` by its BA confidence.
+    fn apply_confidence(&self, source: usize, weight: &mut [[f32; 2]]) {
+        if let Some(confidence) = self.graph.keyframes.get(source).and_then(|k| k.confidence.as_ref()) {
+            for (w, c) in weight.iter_mut().zip(confidence) {
+                *w = [w[0] * c, w[1] * c];
+            }
+        }
+    }
+
+    /// One training call of the uncertainty networks on the window's edges from its newest
+    /// keyframes, then fresh `u_track` and confidences for those keyframes. A failure is logged
+    /// and leaves the previous confidences: uncertainty must never stop tracking.
+    fn train_uncertainty(&mut self) {
+        let Some(uncertainty) = &mut self.uncertainty else { return };
+        let start = self.graph.window_start;
+        let newest = self.graph.len();
+        let first_source = newest.saturating_sub(uncertainty.config().train_sources).max(start);
+        let keyframes = &self.graph.keyframes;
+        // Local numbering over the window keyframes that have features.
+        let members: Vec<usize> = (start..newest).filter(|&k| has_features(&keyframes[k])).collect();
+        let local = |k: usize| members.binary_search(&k).ok();
+        let edges: Vec<(usize, usize)> = self
+            .graph
+            .active
+            .iter()
+            .filter(|e| e.edge.source >= first_source)
+            .filter_map(|e| Some((local(e.edge.source)?, local(e.edge.target)?)))
+            .collect();
+        let sources: Vec<usize> = (first_source..newest).filter(|&k| local(k).is_some()).collect();
+        if !edges.is_empty() {
+            let poses: Vec<Isometry3<f64>> = members.iter().map(|&k| keyframes[k].camera_from_world).collect();
+            let depths: Vec<Vec<f32>> = members.iter().map(|&k| keyframes[k].inverse_depth.clone()).collect();
+            let patch: Vec<&FeatureMap> = members.iter().filter_map(|&k| keyframes[k].patch_features.as_ref()).collect();
+            let grid: Vec<&FeatureMap> = members.iter().filter_map(|&k| keyframes[k].features.as_ref()).collect();
+            let inputs = TuaInputs {
+                grid_camera: &self.grid,
+                camera_from_world: &poses,
+                inverse_depth: &depths,
+                patch_features: &patch,
+                grid_features: &grid,
+                edges: &edges,
+            };
+            match uncertainty.train(&inputs) {
+                Ok(report) => tracing::debug!(
+                    loss = report.tua.loss,
+                    bootstrap = report.bootstrap_loss,
+                    sources = report.tua.sources,
+                    "uncertainty training step"
+                ),
+                Err(error) => tracing::warn!(%error, "uncertainty training failed; keeping the previous confidences"),
+            }
+        }
+        for k in sources {
+            let Some(patch) = &self.graph.keyframes[k].patch_features else { continue };
+            match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((u, w)) => {
+                    let keyframe = &mut self.graph.keyframes[k];
+                    keyframe.u_track = Some(u);
+                    keyframe.confidence = Some(w);
+                }
+                Err(error) => tracing::warn!(%error, "u_track failed"),
+            }
+        }
     }
 
     /// Applies the depth-consistency mask `M_i` to a new keyframe's prior, against the newest
@@ -704,6 +816,8 @@ impl BundleTracker {
         }
         let start = self.graph.window_start;
         let mut done = 0;
+        // One uncertainty training step per BA call, on the estimate the call starts from.
+        self.train_uncertainty();
         // Flow is re-measured between halves, as DROID re-runs its update operator between BA calls.
         for chunk in [iterations.div_ceil(2), iterations / 2] {
             if chunk == 0 {
@@ -796,7 +910,10 @@ impl BundleTracker {
                 e
             })
             .collect();
-        let edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+        let mut edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+        for edge in &mut edges {
+            self.apply_confidence(start + edge.source, &mut edge.weight);
+        }
         if edges.is_empty() {
             return Ok(0);
         }

@@ -11,6 +11,7 @@ use nalgebra::Isometry3;
 use super::dba::{BaEdge, DepthPrior};
 use super::flow::{FlowImage, FlowTargets};
 use crate::features::FeatureMap;
+use crate::image::ImageF32;
 
 /// One keyframe.
 pub struct KeyframeNode {
@@ -33,6 +34,11 @@ pub struct KeyframeNode {
     pub features: Option<FeatureMap>,
     /// The extractor's own (patch-resolution) features, MUNet's input; dropped with the image.
     pub patch_features: Option<FeatureMap>,
+    /// BA confidence `w` of every grid pixel from `u_track` (multiplies the flow weights of the
+    /// keyframe's outgoing edges); kept after the window for global BA.
+    pub confidence: Option<Vec<f32>>,
+    /// The latest `u_track` at patch resolution; dropped with the image.
+    pub u_track: Option<ImageF32>,
 }
 
 /// An edge whose targets are kept for global BA after one of its keyframes left the window.
@@ -152,6 +158,7 @@ impl FrameGraph {
                 keyframe.image = None;
                 keyframe.features = None;
                 keyframe.patch_features = None;
+                keyframe.u_track = None;
             }
             self.window_start = new_start;
         }

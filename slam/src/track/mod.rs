@@ -17,6 +17,7 @@ pub mod jacobian;
 pub mod keyframe;
 pub mod odometry;
 pub mod robust;
+pub mod uncertainty;
 
 pub use keyframe::Keyframe;
 pub use odometry::{DirectOdometry, OdometryConfig, TrackingResult};

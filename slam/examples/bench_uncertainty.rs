@@ -1,0 +1,188 @@
+//! Uncertainty ablation on the dynamic synthetic sequences: the bundle-adjustment tracker (RGB-D)
+//! with uniform BA weights (uncertainty off, the baseline) against uncertainty-weighted BA with
+//! each confidence rule, in the same process on the same frames; ATE, ms per keyframe, and the
+//! dynamic-mask quality of thresholded `u_track` (IoU, precision, recall against the generator's
+//! exact masks, at patch resolution).
+//!
+//! `cargo run --release -p scout-slam --example bench_uncertainty -- [FRAMES] [PRESET...]`
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
+use scout_slam::image::ImageF32;
+use scout_slam::io::TrajectoryEntry;
+use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
+use scout_slam::track::bundle::{BundleConfig, BundleTracker};
+use scout_slam::track::uncertainty::TrackUncertaintyConfig;
+use scout_slam::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule};
+
+/// `u_track` above this marks a cell dynamic: where the paper rule's confidence `1/u²` drops
+/// below 1 (the code rule's is below 0.01 there).
+const DYNAMIC_U: f32 = 1.0;
+
+struct Outcome {
+    ate_m: f64,
+    keyframe_ms: f64,
+    keyframes: usize,
+    mask: Option<(f64, f64, f64)>,
+}
+
+/// The fraction of dynamic pixels of each patch cell of a `cw × ch` grid over the whole image.
+fn dynamic_fraction(frame: &SynthFrame, width: u32, height: u32, cw: usize, ch: usize) -> Vec<f32> {
+    let mut count = vec![0usize; cw * ch];
+    let mut dynamic = vec![0usize; cw * ch];
+    for y in 0..height as usize {
+        for x in 0..width as usize {
+            let cell = (y * ch / height as usize) * cw + x * cw / width as usize;
+            count[cell] += 1;
+            dynamic[cell] += usize::from(frame.dynamic_mask[y * width as usize + x]);
+        }
+    }
+    count.iter().zip(&dynamic).map(|(&n, &d)| d as f32 / n.max(1) as f32).collect()
+}
+
+fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outcome {
+    let mut tracker = BundleTracker::new(&synth.camera(), config, false).expect("valid camera");
+    let mut truth = Vec::new();
+    let mut latest_u: HashMap<usize, (usize, ImageF32)> = HashMap::new();
+    let (mut key_ms, mut key_n) = (0.0, 0usize);
+    for (i, frame) in frames.iter().enumerate() {
+        let t = Instant::now();
+        let result = tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).expect("frame tracks");
+        if result.keyframe.is_some() {
+            key_ms += t.elapsed().as_secs_f64() * 1e3;
+            key_n += 1;
+        }
+        truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+        // Keep each keyframe's newest u_track (it is refreshed while the keyframe trains).
+        let newest = tracker.keyframe_count();
+        for k in newest.saturating_sub(8)..newest {
+            if let Some(u) = tracker.u_track(k) {
+                let frame_index = latest_u.get(&k).map_or(i, |(f, _)| *f);
+                latest_u.insert(k, (frame_index, u.clone()));
+            }
+        }
+        if let Some(k) = result.keyframe {
+            if let Some(entry) = latest_u.get_mut(&k) {
+                entry.0 = i;
+            } else if let Some(u) = tracker.u_track(k) {
+                latest_u.insert(k, (i, u.clone()));
+            }
+        }
+    }
+    tracker.finish().expect("final BA");
+    let estimate: Vec<TrajectoryEntry> = tracker
+        .trajectory()
+        .into_iter()
+        .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
+        .collect();
+    let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
+    let keyframe_frames: HashMap<usize, usize> = tracker
+        .trajectory()
+        .iter()
+        .enumerate()
+        .filter_map(|(i, (_, _, k))| k.map(|k| (k, i)))
+        .collect();
+    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    let (mut static_u, mut dynamic_u) = (Vec::new(), Vec::new());
+    for (k, (_, u)) in &latest_u {
+        let Some(&frame_index) = keyframe_frames.get(k) else { continue };
+        let config = synth.config();
+        let fraction = dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
+        for (&u, &f) in u.data.iter().zip(&fraction) {
+            if f > 0.5 { dynamic_u.push(u) } else { static_u.push(u) }
+        }
+    }
+    if std::env::var("U_DEBUG").is_ok() {
+        for v in [&mut static_u, &mut dynamic_u] { v.sort_by(f32::total_cmp); }
+        let q = |v: &Vec<f32>, p: f64| v.get(((v.len() as f64 - 1.0) * p) as usize).copied().unwrap_or(f32::NAN);
+        eprintln!("static u q10/50/90 {:.2} {:.2} {:.2}; dynamic {:.2} {:.2} {:.2}", q(&static_u,0.1), q(&static_u,0.5), q(&static_u,0.9), q(&dynamic_u,0.1), q(&dynamic_u,0.5), q(&dynamic_u,0.9));
+        let best = (1..60).map(|t| t as f32 * 0.05).map(|t| {
+            let tp = dynamic_u.iter().filter(|&&u| u > t).count();
+            let fp = static_u.iter().filter(|&&u| u > t).count();
+            let fn_ = dynamic_u.len() - tp;
+            (tp as f64 / (tp + fp + fn_).max(1) as f64, t)
+        }).fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
+        eprintln!("best IoU {:.2} at u > {:.2}", best.0, best.1);
+    }
+    for (k, (_, u)) in &latest_u {
+        let Some(&frame_index) = keyframe_frames.get(k) else { continue };
+        let frame = &frames[frame_index];
+        let config = synth.config();
+        let fraction = dynamic_fraction(frame, config.width, config.height, u.width as usize, u.height as usize);
+        for (&u, &f) in u.data.iter().zip(&fraction) {
+            match (u > DYNAMIC_U, f > 0.5) {
+                (true, true) => tp += 1,
+                (true, false) => fp += 1,
+                (false, true) => fn_ += 1,
+                (false, false) => {}
+            }
+        }
+    }
+    let mask = (!latest_u.is_empty()).then(|| {
+        let iou = tp as f64 / (tp + fp + fn_).max(1) as f64;
+        (iou, tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64)
+    });
+    Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
+}
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let count: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(300);
+    let mut presets: Vec<String> = args.collect();
+    if presets.is_empty() {
+        presets = ["dynamic_walk", "dynamic_crowd", "dynamic_static_cam", "dynamic_rpy"].map(String::from).to_vec();
+    }
+    println!("machine: {} logical cores; {count} frames per sequence; u_track > {DYNAMIC_U} = dynamic", std::thread::available_parallelism().map_or(1, |n| n.get()));
+    println!("| sequence | BA weights | ATE (m) | ratio to uniform | kf ms | keyframes | u_track IoU | precision | recall |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for preset in presets {
+        let mut synth_config = SynthConfig::preset(&preset).expect("known preset");
+        synth_config.frames = count;
+        let synth = Synthesizer::new(synth_config).expect("valid scene");
+        let frames: Vec<SynthFrame> = (0..count).map(|i| synth.frame(i)).collect();
+        let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
+        let with_rule = |rule| {
+            let mut u = TrackUncertaintyConfig {
+                confidence: ConfidenceConfig { rule, ..ConfidenceConfig::default() },
+                ..TrackUncertaintyConfig::default()
+            };
+            if let (Some(lr), Some(b)) = (env("BOOT_LR"), u.bootstrap.as_mut()) {
+                b.learning_rate = lr;
+            }
+            if let Some(steps) = env("BOOT_STEPS") {
+                u.bootstrap_steps = steps as u32;
+            }
+            if let Some(n) = env("TRAIN_SOURCES") {
+                u.train_sources = n as usize;
+            }
+            BundleConfig { uncertainty: Some(u), ..BundleConfig::default() }
+        };
+        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..BundleConfig::default() });
+        let cases = [("uniform (off)", None), ("u_track, paper rule", Some(ConfidenceRule::Paper)), ("u_track, code rule", Some(ConfidenceRule::Code))];
+        let only = std::env::var("RULES").unwrap_or_default();
+        for (name, rule) in cases {
+            if rule.is_some() && !name.contains(only.as_str()) {
+                continue;
+            }
+            let outcome = match rule {
+                None => Outcome { mask: None, ..baseline_copy(&baseline) },
+                Some(rule) => run(&frames, &synth, with_rule(rule)),
+            };
+            let mask = outcome.mask.map_or("–".to_string(), |(iou, p, r)| format!("{iou:.2} | {p:.2} | {r:.2}"));
+            let mask = if outcome.mask.is_none() { "– | – | –".to_string() } else { mask };
+            println!(
+                "| {preset} | {name} | {:.4} | {:.2} | {:.0} | {} | {mask} |",
+                outcome.ate_m,
+                outcome.ate_m / baseline.ate_m,
+                outcome.keyframe_ms,
+                outcome.keyframes
+            );
+        }
+    }
+}
+
+fn baseline_copy(o: &Outcome) -> Outcome {
+    Outcome { ate_m: o.ate_m, keyframe_ms: o.keyframe_ms, keyframes: o.keyframes, mask: o.mask }
+}
