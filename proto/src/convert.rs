@@ -142,3 +142,92 @@ mod tests {
         assert!(err.to_string().contains("fx"));
     }
 }
+
+/// IEEE 754 half-precision bits of `value` (round to nearest even; overflow to ±∞, NaN kept).
+pub fn f32_to_f16_bits(value: f32) -> u16 {
+    let bits = value.to_bits();
+    let sign = ((bits >> 16) & 0x8000) as u16;
+    let exponent = ((bits >> 23) & 0xff) as i32;
+    let mantissa = bits & 0x007f_ffff;
+    if exponent == 0xff {
+        return sign | 0x7c00 | if mantissa != 0 { 0x0200 } else { 0 };
+    }
+    let half_exponent = exponent - 127 + 15;
+    if half_exponent >= 0x1f {
+        return sign | 0x7c00;
+    }
+    if half_exponent <= 0 {
+        if half_exponent < -10 {
+            return sign;
+        }
+        // Subnormal: shift the implicit bit in, then round to nearest even.
+        let full = mantissa | 0x0080_0000;
+        let shift = (14 - half_exponent) as u32;
+        let rounded = (full + (1 << (shift - 1)) - 1 + ((full >> shift) & 1)) >> shift;
+        return sign | rounded as u16;
+    }
+    let rounded = mantissa + 0x0fff + ((mantissa >> 13) & 1);
+    if rounded & 0x0080_0000 != 0 {
+        // The mantissa rounded up into the exponent.
+        let half_exponent = half_exponent + 1;
+        if half_exponent >= 0x1f {
+            return sign | 0x7c00;
+        }
+        return sign | ((half_exponent as u16) << 10);
+    }
+    sign | ((half_exponent as u16) << 10) | (rounded >> 13) as u16
+}
+
+/// A per-pixel map (uncertainty) in the session's encoding: `F16` little-endian half floats, or
+/// `PNG8` with value `clamp(u · 255 / 4)` (so 0–4 maps to 0–255).
+pub fn pixel_map(
+    map: &scout_slam::image::ImageF32,
+    encoding: v1::MapEncoding,
+) -> Result<v1::PixelMap, ConversionError> {
+    let data = match encoding {
+        v1::MapEncoding::F16 => map.data.iter().flat_map(|&v| f32_to_f16_bits(v).to_le_bytes()).collect(),
+        v1::MapEncoding::Png8 | v1::MapEncoding::Unspecified => {
+            let gray: Vec<u8> = map.data.iter().map(|&u| (u * 255.0 / 4.0).round().clamp(0.0, 255.0) as u8).collect();
+            scout_slam::image::decode::encode_png_gray8(map.width, map.height, &gray)
+                .map_err(|e| invalid("u_track", e.to_string()))?
+        }
+    };
+    let encoding = if encoding == v1::MapEncoding::Unspecified { v1::MapEncoding::Png8 } else { encoding };
+    Ok(v1::PixelMap { width: map.width, height: map.height, encoding: encoding as i32, data })
+}
+
+#[cfg(test)]
+mod pixel_map_tests {
+    use super::*;
+
+    #[test]
+    fn half_floats_round_trip_common_values() {
+        assert_eq!(f32_to_f16_bits(0.0), 0);
+        assert_eq!(f32_to_f16_bits(1.0), 0x3c00);
+        assert_eq!(f32_to_f16_bits(-2.0), 0xc000);
+        assert_eq!(f32_to_f16_bits(0.5), 0x3800);
+        assert_eq!(f32_to_f16_bits(65504.0), 0x7bff);
+        assert_eq!(f32_to_f16_bits(1e6), 0x7c00);
+        assert_eq!(f32_to_f16_bits(f32::NAN) & 0x7c00, 0x7c00);
+        // 1 + 2^-11 is halfway between two halves: ties go to even (1.0).
+        assert_eq!(f32_to_f16_bits(1.0 + 2f32.powi(-11)), 0x3c00);
+        assert_eq!(f32_to_f16_bits(2f32.powi(-24)), 0x0001);
+    }
+
+    #[test]
+    fn maps_encode_in_both_encodings() {
+        let map = scout_slam::image::ImageF32 { width: 2, height: 1, data: vec![0.5, 4.0] };
+        let f16 = pixel_map(&map, v1::MapEncoding::F16).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(f16.data, vec![0x00, 0x38, 0x00, 0x44]);
+        let png = pixel_map(&map, v1::MapEncoding::Png8).unwrap_or_else(|e| panic!("{e}"));
+        let decoded = image_png_gray(&png.data);
+        assert_eq!(decoded, vec![32, 255]);
+        assert_eq!((png.width, png.height, png.encoding), (2, 1, v1::MapEncoding::Png8 as i32));
+    }
+
+    fn image_png_gray(bytes: &[u8]) -> Vec<u8> {
+        let rgb = scout_slam::image::decode_color(bytes, scout_slam::image::ColorEncoding::Png, 2, 1)
+            .unwrap_or_else(|e| panic!("{e}"));
+        rgb.data.chunks(3).map(|p| p[0]).collect()
+    }
+}

@@ -56,6 +56,10 @@ pub struct Config {
     pub scheduler: SchedulerConfig,
     /// Default tracker settings (sessions may override some of them).
     pub tracker: TrackerConfig,
+    /// Uncertainty-weighted bundle adjustment.
+    pub uncertainty: UncertaintyConfig,
+    /// Learned models over ONNX Runtime (each optional).
+    pub models: ModelsConfig,
     /// Authentication.
     pub auth: AuthConfig,
     /// Shutdown behaviour.
@@ -114,6 +118,48 @@ pub struct TrackerConfig {
     pub iterations_per_level: u32,
 }
 
+/// Uncertainty-weighted bundle adjustment (DESIGN §4.5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UncertaintyConfig {
+    /// Weight BA residuals by the confidence from `u_track` (MUNet + TUA on keyframe features);
+    /// false gives every pixel weight 1.
+    pub enabled: bool,
+    /// How `u_track` becomes a weight: `code` (the SCOUT code's rule, default) or `paper`
+    /// (`clamp(1/u², ε, 1)`).
+    pub confidence: ConfidenceChoice,
+}
+
+/// The confidence rule (see `scout_slam::uncertainty::confidence`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConfidenceChoice {
+    /// `clamp(1/u², ε, 1)`.
+    Paper,
+    /// `clamp(0.5/clamp(45u − 35.5, 0.1)², 0.01, 1)`.
+    Code,
+}
+
+/// Learned models. An empty path means "not configured", and the engine falls back: the classical
+/// feature descriptor instead of DINOv2, scale-free monocular tracking instead of a depth network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// `libonnxruntime.so` (from the `onnxruntime` PyPI wheel); empty uses `ORT_DYLIB_PATH`.
+    pub onnxruntime_library: String,
+    /// DINOv2 ViT-S/14 ONNX file made by `tools/export_dinov2.py`.
+    pub dinov2: String,
+    /// Metric depth ONNX file made by `tools/export_metric3d.py`, used by RGB (monocular) sessions.
+    pub metric_depth: String,
+}
+
+impl Default for UncertaintyConfig {
+    fn default() -> Self {
+        // Opt-in until it wins on every benchmark sequence (BENCHMARKS.md, the ablation).
+        Self { enabled: false, confidence: ConfidenceChoice::Code }
+    }
+}
+
 /// Authentication: bearer tokens mapped to tenants.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -142,6 +188,8 @@ impl Default for Config {
             sessions: SessionsConfig::default(),
             scheduler: SchedulerConfig::default(),
             tracker: TrackerConfig::default(),
+            uncertainty: UncertaintyConfig::default(),
+            models: ModelsConfig::default(),
             auth: AuthConfig::default(),
             shutdown: ShutdownConfig::default(),
         }

@@ -6,10 +6,12 @@ use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use scout_proto::v1;
-use scout_slam::pipeline::{PipelineConfig, TrackerKind};
+use scout_slam::pipeline::{ModelPaths, PipelineConfig, TrackerKind};
+use scout_slam::track::uncertainty::TrackUncertaintyConfig;
+use scout_slam::uncertainty::confidence::ConfidenceRule;
 use tokio::sync::broadcast;
 
-use crate::config::{Config, TrackerChoice};
+use crate::config::{ConfidenceChoice, Config, TrackerChoice, UncertaintyConfig};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
 use crate::scheduler::Scheduler;
@@ -112,6 +114,24 @@ impl SessionManager {
                 TrackerChoice::Bundle => TrackerKind::Bundle,
             },
             ..PipelineConfig::default()
+        };
+        let path = |p: &str| (!p.is_empty()).then(|| std::path::PathBuf::from(p));
+        let models = &self.config.models;
+        pipeline.models = ModelPaths {
+            onnxruntime_library: path(&models.onnxruntime_library),
+            dinov2: path(&models.dinov2),
+            metric_depth: path(&models.metric_depth),
+        };
+        pipeline.bundle.uncertainty = match &self.config.uncertainty {
+            UncertaintyConfig { enabled: false, .. } => None,
+            UncertaintyConfig { confidence, .. } => {
+                let mut u = TrackUncertaintyConfig::default();
+                u.confidence.rule = match confidence {
+                    ConfidenceChoice::Paper => ConfidenceRule::Paper,
+                    ConfidenceChoice::Code => ConfidenceRule::Code,
+                };
+                Some(u)
+            }
         };
         let tracker = &self.config.tracker;
         let odometry = &mut pipeline.odometry;

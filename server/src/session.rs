@@ -369,6 +369,7 @@ impl Actor {
 
     async fn track_frame(&mut self, raw: RawFrame) -> Result<v1::TrackUpdate, ServerError> {
         let spec = self.handle.info().spec;
+        let encoding = spec.uncertainty_encoding;
         let pipeline = Arc::clone(&self.pipeline);
         let received = raw.received;
         let span = tracing::debug_span!("frame", sequence = raw.frame.sequence);
@@ -389,7 +390,7 @@ impl Actor {
         let latency_ms = received.elapsed().as_secs_f64() * 1e3;
         self.context.metrics.frames.with_label_values(&["tracked"]).inc();
         self.context.metrics.frame_latency.with_label_values(&["rgbd"]).observe(latency_ms / 1e3);
-        let update = track_update(&result, latency_ms);
+        let update = track_update(&result, latency_ms, encoding);
         {
             let mut shared = lock(&self.handle.shared);
             shared.info.frames_tracked += 1;
@@ -439,8 +440,15 @@ fn decode_frame(frame: v1::Frame, spec: &SessionSpec) -> Result<InputFrame, Serv
     Ok(InputFrame { sequence: frame.sequence, timestamp_s: frame.timestamp_s, color, depth })
 }
 
-/// The proto update of a tracked frame.
-pub fn track_update(result: &FrameResult, latency_ms: f64) -> v1::TrackUpdate {
+/// The proto update of a tracked frame; a keyframe's `u_track` in the session's encoding.
+pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: v1::MapEncoding) -> v1::TrackUpdate {
+    let u_track = result.u_track.as_ref().and_then(|u| match scout_proto::convert::pixel_map(u, encoding) {
+        Ok(map) => Some(map),
+        Err(error) => {
+            tracing::warn!(%error, "u_track could not be encoded; sending the update without it");
+            None
+        }
+    });
     v1::TrackUpdate {
         sequence: result.sequence,
         timestamp_s: result.timestamp_s,
@@ -455,7 +463,7 @@ pub fn track_update(result: &FrameResult, latency_ms: f64) -> v1::TrackUpdate {
             inlier_ratio: result.inlier_ratio,
             mean_flow_px: result.mean_flow_px,
         }),
-        u_track: None,
+        u_track,
         u_map: None,
     }
 }

@@ -78,32 +78,42 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
         .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
         .collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
-    let keyframe_frames: HashMap<usize, usize> = tracker
-        .trajectory()
-        .iter()
-        .enumerate()
-        .filter_map(|(i, (_, _, k))| k.map(|k| (k, i)))
-        .collect();
+    let keyframe_frames: HashMap<usize, usize> =
+        tracker.trajectory().iter().enumerate().filter_map(|(i, (_, _, k))| k.map(|k| (k, i))).collect();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let (mut static_u, mut dynamic_u) = (Vec::new(), Vec::new());
     for (k, (_, u)) in &latest_u {
         let Some(&frame_index) = keyframe_frames.get(k) else { continue };
         let config = synth.config();
-        let fraction = dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
+        let fraction =
+            dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
         for (&u, &f) in u.data.iter().zip(&fraction) {
             if f > 0.5 { dynamic_u.push(u) } else { static_u.push(u) }
         }
     }
     if std::env::var("U_DEBUG").is_ok() {
-        for v in [&mut static_u, &mut dynamic_u] { v.sort_by(f32::total_cmp); }
+        for v in [&mut static_u, &mut dynamic_u] {
+            v.sort_by(f32::total_cmp);
+        }
         let q = |v: &Vec<f32>, p: f64| v.get(((v.len() as f64 - 1.0) * p) as usize).copied().unwrap_or(f32::NAN);
-        eprintln!("static u q10/50/90 {:.2} {:.2} {:.2}; dynamic {:.2} {:.2} {:.2}", q(&static_u,0.1), q(&static_u,0.5), q(&static_u,0.9), q(&dynamic_u,0.1), q(&dynamic_u,0.5), q(&dynamic_u,0.9));
-        let best = (1..60).map(|t| t as f32 * 0.05).map(|t| {
-            let tp = dynamic_u.iter().filter(|&&u| u > t).count();
-            let fp = static_u.iter().filter(|&&u| u > t).count();
-            let fn_ = dynamic_u.len() - tp;
-            (tp as f64 / (tp + fp + fn_).max(1) as f64, t)
-        }).fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
+        eprintln!(
+            "static u q10/50/90 {:.2} {:.2} {:.2}; dynamic {:.2} {:.2} {:.2}",
+            q(&static_u, 0.1),
+            q(&static_u, 0.5),
+            q(&static_u, 0.9),
+            q(&dynamic_u, 0.1),
+            q(&dynamic_u, 0.5),
+            q(&dynamic_u, 0.9)
+        );
+        let best = (1..60)
+            .map(|t| t as f32 * 0.05)
+            .map(|t| {
+                let tp = dynamic_u.iter().filter(|&&u| u > t).count();
+                let fp = static_u.iter().filter(|&&u| u > t).count();
+                let fn_ = dynamic_u.len() - tp;
+                (tp as f64 / (tp + fp + fn_).max(1) as f64, t)
+            })
+            .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
         eprintln!("best IoU {:.2} at u > {:.2}", best.0, best.1);
     }
     for (k, (_, u)) in &latest_u {
@@ -134,8 +144,13 @@ fn main() {
     if presets.is_empty() {
         presets = ["dynamic_walk", "dynamic_crowd", "dynamic_static_cam", "dynamic_rpy"].map(String::from).to_vec();
     }
-    println!("machine: {} logical cores; {count} frames per sequence; u_track > {DYNAMIC_U} = dynamic", std::thread::available_parallelism().map_or(1, |n| n.get()));
-    println!("| sequence | BA weights | ATE (m) | ratio to uniform | kf ms | keyframes | u_track IoU | precision | recall |");
+    println!(
+        "machine: {} logical cores; {count} frames per sequence; u_track > {DYNAMIC_U} = dynamic",
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    println!(
+        "| sequence | BA weights | ATE (m) | ratio to uniform | kf ms | keyframes | u_track IoU | precision | recall |"
+    );
     println!("|---|---|---|---|---|---|---|---|---|");
     for preset in presets {
         let mut synth_config = SynthConfig::preset(&preset).expect("known preset");
@@ -160,7 +175,11 @@ fn main() {
             BundleConfig { uncertainty: Some(u), ..BundleConfig::default() }
         };
         let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..BundleConfig::default() });
-        let cases = [("uniform (off)", None), ("u_track, paper rule", Some(ConfidenceRule::Paper)), ("u_track, code rule", Some(ConfidenceRule::Code))];
+        let cases = [
+            ("uniform (off)", None),
+            ("u_track, paper rule", Some(ConfidenceRule::Paper)),
+            ("u_track, code rule", Some(ConfidenceRule::Code)),
+        ];
         let only = std::env::var("RULES").unwrap_or_default();
         for (name, rule) in cases {
             if rule.is_some() && !name.contains(only.as_str()) {

@@ -14,9 +14,9 @@ use std::time::Instant;
 use nalgebra::Isometry3;
 
 use crate::EngineError;
+use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
-use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
@@ -121,12 +121,17 @@ impl Pipeline {
         let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
         let depth_model = match (&config.models.metric_depth, config.monocular) {
             (Some(path), true) => {
-                let model = MetricDepthModel::load(&MetricDepthConfig { runtime: runtime.clone(), ..MetricDepthConfig::metric3d(path) })?;
+                let model = MetricDepthModel::load(&MetricDepthConfig {
+                    runtime: runtime.clone(),
+                    ..MetricDepthConfig::metric3d(path)
+                })?;
                 tracing::info!(path = %path.display(), "monocular depth prior: metric depth network");
                 Some(model)
             }
             (None, true) => {
-                tracing::info!("monocular depth prior: none (no metric_depth model configured); scale-free, evaluate with Sim(3)");
+                tracing::info!(
+                    "monocular depth prior: none (no metric_depth model configured); scale-free, evaluate with Sim(3)"
+                );
                 None
             }
             _ => None,
@@ -138,7 +143,10 @@ impl Pipeline {
             if config.bundle.uncertainty.is_some() {
                 match &config.models.dinov2 {
                     Some(path) => {
-                        let extractor = Dinov2Extractor::load(&Dinov2Config { runtime: runtime.clone(), ..Dinov2Config::new(path) })?;
+                        let extractor = Dinov2Extractor::load(&Dinov2Config {
+                            runtime: runtime.clone(),
+                            ..Dinov2Config::new(path)
+                        })?;
                         bundle.set_feature_extractor(Box::new(extractor))?;
                         tracing::info!(path = %path.display(), "keyframe features: DINOv2 over ONNX Runtime");
                     }
@@ -488,6 +496,7 @@ mod tests {
 
     fn bundle_config() -> PipelineConfig {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        config.bundle.uncertainty = Some(Default::default());
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
         config
     }

@@ -126,6 +126,17 @@ pub fn encode_png_u16(width: u32, height: u32, raw: &[u16]) -> Result<Vec<u8>, E
     Ok(out)
 }
 
+/// Encodes an 8-bit grayscale image as PNG.
+pub fn encode_png_gray8(width: u32, height: u32, gray: &[u8]) -> Result<Vec<u8>, EngineError> {
+    let mut out = Vec::new();
+    let buffer = image::ImageBuffer::<image::Luma<u8>, Vec<u8>>::from_raw(width, height, gray.to_vec())
+        .ok_or_else(|| EngineError::InvalidInput("gray buffer size does not match its dimensions".into()))?;
+    buffer
+        .write_to(&mut std::io::Cursor::new(&mut out), ImageFormat::Png)
+        .map_err(|e| EngineError::InvalidInput(format!("cannot encode PNG: {e}")))?;
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -62,6 +62,27 @@ pub fn crop(image: &ImageF32, left: u32, top: u32, width: u32, height: u32) -> I
     out
 }
 
+/// Resizes and crops a colour image channel by channel with [`resize_f32`] then [`crop`]:
+/// the colour twin of the grayscale path, so features see the pixels the tracker sees.
+pub fn resize_crop_rgb(image: &RgbImage, width: u32, height: u32, crop_px: u32) -> RgbImage {
+    let pixels = image.width as usize * image.height as usize;
+    let (out_w, out_h) = (width - 2 * crop_px.min(width / 2), height - 2 * crop_px.min(height / 2));
+    let mut out = RgbImage { width: out_w, height: out_h, data: vec![0; out_w as usize * out_h as usize * 3] };
+    for channel in 0..3 {
+        let plane = ImageF32 {
+            width: image.width,
+            height: image.height,
+            data: (0..pixels).map(|i| f32::from(image.data[i * 3 + channel])).collect(),
+        };
+        let resized = resize_f32(&plane, width, height);
+        let cropped = if crop_px == 0 { resized } else { crop(&resized, crop_px, crop_px, out_w, out_h) };
+        for (i, v) in cropped.data.iter().enumerate() {
+            out.data[i * 3 + channel] = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -102,25 +123,4 @@ mod tests {
         assert_eq!(out.at(0, 0), image.at(2, 3));
         assert_eq!(out.at(3, 1), image.at(5, 4));
     }
-}
-
-/// Resizes and crops a colour image channel by channel with [`resize_f32`] then [`crop`]:
-/// the colour twin of the grayscale path, so features see the pixels the tracker sees.
-pub fn resize_crop_rgb(image: &RgbImage, width: u32, height: u32, crop_px: u32) -> RgbImage {
-    let pixels = image.width as usize * image.height as usize;
-    let (out_w, out_h) = (width - 2 * crop_px.min(width / 2), height - 2 * crop_px.min(height / 2));
-    let mut out = RgbImage { width: out_w, height: out_h, data: vec![0; out_w as usize * out_h as usize * 3] };
-    for channel in 0..3 {
-        let plane = ImageF32 {
-            width: image.width,
-            height: image.height,
-            data: (0..pixels).map(|i| f32::from(image.data[i * 3 + channel])).collect(),
-        };
-        let resized = resize_f32(&plane, width, height);
-        let cropped = if crop_px == 0 { resized } else { crop(&resized, crop_px, crop_px, out_w, out_h) };
-        for (i, v) in cropped.data.iter().enumerate() {
-            out.data[i * 3 + channel] = v.round().clamp(0.0, 255.0) as u8;
-        }
-    }
-    out
 }

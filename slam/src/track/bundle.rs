@@ -23,7 +23,6 @@ use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{InputConfig, PreparedFrame, Preprocessor};
 use super::odometry::{DirectOdometry, OdometryConfig};
 use super::uncertainty::{TrackUncertainty, TrackUncertaintyConfig, has_features};
-use crate::uncertainty::tua::TuaInputs;
 use crate::EngineError;
 use crate::features::classical::ClassicalExtractor;
 use crate::features::{FeatureExtractor, FeatureMap};
@@ -31,6 +30,7 @@ use crate::geom::se3::renormalized;
 use crate::geom::{PinholeCamera, se3};
 use crate::image::pyramid::{RgbdPyramid, clean_depth};
 use crate::image::{DepthImage, ImageF32, RgbImage};
+use crate::uncertainty::tua::TuaInputs;
 
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
@@ -99,6 +99,8 @@ pub struct BundleConfig {
     /// The multi-view depth-consistency mask `M_i` of the depth prior; `None` uses every prior pixel.
     pub consistency: Option<ConsistencyConfig>,
     /// Uncertainty-weighted BA (MUNet + TUA on keyframe features); `None`: uniform weights 1.
+    /// Off by default: on the project's dynamic sequences it lowers the ATE on two of four and
+    /// raises it on the others (BENCHMARKS.md, the ablation), so it is opt-in until it wins on all.
     pub uncertainty: Option<TrackUncertaintyConfig>,
 }
 
@@ -155,7 +157,7 @@ impl Default for BundleConfig {
             huber_px: 0.05,
             photometric_refinement: None,
             consistency: Some(ConsistencyConfig::default()),
-            uncertainty: Some(TrackUncertaintyConfig::default()),
+            uncertainty: None,
         }
     }
 }
@@ -678,7 +680,8 @@ impl BundleTracker {
         if !edges.is_empty() {
             let poses: Vec<Isometry3<f64>> = members.iter().map(|&k| keyframes[k].camera_from_world).collect();
             let depths: Vec<Vec<f32>> = members.iter().map(|&k| keyframes[k].inverse_depth.clone()).collect();
-            let patch: Vec<&FeatureMap> = members.iter().filter_map(|&k| keyframes[k].patch_features.as_ref()).collect();
+            let patch: Vec<&FeatureMap> =
+                members.iter().filter_map(|&k| keyframes[k].patch_features.as_ref()).collect();
             let grid: Vec<&FeatureMap> = members.iter().filter_map(|&k| keyframes[k].features.as_ref()).collect();
             let inputs = TuaInputs {
                 grid_camera: &self.grid,

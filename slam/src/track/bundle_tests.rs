@@ -83,3 +83,36 @@ fn monocular_halfsphere_keeps_its_scale_from_warped_depth() {
     let (_, final_ate, _) = run("static_halfsphere", 60, true, true);
     assert!(final_ate < 0.03, "Sim(3) ATE {final_ate:.4} m");
 }
+
+#[test]
+fn u_track_is_higher_on_moving_people_than_on_the_room() {
+    let mut synth_config = SynthConfig::preset("dynamic_walk").unwrap();
+    synth_config.frames = 40;
+    let synth = Synthesizer::new(synth_config).unwrap();
+    let config = BundleConfig { uncertainty: Some(Default::default()), ..config(true) };
+    let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
+    let (mut dynamic, mut fixed) = (Vec::new(), Vec::new());
+    let mut keyframe_frames = Vec::new();
+    for i in 0..40 {
+        let frame = synth.frame(i);
+        let result = tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).unwrap();
+        if let Some(k) = result.keyframe {
+            keyframe_frames.push((k, i));
+        }
+    }
+    // The keyframes still in training range have their newest u_track.
+    for &(k, i) in keyframe_frames.iter().rev().take(3) {
+        let Some(u) = tracker.u_track(k) else { continue };
+        let frame = synth.frame(i);
+        let (w, h) = (synth.config().width as usize, synth.config().height as usize);
+        for (cell, &value) in u.data.iter().enumerate() {
+            let (cx, cy) = (cell % u.width as usize, cell / u.width as usize);
+            let x = (cx * w + w / 2) / u.width as usize;
+            let y = (cy * h + h / 2) / u.height as usize;
+            if frame.dynamic_mask[y * w + x] { dynamic.push(value) } else { fixed.push(value) }
+        }
+    }
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    assert!(!dynamic.is_empty() && !fixed.is_empty(), "people and room both in view");
+    assert!(mean(&dynamic) > mean(&fixed) + 0.2, "u_track people {:.2}, room {:.2}", mean(&dynamic), mean(&fixed));
+}
