@@ -648,12 +648,27 @@ impl BundleTracker {
         Ok((Some(index), refined, iterations))
     }
 
-    /// Multiplies an outgoing edge's weights of keyframe `source` by its BA confidence.
+    /// Multiplies an outgoing edge's weights of keyframe `source` by its BA confidence,
+    /// rescaled so that its mean over the edge's measured pixels is 1 (at most ×10): the
+    /// confidence says which pixels to trust, not how much the whole edge counts. Without the
+    /// rescaling a view mostly covered by a moving object shrinks the whole system until the
+    /// solver's fixed damping freezes the pose.
     fn apply_confidence(&self, source: usize, weight: &mut [[f32; 2]]) {
-        if let Some(confidence) = self.graph.keyframes.get(source).and_then(|k| k.confidence.as_ref()) {
-            for (w, c) in weight.iter_mut().zip(confidence) {
-                *w = [w[0] * c, w[1] * c];
-            }
+        let Some(confidence) = self.graph.keyframes.get(source).and_then(|k| k.confidence.as_ref()) else {
+            return;
+        };
+        let (sum, count) = weight
+            .iter()
+            .zip(confidence)
+            .filter(|(w, _)| w[0] > 0.0 || w[1] > 0.0)
+            .fold((0.0f32, 0usize), |(s, n), (_, c)| (s + c, n + 1));
+        if count == 0 {
+            return;
+        }
+        let scale = 1.0 / (sum / count as f32).max(0.1);
+        for (w, c) in weight.iter_mut().zip(confidence) {
+            let c = c * scale;
+            *w = [w[0] * c, w[1] * c];
         }
     }
 
