@@ -448,4 +448,12 @@ mod tests {
         let back: Config = toml::from_str(&text).unwrap();
         assert_eq!(back, Config::default());
     }
+
+    #[test]
+    fn the_documented_deploy_config_is_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/scout.toml");
+        let loaded = Config::load(Some(&path), Vec::new(), &[]).unwrap();
+        let expected = Config { scheduler: loaded.scheduler.clone(), ..Config::default() };
+        assert_eq!(loaded, expected, "deploy/scout.toml drifted from Config::default()");
+    }
 }
