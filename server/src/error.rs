@@ -63,6 +63,7 @@ impl ServerError {
             ServerError::Engine(EngineError::Dataset(_) | EngineError::Io { .. }) => Code::Internal,
             // A model that will not load or run is a deployment problem the operator must fix.
             ServerError::Engine(EngineError::Model(_)) => Code::FailedPrecondition,
+            ServerError::Engine(EngineError::Gpu(_)) => Code::Internal,
             ServerError::Conversion(_) | ServerError::InvalidArgument(_) => Code::InvalidArgument,
             ServerError::SessionNotFound(_) => Code::NotFound,
             ServerError::ResourceExhausted(_) => Code::ResourceExhausted,

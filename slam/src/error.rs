@@ -33,6 +33,17 @@ pub enum EngineError {
     /// library. The message names the file and what to change.
     #[error("model error: {0}")]
     Model(String),
+    /// The rasteriser failed on its device (shader compilation, a buffer past the device's limits,
+    /// a failed readback) or was handed data that does not fit the call. The message says which.
+    #[error("GPU error: {0}")]
+    Gpu(String),
+}
+
+impl From<crate::gpu::RasterError> for EngineError {
+    /// Every rasteriser error becomes [`EngineError::Gpu`], keeping the rasteriser's message.
+    fn from(error: crate::gpu::RasterError) -> Self {
+        Self::Gpu(error.to_string())
+    }
 }
 
 impl EngineError {

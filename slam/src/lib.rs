@@ -16,6 +16,7 @@ pub mod geom;
 pub mod gpu;
 pub mod image;
 pub mod io;
+pub mod map;
 pub mod onnx;
 pub mod pipeline;
 pub mod synth;

@@ -1,0 +1,338 @@
+//! Mapper tests on tiny synthetic scenes: initialisation, optimisation raising PSNR (CPU
+//! reference and, where an adapter exists, the WGSL kernels), rigid deformation, the `u_map`
+//! weighting, the Gaussian cap, PLY export and checkpoint round trips.
+//!
+//! GPU tests follow `gpu/tests.rs`: without an adapter they print a skip note and pass, unless
+//! `SCOUT_REQUIRE_GPU=1`, where they fail.
+
+use std::sync::OnceLock;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use super::init::mean_in_camera;
+use super::loss::{Exposure, LossWeights, RenderLossInputs, pixel_weights, render_loss};
+use super::*;
+use crate::eval::render_quality::psnr;
+use crate::features::FeatureExtractor;
+use crate::geom::PinholeCamera;
+use crate::gpu::{CpuRasterizer, Gaussian, GpuContext, GpuRasterizer, Rasterizer};
+use crate::image::RgbImage;
+use crate::synth::{SynthConfig, SynthFrame, Synthesizer};
+
+fn gpu_context() -> Option<GpuContext> {
+    static CELL: OnceLock<Result<GpuContext, String>> = OnceLock::new();
+    match CELL.get_or_init(|| GpuContext::new().map_err(|e| e.to_string())) {
+        Ok(ctx) => Some(ctx.clone()),
+        Err(e) => {
+            if std::env::var("SCOUT_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+                panic!("SCOUT_REQUIRE_GPU=1 but no GPU context: {e}");
+            }
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    }
+}
+
+fn cpu() -> Rasterizer {
+    Rasterizer::Cpu(Box::new(CpuRasterizer::new()))
+}
+
+/// A small static room sequence (64×48, exact poses, Kinect-like depth noise).
+fn synth(width: u32, height: u32, dynamic: bool) -> Synthesizer {
+    Synthesizer::new(SynthConfig { width, height, frames: 60, dynamic, ..SynthConfig::default() }).unwrap()
+}
+
+/// Test settings: the cpu preset at full size of the tiny processing camera.
+fn test_config() -> MapperConfig {
+    MapperConfig {
+        mapping_scale: 1.0,
+        warmup_keyframes: 3,
+        init_iterations: 0,
+        iterations_per_keyframe: 0,
+        densify: DensifyConfig { interval: 60, offset: 40, min_age_iterations: 40, ..MapperConfig::cpu().densify },
+        ..MapperConfig::cpu()
+    }
+}
+
+fn keyframe(frame: &SynthFrame, features: bool) -> KeyframeData {
+    let patch_features = features.then(|| {
+        let mut extractor = crate::features::classical::ClassicalExtractor::with_defaults();
+        extractor.extract(&frame.color).unwrap()
+    });
+    KeyframeData {
+        index: frame.index as u32,
+        timestamp_s: frame.timestamp_s,
+        camera_from_world: frame.world_from_camera.inverse(),
+        color: frame.color.clone(),
+        depth_m: Some(frame.depth.clone()),
+        patch_features,
+        tua_confidence: None,
+    }
+}
+
+/// Mean PSNR of the keyframe renders against the noise-free static views.
+fn mean_psnr(mapper: &mut Mapper, frames: &[SynthFrame]) -> f64 {
+    let mut total = 0.0;
+    for f in frames {
+        let view = mapper.render_keyframe(f.index as u32).unwrap();
+        total += psnr(&view.color, &f.static_color, None).unwrap();
+    }
+    total / frames.len() as f64
+}
+
+#[test]
+fn initialisation_puts_gaussians_on_the_depth_surface() {
+    let synth = synth(64, 48, false);
+    let frame = synth.frame(0);
+    let mut mapper = Mapper::new(synth.camera(), test_config(), cpu()).unwrap();
+    let report = mapper.add_keyframe(keyframe(&frame, false)).unwrap();
+    assert_eq!(report.iterations, 0, "still warming up");
+    let valid = frame.depth.data.iter().filter(|d| **d > 0.0 && **d <= 10.0).count();
+    assert_eq!(report.new_gaussians, (valid as f64 / 8.0).round() as usize);
+    assert_eq!(mapper.gaussian_count(), report.new_gaussians);
+    let camera = synth.camera();
+    let pose = frame.world_from_camera.inverse();
+    for g in mapper.gaussians() {
+        let p = mean_in_camera(g, &pose);
+        let pixel = camera.project(&p).unwrap();
+        let (u, v) = (pixel.x.round() as usize, pixel.y.round() as usize);
+        // On the sensor depth at its pixel, hence within the noise of the exact static depth.
+        assert!((p.z - f64::from(frame.depth.at(u, v))).abs() < 1e-4);
+        assert!((p.z - f64::from(frame.static_depth.at(u, v))).abs() < 0.05 * p.z * p.z + 0.01);
+    }
+    assert_eq!(mapper.version(), 1);
+}
+
+/// Maps three keyframes (warm-up, then `iterations` of refinement) and returns the PSNR
+/// before and after.
+fn map_static_scene(rasterizer: Rasterizer, width: u32, height: u32, iterations: usize) -> (f64, f64, Mapper) {
+    let synth = synth(width, height, false);
+    let frames: Vec<SynthFrame> = [0, 12, 24].iter().map(|&i| synth.frame(i)).collect();
+    let mut mapper = Mapper::new(synth.camera(), test_config(), rasterizer).unwrap();
+    for f in &frames {
+        mapper.add_keyframe(keyframe(f, true)).unwrap();
+    }
+    let before = mean_psnr(&mut mapper, &frames);
+    mapper.refine(iterations).unwrap();
+    let after = mean_psnr(&mut mapper, &frames);
+    (before, after, mapper)
+}
+
+#[test]
+fn mapping_a_static_scene_raises_psnr_cpu() {
+    let (before, after, mapper) = map_static_scene(cpu(), 64, 48, 240);
+    let stats = mapper.stats();
+    eprintln!(
+        "CPU static mapping: PSNR {before:.2} -> {after:.2} dB, {} Gaussians, {:.2} + {:.2} ms per iteration",
+        stats.gaussians,
+        stats.forward_ms_per_iteration(),
+        stats.backward_ms_per_iteration()
+    );
+    assert!(after > before + 4.0, "PSNR {before} -> {after}");
+    assert!(after > 22.0, "PSNR after mapping {after}");
+    assert_eq!(stats.iterations, 240);
+    assert!(stats.densified.steps >= 3);
+    assert!(stats.munet_steps > 0);
+}
+
+#[test]
+fn gpu_mapping_a_static_scene_raises_psnr() {
+    let Some(ctx) = gpu_context() else { return };
+    let rasterizer = Rasterizer::Gpu(Box::new(GpuRasterizer::new(ctx).unwrap()));
+    assert_eq!(MapperConfig::for_backend(&rasterizer).iterations_per_keyframe, {
+        let info = match &rasterizer {
+            Rasterizer::Gpu(g) => g.context().adapter_info().device_type,
+            Rasterizer::Cpu(_) => wgpu::DeviceType::Cpu,
+        };
+        if info == wgpu::DeviceType::Cpu { MapperConfig::cpu() } else { MapperConfig::paper() }.iterations_per_keyframe
+    });
+    let (before, after, _) = map_static_scene(rasterizer, 48, 32, 120);
+    eprintln!("GPU static mapping: PSNR {before:.2} -> {after:.2} dB");
+    assert!(after > before + 3.0, "PSNR {before} -> {after}");
+}
+
+#[test]
+fn update_poses_moves_the_keyframe_gaussians_rigidly() {
+    let synth = synth(48, 36, false);
+    let frames = [synth.frame(0), synth.frame(20)];
+    let config = MapperConfig { warmup_keyframes: 5, ..test_config() };
+    let mut mapper = Mapper::new(synth.camera(), config, cpu()).unwrap();
+    for f in &frames {
+        mapper.add_keyframe(keyframe(f, false)).unwrap();
+    }
+    let camera = synth.camera();
+    let old = frames[1].world_from_camera.inverse();
+    // Only keyframe 20's Gaussians: hide keyframe 0's by rendering them separately below.
+    let anchored: Vec<bool> = mapper.store.anchors.iter().map(|a| *a == 1).collect();
+    let before_all = mapper.gaussians().to_vec();
+    let new = Isometry3::from_parts(
+        Translation3::new(0.05, -0.03, 0.08),
+        UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(Vector3::new(0.3, 1.0, -0.2)), 0.07),
+    ) * old;
+    let version = mapper.version();
+    let moved = mapper.update_poses(&[(20, new)]).unwrap();
+    assert_eq!(moved, anchored.iter().filter(|a| **a).count());
+    assert_eq!(mapper.version(), version + 1);
+    assert_eq!(mapper.keyframe_pose(20), Some(new));
+    // Keyframe 0's Gaussians did not move.
+    for (i, g) in mapper.gaussians().iter().enumerate() {
+        if !anchored[i] {
+            assert_eq!(*g, before_all[i]);
+        }
+    }
+    // The moved Gaussians seen from the new pose look exactly as before from the old pose.
+    let pick = |gs: &[Gaussian]| gs.iter().zip(&anchored).filter(|(_, a)| **a).map(|(g, _)| *g).collect::<Vec<_>>();
+    let mut raster = CpuRasterizer::new();
+    let before = raster.forward(&pick(&before_all), &camera, &old).unwrap();
+    let after = raster.forward(&pick(mapper.gaussians()), &camera, &new).unwrap();
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(max_diff(&before.rgb, &after.rgb) < 2e-3, "rgb {}", max_diff(&before.rgb, &after.rgb));
+    assert!(max_diff(&before.alpha, &after.alpha) < 2e-3);
+    assert!(max_diff(&before.depth, &after.depth) < 5e-3);
+    assert!(mapper.update_poses(&[(7, new)]).is_err(), "unknown keyframe");
+}
+
+#[test]
+fn high_uncertainty_pixels_pull_less_on_the_gaussians() {
+    // A 40×30 render of Gaussians spread over the image against a different observed image;
+    // u = 2.5 on the left half, 1 on the right.
+    let camera = PinholeCamera::new(40.0, 40.0, 19.5, 14.5, 40, 30).unwrap();
+    let pose = Isometry3::identity();
+    let mut gaussians = Vec::new();
+    for y in 0..6 {
+        for x in 0..8 {
+            let (u, v) = (2.5 + 5.0 * x as f64, 2.5 + 5.0 * y as f64);
+            let p = camera.unproject(u, v, 2.0);
+            gaussians.push(Gaussian {
+                mean: [p.x as f32, p.y as f32, p.z as f32],
+                log_scale: [(0.06f32).ln(); 3],
+                rotation: [1.0, 0.0, 0.0, 0.0],
+                opacity_logit: 1.0,
+                color: [0.3 + 0.05 * x as f32, 0.5, 0.7 - 0.05 * y as f32],
+            });
+        }
+    }
+    let mut raster = CpuRasterizer::new();
+    let render = raster.forward(&gaussians, &camera, &pose).unwrap();
+    let n = 40 * 30;
+    let observed: Vec<f32> = (0..3 * n).map(|k| ((k * 7) % 11) as f32 / 11.0).collect();
+    let depth = vec![2.2f32; n];
+    let u: Vec<f32> = (0..n).map(|p| if p % 40 < 20 { 2.5 } else { 1.0 }).collect();
+    let gradient_norms = |weights: &[f32], raster: &mut CpuRasterizer| {
+        let inputs = RenderLossInputs {
+            render: &render,
+            observed: &observed,
+            depth: Some(&depth),
+            weights,
+            exposure: Exposure::default(),
+        };
+        let loss = render_loss(&inputs, LossWeights { rgb: 0.8, dssim: 0.2 });
+        raster.forward(&gaussians, &camera, &pose).unwrap();
+        let grads = raster.backward(&loss.cotangents).unwrap();
+        grads.gaussians.iter().map(|g| g.to_array().iter().map(|v| v * v).sum::<f32>().sqrt()).collect::<Vec<f32>>()
+    };
+    let weighted = gradient_norms(&pixel_weights(&u, 0.1, 1e-3, 0.1), &mut raster);
+    let flat = gradient_norms(&vec![1.0; n], &mut raster);
+    // Columns 0-2 lie well inside the left half, 5-7 well inside the right.
+    let ratio = |cols: std::ops::Range<usize>| {
+        let (mut a, mut b) = (0.0, 0.0);
+        for y in 0..6 {
+            for x in cols.clone() {
+                a += weighted[y * 8 + x];
+                b += flat[y * 8 + x];
+            }
+        }
+        a / b
+    };
+    let expected = 1.0 / (2.501f32 * 2.501);
+    let (left, right) = (ratio(0..3), ratio(5..8));
+    eprintln!("gradient ratio weighted/flat: left {left:.3} (1/u'^2 = {expected:.3}), right {right:.3}");
+    assert!((left - expected).abs() < 0.05, "left {left}");
+    assert!((right - 1.0).abs() < 0.1, "right {right}");
+}
+
+#[test]
+fn the_gaussian_cap_holds() {
+    let synth = synth(48, 36, false);
+    let config = MapperConfig { max_gaussians: 150, warmup_keyframes: 1, init_iterations: 50, ..test_config() };
+    let config = MapperConfig {
+        densify: DensifyConfig { interval: 10, offset: 5, grad_threshold: 0.0, ..config.densify },
+        ..config
+    };
+    let mut mapper = Mapper::new(synth.camera(), config, cpu()).unwrap();
+    for i in [0, 15, 30] {
+        mapper.add_keyframe(keyframe(&synth.frame(i), false)).unwrap();
+    }
+    assert!(mapper.gaussian_count() <= 150);
+    assert!(mapper.stats().peak_gaussians <= 150);
+}
+
+#[test]
+fn export_writes_every_gaussian() {
+    let synth = synth(32, 24, false);
+    let mut mapper = Mapper::new(synth.camera(), test_config(), cpu()).unwrap();
+    mapper.add_keyframe(keyframe(&synth.frame(0), false)).unwrap();
+    let mut bytes = Vec::new();
+    mapper.export_ply(&mut bytes).unwrap();
+    let header = ply::ply_header(mapper.gaussian_count());
+    assert!(bytes.starts_with(header.as_bytes()));
+    assert_eq!(bytes.len(), header.len() + mapper.gaussian_count() * ply::PLY_RECORD_BYTES);
+}
+
+#[test]
+fn checkpoint_round_trip_reproduces_renders_and_training() {
+    let synth = synth(48, 36, false);
+    let config = MapperConfig { warmup_keyframes: 2, init_iterations: 30, ..test_config() };
+    let mut mapper = Mapper::new(synth.camera(), config.clone(), cpu()).unwrap();
+    let frames = [synth.frame(0), synth.frame(10)];
+    mapper.add_keyframe(keyframe(&frames[0], true)).unwrap();
+    let mut second = keyframe(&frames[1], true);
+    second.depth_m = None;
+    mapper.add_keyframe(second).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("map.ckpt");
+    mapper.save_checkpoint(&path).unwrap();
+    let mut loaded = Mapper::load_checkpoint(&path, config.clone(), cpu()).unwrap();
+    assert_eq!(loaded.gaussians(), mapper.gaussians());
+    assert_eq!(loaded.keyframe_indices(), vec![0, 10]);
+    assert_eq!(loaded.munet().parameters(), mapper.munet().parameters());
+    assert!(loaded.version() > mapper.version());
+    for index in [0, 10] {
+        assert_eq!(loaded.render_keyframe(index).unwrap(), mapper.render_keyframe(index).unwrap());
+        assert_eq!(loaded.keyframe_exposure(index), mapper.keyframe_exposure(index));
+        assert_eq!(loaded.u_map(index).unwrap(), mapper.u_map(index).unwrap());
+    }
+    // Both continue identically (sampling seed, Adam moments, birth iterations restored; MUNet's
+    // AdamW restarts, but its u does not weight the loss before its warm-up).
+    mapper.refine(5).unwrap();
+    loaded.refine(5).unwrap();
+    assert_eq!(loaded.gaussians(), mapper.gaussians());
+    // Damage is detected.
+    let bytes = std::fs::read(&path).unwrap();
+    let mut flipped = bytes.clone();
+    let middle = flipped.len() / 2;
+    flipped[middle] ^= 0x10;
+    assert!(Mapper::read_checkpoint(&flipped[..], config.clone(), cpu()).is_err());
+    assert!(Mapper::read_checkpoint(&bytes[..bytes.len() - 3], config.clone(), cpu()).is_err());
+    assert!(Mapper::read_checkpoint(&b"NOTAMAP0"[..], config.clone(), cpu()).is_err());
+    let other_scale = MapperConfig { mapping_scale: 0.5, ..config };
+    assert!(Mapper::read_checkpoint(&bytes[..], other_scale, cpu()).is_err());
+}
+
+#[test]
+fn bad_keyframes_are_refused_without_changing_the_map() {
+    let synth = synth(32, 24, false);
+    let mut mapper = Mapper::new(synth.camera(), test_config(), cpu()).unwrap();
+    let frame = synth.frame(0);
+    mapper.add_keyframe(keyframe(&frame, false)).unwrap();
+    let count = mapper.gaussian_count();
+    assert!(mapper.add_keyframe(keyframe(&frame, false)).is_err(), "duplicate index");
+    let mut wrong = keyframe(&synth.frame(1), false);
+    wrong.color = RgbImage { width: 8, height: 8, data: vec![0; 192] };
+    assert!(mapper.add_keyframe(wrong).is_err());
+    let mut nan = keyframe(&synth.frame(2), false);
+    nan.camera_from_world.translation.vector.x = f64::NAN;
+    assert!(mapper.add_keyframe(nan).is_err());
+    assert_eq!(mapper.gaussian_count(), count);
+    assert_eq!(mapper.keyframe_count(), 1);
+}
