@@ -100,6 +100,11 @@ pub struct MapperConfig {
     pub use_uncertainty: bool,
     /// Per-pixel weights `1/u'²` below this are set to zero (WildGS-SLAM: 0.1).
     pub min_pixel_weight: f32,
+    /// Rescale each render's weights to mean 1 (the paper uses `1/u'²` as is). On by default:
+    /// without it the prior's pull of `u` towards its 0.1 floor on well-rendered pixels scales the
+    /// loss up to 100×, which floods densification (measured: 28,579 Gaussians against 6,276
+    /// with `u = 1` on the same static sequence).
+    pub normalize_pixel_weights: bool,
     /// Depth prior values beyond this are not used (metres).
     pub max_depth_m: f32,
     /// Adam learning rates of the Gaussians.
@@ -172,6 +177,7 @@ impl MapperConfig {
             iso_weight: 10.0,
             use_uncertainty: true,
             min_pixel_weight: 0.1,
+            normalize_pixel_weights: true,
             max_depth_m: 10.0,
             adam: slam_adam(),
             exposure_lr: 0.01,

@@ -11,8 +11,9 @@
 //! - `D̂` is the rasteriser's unnormalised depth `Σ z α T` (as in MonoGS: it also pulls the
 //!   accumulated opacity to one where the prior says there is a surface) and `v_p` is 1 where the
 //!   depth prior `D̃` is valid;
-//! - `w_p = 1/u'_p²` from MUNet (`u' = max(u, 0.1) + 10⁻³`, zeroed below a minimum weight), or 1
-//!   before MUNet has trained and in the ablation — the uncertainty is detached, it only weights;
+//! - `w_p = 1/u'_p²` from MUNet (`u' = max(u, 0.1) + 10⁻³`, zeroed below a minimum weight, by
+//!   default rescaled to mean 1 over the image, [`normalize_weights`]), or 1 before MUNet has
+//!   trained and in the ablation — the uncertainty is detached, it only weights;
 //! - `L_iso = mean over visible Gaussians and axes of |s_k − mean(s)|` on the activated scales
 //!   (MonoGS / WildGS-SLAM), which keeps splats from becoming needles.
 //!
@@ -177,6 +178,18 @@ pub(crate) fn pixel_weights(u: &[f32], floor: f32, offset: f32, min_weight: f32)
         .collect()
 }
 
+/// Scales `weights` to mean 1 over the image (unchanged when all are zero): the absolute level
+/// of `u`, which the prior pins near its floor on confident pixels, then changes neither the
+/// effective learning rate nor the densification threshold — only the relative down-weighting of
+/// uncertain pixels remains.
+pub(crate) fn normalize_weights(weights: &mut [f32]) {
+    let mean = weights.iter().map(|w| f64::from(*w)).sum::<f64>() / weights.len().max(1) as f64;
+    if mean > 0.0 && mean.is_finite() {
+        let scale = (1.0 / mean) as f32;
+        weights.iter_mut().for_each(|w| *w *= scale);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -312,5 +325,11 @@ mod tests {
         assert!((w[1] - 1.0 / (0.501f32 * 0.501)).abs() < 1e-4);
         assert!(w[2] < 1.0 && w[2] > 0.99);
         assert_eq!(w[3], 0.0);
+        let mut w = vec![4.0, 0.0, 2.0, 2.0];
+        normalize_weights(&mut w);
+        assert_eq!(w, vec![2.0, 0.0, 1.0, 1.0]);
+        let mut zero = vec![0.0; 3];
+        normalize_weights(&mut zero);
+        assert_eq!(zero, vec![0.0; 3]);
     }
 }

@@ -15,7 +15,9 @@ use super::config::MapperConfig;
 use super::densify::{DensifyOutcome, densify_and_prune, rotation_of};
 use super::init::{InitSettings, InitSource, gaussians_from_depth};
 use super::keyframe::{KeyframeData, MapKeyframe, to_rgb8};
-use super::loss::{Exposure, LossWeights, RenderLossInputs, isotropic_loss, pixel_weights, render_loss};
+use super::loss::{
+    Exposure, LossWeights, RenderLossInputs, isotropic_loss, normalize_weights, pixel_weights, render_loss,
+};
 use super::store::GaussianStore;
 use super::uncertainty::{MunetTrainer, RenderEvidence, patch_residuals, upsample_u};
 use crate::EngineError;
@@ -412,7 +414,11 @@ impl Mapper {
             (Some(fwd), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
                 let u = upsample_u(&fwd.u, features, w, h)?;
                 let loss = &self.config.munet.loss;
-                pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight)
+                let mut weights = pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight);
+                if self.config.normalize_pixel_weights {
+                    normalize_weights(&mut weights);
+                }
+                weights
             }
             _ => vec![1.0; w * h],
         };

@@ -1,0 +1,205 @@
+//! Mapping benchmark: maps synthetic sequences with ground-truth poses and sensor depth (no
+//! tracker), with the uncertainty on and off, and scores the renders at the keyframe poses
+//! against the static views (DESIGN §6).
+//!
+//! ```text
+//! cargo run --release -p scout-slam --example bench_mapping -- [frames] [keyframe_every] [sequences] [backend]
+//!     frames          frames of each sequence (default 200)
+//!     keyframe_every  a keyframe every k frames (default 8)
+//!     sequences       comma-separated synth presets (default static_xyz,dynamic_walk)
+//!     backend         auto | cpu | gpu (default auto: the GPU adapter if any, lavapipe included)
+//! ```
+//!
+//! The mapper runs with `MapperConfig::for_backend` (the `cpu` preset on a CPU or lavapipe).
+//! Renders are scored at the mapping resolution against the noise-free static view downsampled
+//! the same way: PSNR / SSIM on static pixels (no dynamic source pixel in the footprint), and
+//! PSNR on the pixels where moving objects stood (at least half the footprint dynamic) — the "no
+//! ghosts" measure. "input copy" is what rendering the input image itself would score there.
+
+use std::time::Instant;
+
+use scout_slam::eval::render_quality::{psnr, ssim};
+use scout_slam::features::FeatureExtractor;
+use scout_slam::features::classical::ClassicalExtractor;
+use scout_slam::gpu::{CpuRasterizer, Rasterizer};
+use scout_slam::image::resize::resize_f32;
+use scout_slam::image::{ImageF32, RgbImage};
+use scout_slam::map::{KeyframeData, Mapper, MapperConfig};
+use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
+
+type BoxError = Box<dyn std::error::Error>;
+
+/// Area resampling of an RGB image.
+fn downsample(image: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let n = (image.width * image.height) as usize;
+    let planes: Vec<ImageF32> = (0..3)
+        .map(|c| {
+            let data = (0..n).map(|p| f32::from(image.data[3 * p + c])).collect();
+            resize_f32(&ImageF32 { width: image.width, height: image.height, data }, width, height)
+        })
+        .collect();
+    let m = (width * height) as usize;
+    let data = (0..m).flat_map(|p| planes.iter().map(move |pl| pl.data[p].round().clamp(0.0, 255.0) as u8)).collect();
+    RgbImage { width, height, data }
+}
+
+/// Static and dynamic masks at `width × height` from a full-resolution dynamic mask (integer
+/// downsampling factor): static where no source pixel is dynamic, dynamic where at least half are.
+fn masks(frame: &SynthFrame, width: u32, height: u32) -> (Vec<bool>, Vec<bool>) {
+    let (sw, sh) = (frame.color.width as usize, frame.color.height as usize);
+    let (fx, fy) = (sw / width as usize, sh / height as usize);
+    let mut stat = Vec::with_capacity((width * height) as usize);
+    let mut dynm = Vec::with_capacity((width * height) as usize);
+    for y in 0..height as usize {
+        for x in 0..width as usize {
+            let mut count = 0;
+            for yy in y * fy..(y + 1) * fy {
+                for xx in x * fx..(x + 1) * fx {
+                    count += usize::from(frame.dynamic_mask[yy * sw + xx]);
+                }
+            }
+            stat.push(count == 0);
+            dynm.push(2 * count >= fx * fy);
+        }
+    }
+    (stat, dynm)
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+struct Scores {
+    psnr_static: f64,
+    ssim_static: f64,
+    psnr_dynamic: Option<f64>,
+    copy_dynamic: Option<f64>,
+    dynamic_keyframes: usize,
+}
+
+fn mean(values: &[f64]) -> Option<f64> {
+    if values.is_empty() { None } else { Some(values.iter().sum::<f64>() / values.len() as f64) }
+}
+
+fn score(mapper: &mut Mapper, frames: &[SynthFrame]) -> Result<Scores, BoxError> {
+    let (w, h) = (mapper.mapping_camera().width, mapper.mapping_camera().height);
+    let (mut ps, mut ss, mut pd, mut cd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for f in frames {
+        let view = mapper.render_keyframe(f.index as u32)?;
+        let reference = downsample(&f.static_color, w, h);
+        let input = downsample(&f.color, w, h);
+        let (stat, dynm) = masks(f, w, h);
+        ps.push(psnr(&view.color, &reference, Some(&stat))?);
+        ss.push(ssim(&view.color, &reference, Some(&stat))?);
+        // Keyframes with a visible moving object (at least 20 mapping pixels of it).
+        if dynm.iter().filter(|v| **v).count() >= 20 {
+            pd.push(psnr(&view.color, &reference, Some(&dynm))?);
+            cd.push(psnr(&input, &reference, Some(&dynm))?);
+        }
+    }
+    Ok(Scores {
+        psnr_static: mean(&ps).unwrap_or(f64::NAN),
+        ssim_static: mean(&ss).unwrap_or(f64::NAN),
+        psnr_dynamic: mean(&pd),
+        copy_dynamic: mean(&cd),
+        dynamic_keyframes: pd.len(),
+    })
+}
+
+fn rasterizer(backend: &str) -> Result<Rasterizer, BoxError> {
+    Ok(match backend {
+        "cpu" => Rasterizer::Cpu(Box::new(CpuRasterizer::new())),
+        "gpu" => {
+            let ctx = scout_slam::gpu::GpuContext::new()?;
+            Rasterizer::Gpu(Box::new(scout_slam::gpu::GpuRasterizer::new(ctx)?))
+        }
+        _ => Rasterizer::auto(),
+    })
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("–".into(), |v| format!("{v:.2}"))
+}
+
+fn main() -> Result<(), BoxError> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let frames: usize = args.first().map_or(Ok(200), |a| a.parse())?;
+    let every: usize = args.get(1).map_or(Ok(8), |a| a.parse())?;
+    let sequences: Vec<String> =
+        args.get(2).map_or("static_xyz,dynamic_walk", String::as_str).split(',').map(str::to_string).collect();
+    let backend = args.get(3).map_or("auto", String::as_str).to_string();
+    if every == 0 {
+        return Err("keyframe_every must be at least 1".into());
+    }
+    let mut rows = Vec::new();
+    for name in &sequences {
+        let config = SynthConfig::preset(name).ok_or_else(|| format!("unknown preset {name}"))?;
+        let synth = Synthesizer::new(SynthConfig { frames, ..config })?;
+        let mut extractor = ClassicalExtractor::with_defaults();
+        let start = Instant::now();
+        let keyframes: Vec<SynthFrame> = (0..frames).step_by(every).map(|i| synth.frame(i)).collect();
+        let features = keyframes.iter().map(|f| extractor.extract(&f.color)).collect::<Result<Vec<_>, _>>()?;
+        eprintln!(
+            "{name}: {} keyframes rendered and described in {:.1} s",
+            keyframes.len(),
+            start.elapsed().as_secs_f64()
+        );
+        for uncertainty in [true, false] {
+            let rasterizer = rasterizer(&backend)?;
+            let backend_name = rasterizer.backend_name();
+            let config = MapperConfig { use_uncertainty: uncertainty, ..MapperConfig::for_backend(&rasterizer) };
+            let refine = config.final_refine_iterations;
+            let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;
+            let start = Instant::now();
+            for (f, feat) in keyframes.iter().zip(&features) {
+                mapper.add_keyframe(KeyframeData {
+                    index: f.index as u32,
+                    timestamp_s: f.timestamp_s,
+                    camera_from_world: f.world_from_camera.inverse(),
+                    color: f.color.clone(),
+                    depth_m: Some(f.depth.clone()),
+                    patch_features: Some(feat.clone()),
+                    tua_confidence: None,
+                })?;
+            }
+            let mapping_s = start.elapsed().as_secs_f64();
+            mapper.refine(refine)?;
+            let total_s = start.elapsed().as_secs_f64();
+            let scores = score(&mut mapper, &keyframes)?;
+            let stats = mapper.stats();
+            let cam = *mapper.mapping_camera();
+            eprintln!(
+                "{name} uncertainty {}: {:.1} s mapping + {:.1} s refine, {} iterations, PSNR static {:.2}, dynamic {}",
+                if uncertainty { "on" } else { "off" },
+                mapping_s,
+                total_s - mapping_s,
+                stats.iterations,
+                scores.psnr_static,
+                fmt(scores.psnr_dynamic)
+            );
+            rows.push(format!(
+                "| {name} | {} | {}x{} | {} | {:.2} | {:.3} | {} ({} kf) | {} | {:.1} | {:.1} | {:.1} | {:.0} | {} | {:.0} | {backend_name} |",
+                if uncertainty { "on" } else { "off" },
+                cam.width,
+                cam.height,
+                keyframes.len(),
+                scores.psnr_static,
+                scores.ssim_static,
+                fmt(scores.psnr_dynamic),
+                scores.dynamic_keyframes,
+                fmt(scores.copy_dynamic),
+                stats.forward_ms_per_iteration(),
+                stats.backward_ms_per_iteration(),
+                stats.total_ms_per_iteration(),
+                stats.ms_per_keyframe(),
+                stats.gaussians,
+                total_s,
+            ));
+        }
+    }
+    println!(
+        "| sequence | uncertainty | mapping res | keyframes | PSNR static (dB) | SSIM static | PSNR where objects stood (dB) | input copy there (dB) | fwd ms/it | bwd ms/it | total ms/it | ms/keyframe | Gaussians | total s | backend |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for row in rows {
+        println!("{row}");
+    }
+    Ok(())
+}
