@@ -8,6 +8,7 @@
 //!     keyframe_every  a keyframe every k frames (default 8)
 //!     sequences       comma-separated synth presets (default static_xyz,dynamic_walk)
 //!     backend         auto | cpu | gpu (default auto: the GPU adapter if any, lavapipe included)
+//!     munet_lr        MUNet's AdamW learning rate (default: the preset's)
 //! ```
 //!
 //! The mapper runs with `MapperConfig::for_backend` (the `cpu` preset on a CPU or lavapipe).
@@ -125,6 +126,7 @@ fn main() -> Result<(), BoxError> {
     let sequences: Vec<String> =
         args.get(2).map_or("static_xyz,dynamic_walk", String::as_str).split(',').map(str::to_string).collect();
     let backend = args.get(3).map_or("auto", String::as_str).to_string();
+    let munet_lr: Option<f64> = args.get(4).map(|a| a.parse()).transpose()?;
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
     }
@@ -144,7 +146,10 @@ fn main() -> Result<(), BoxError> {
         for uncertainty in [true, false] {
             let rasterizer = rasterizer(&backend)?;
             let backend_name = rasterizer.backend_name();
-            let config = MapperConfig { use_uncertainty: uncertainty, ..MapperConfig::for_backend(&rasterizer) };
+            let mut config = MapperConfig { use_uncertainty: uncertainty, ..MapperConfig::for_backend(&rasterizer) };
+            if let Some(lr) = munet_lr {
+                config.munet.optimizer.learning_rate = lr;
+            }
             let refine = config.final_refine_iterations;
             let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;
             let start = Instant::now();
