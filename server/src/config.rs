@@ -60,6 +60,8 @@ pub struct Config {
     pub uncertainty: UncertaintyConfig,
     /// Learned models over ONNX Runtime (each optional).
     pub models: ModelsConfig,
+    /// 3DGS mapping of sessions.
+    pub mapping: MappingConfig,
     /// Authentication.
     pub auth: AuthConfig,
     /// Shutdown behaviour.
@@ -116,6 +118,26 @@ pub struct TrackerConfig {
     pub pyramid_levels: u32,
     /// Gauss–Newton iterations per level.
     pub iterations_per_level: u32,
+}
+
+/// 3DGS mapping (DESIGN §4.6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappingConfig {
+    /// Map every session (a mapping thread per session, fed keyframes by its tracker). Off by
+    /// default: on a CPU the `cpu` preset needs a few seconds per keyframe.
+    pub enabled: bool,
+    /// Keyframes and pose updates queued per session for its mapper; a keyframe that finds the
+    /// queue full is left out of the map (the tracker never waits for the mapper).
+    pub inbox: usize,
+    /// Largest Render request, pixels (width × height).
+    pub max_render_pixels: u64,
+}
+
+impl Default for MappingConfig {
+    fn default() -> Self {
+        Self { enabled: false, inbox: 16, max_render_pixels: 4096 * 4096 }
+    }
 }
 
 /// Uncertainty-weighted bundle adjustment (DESIGN §4.5).
@@ -190,6 +212,7 @@ impl Default for Config {
             tracker: TrackerConfig::default(),
             uncertainty: UncertaintyConfig::default(),
             models: ModelsConfig::default(),
+            mapping: MappingConfig::default(),
             auth: AuthConfig::default(),
             shutdown: ShutdownConfig::default(),
         }
@@ -295,6 +318,7 @@ impl Config {
             ("sessions.frame_queue", self.sessions.frame_queue),
             ("scheduler.max_concurrent", self.scheduler.max_concurrent),
             ("sessions.max_message_bytes", self.sessions.max_message_bytes),
+            ("mapping.inbox", self.mapping.inbox),
         ];
         for (key, value) in positive {
             if value == 0 {

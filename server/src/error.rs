@@ -28,6 +28,10 @@ pub enum ServerError {
     /// A limit or admission control refused the request; the message names the limit.
     #[error("{0}")]
     ResourceExhausted(String),
+    /// The request needs something this session or server was not set up for; the message
+    /// says what to change.
+    #[error("{0}")]
+    FailedPrecondition(String),
     /// The capability is not built yet; the message says which part is missing.
     #[error("{0}")]
     Unimplemented(String),
@@ -68,6 +72,7 @@ impl ServerError {
             ServerError::SessionNotFound(_) => Code::NotFound,
             ServerError::ResourceExhausted(_) => Code::ResourceExhausted,
             ServerError::Unimplemented(_) => Code::Unimplemented,
+            ServerError::FailedPrecondition(_) => Code::FailedPrecondition,
             ServerError::Unauthenticated(_) => Code::Unauthenticated,
             ServerError::Aborted(_) => Code::Aborted,
             ServerError::Unavailable(_) => Code::Unavailable,

@@ -6,7 +6,7 @@ use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use scout_proto::v1;
-use scout_slam::pipeline::{ModelPaths, PipelineConfig, TrackerKind};
+use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
 use scout_slam::uncertainty::confidence::ConfidenceRule;
 use tokio::sync::broadcast;
@@ -133,6 +133,9 @@ impl SessionManager {
                 Some(u)
             }
         };
+        if self.config.mapping.enabled {
+            pipeline.mapping = Some(MappingSettings { inbox: self.config.mapping.inbox, ..MappingSettings::default() });
+        }
         let tracker = &self.config.tracker;
         let odometry = &mut pipeline.odometry;
         odometry.keyframe_flow_px = tracker.keyframe_flow_px;

@@ -45,8 +45,8 @@ fn tenant<T>(request: &Request<T>) -> Result<String, Status> {
         .ok_or_else(|| Status::internal("authentication layer did not run"))
 }
 
-const MAPPING_NOT_BUILT: &str =
-    "mapping is not built yet: Render and ExportMap arrive with the 3DGS mapping engine; GetTrajectory works now";
+/// ExportMap sends the PLY file in chunks of this many bytes.
+const MAP_CHUNK_BYTES: usize = 1 << 20;
 
 /// One item of a Track stream's ordered reply queue.
 enum Pending {
@@ -147,8 +147,19 @@ impl ScoutService for ScoutApi {
 
     async fn render(&self, request: Request<v1::RenderRequest>) -> Result<Response<v1::RenderResponse>, Status> {
         let owner = tenant(&request)?;
-        self.manager.get(&owner, &request.get_ref().session_id)?;
-        Err(ServerError::Unimplemented(MAPPING_NOT_BUILT.into()).into())
+        let request = request.into_inner();
+        let handle = self.manager.get(&owner, &request.session_id)?;
+        let span = tracing::debug_span!("render", session = %handle.id, width = request.width, height = request.height);
+        async move {
+            handle.map()?;
+            let (camera, world_from_camera, outputs, encoding) =
+                render_request(&request, self.manager.config().mapping.max_render_pixels)?;
+            let (view, map_version) = handle.render(camera, world_from_camera.inverse()).await?;
+            Ok(Response::new(render_response(&view, map_version, &outputs, encoding)?))
+        }
+        .instrument(span)
+        .await
+        .map_err(|e: ServerError| e.into())
     }
 
     async fn get_trajectory(
@@ -168,8 +179,19 @@ impl ScoutService for ScoutApi {
         request: Request<v1::ExportMapRequest>,
     ) -> Result<Response<Self::ExportMapStream>, Status> {
         let owner = tenant(&request)?;
-        self.manager.get(&owner, &request.get_ref().session_id)?;
-        Err(ServerError::Unimplemented(MAPPING_NOT_BUILT.into()).into())
+        let handle = self.manager.get(&owner, &request.get_ref().session_id)?;
+        let bytes = handle.export_ply().instrument(tracing::debug_span!("export_map", session = %handle.id)).await?;
+        let total_bytes = bytes.len() as u64;
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(async move {
+            for (i, chunk) in bytes.chunks(MAP_CHUNK_BYTES).enumerate() {
+                let message = v1::MapChunk { offset: (i * MAP_CHUNK_BYTES) as u64, total_bytes, data: chunk.to_vec() };
+                if tx.send(Ok(message)).await.is_err() {
+                    return; // the client went away
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
     type WatchSessionStream = ResponseStream<v1::SessionEvent>;
@@ -329,4 +351,95 @@ async fn write_updates(
     drop(stop);
     handle.detach_stream(epoch);
     metrics.streams_active.dec();
+}
+
+/// A validated Render request: camera, pose, outputs (RGB when none are named), encoding.
+fn render_request(
+    request: &v1::RenderRequest,
+    max_pixels: u64,
+) -> Result<
+    (scout_slam::geom::PinholeCamera, nalgebra::Isometry3<f64>, Vec<v1::RenderOutput>, v1::ImageEncoding),
+    ServerError,
+> {
+    let pixels = u64::from(request.width) * u64::from(request.height);
+    if pixels == 0 || pixels > max_pixels {
+        return Err(ServerError::InvalidArgument(format!(
+            "render size {}x{} must be non-empty and at most {max_pixels} pixels (mapping.max_render_pixels)",
+            request.width, request.height
+        )));
+    }
+    let camera = scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+    let pose = request
+        .world_from_camera
+        .as_ref()
+        .ok_or(scout_proto::convert::ConversionError::MissingField("world_from_camera"))?;
+    let world_from_camera = nalgebra::Isometry3::<f64>::try_from(pose)?;
+    let mut outputs = Vec::new();
+    for &raw in &request.outputs {
+        match v1::RenderOutput::try_from(raw) {
+            Ok(v1::RenderOutput::Unspecified) | Err(_) => {
+                return Err(ServerError::InvalidArgument(format!("unknown render output {raw}")));
+            }
+            Ok(output) => outputs.push(output),
+        }
+    }
+    if outputs.is_empty() {
+        outputs.push(v1::RenderOutput::Rgb);
+    }
+    let encoding = match v1::ImageEncoding::try_from(request.encoding) {
+        Ok(v1::ImageEncoding::Unspecified) => v1::ImageEncoding::Png,
+        Ok(encoding) => encoding,
+        Err(_) => return Err(ServerError::InvalidArgument(format!("unknown image encoding {}", request.encoding))),
+    };
+    Ok((camera, world_from_camera, outputs, encoding))
+}
+
+/// Encodes the requested outputs of a render. A novel view has no features for MUNet, so its
+/// `u_map` is not available and asking for it is an error that says so.
+fn render_response(
+    view: &scout_slam::map::RenderedView,
+    map_version: u64,
+    outputs: &[v1::RenderOutput],
+    encoding: v1::ImageEncoding,
+) -> Result<v1::RenderResponse, ServerError> {
+    use scout_slam::image::decode::{encode_png_gray8, encode_png_rgb, encode_png_u16};
+    let mut response = v1::RenderResponse { map_version, ..Default::default() };
+    let (w, h) = (view.color.width, view.color.height);
+    for output in outputs {
+        match output {
+            v1::RenderOutput::Rgb => {
+                response.rgb = if encoding == v1::ImageEncoding::Raw {
+                    view.color.data.clone()
+                } else {
+                    encode_png_rgb(&view.color)?
+                };
+            }
+            v1::RenderOutput::Depth => {
+                response.depth = if encoding == v1::ImageEncoding::Raw {
+                    view.depth_m.data.iter().flat_map(|d| d.to_le_bytes()).collect()
+                } else {
+                    let mm: Vec<u16> =
+                        view.depth_m.data.iter().map(|d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
+                    encode_png_u16(w, h, &mm)?
+                };
+            }
+            v1::RenderOutput::UMap => {
+                let u = view.u_map.as_ref().ok_or_else(|| {
+                    ServerError::FailedPrecondition(
+                        "u_map exists only for keyframe views (MUNet needs the view's features); ask for RGB or depth"
+                            .into(),
+                    )
+                })?;
+                response.u_map = if encoding == v1::ImageEncoding::Raw {
+                    u.data.iter().flat_map(|v| v.to_le_bytes()).collect()
+                } else {
+                    let gray: Vec<u8> =
+                        u.data.iter().map(|v| (v * 255.0 / 4.0).round().clamp(0.0, 255.0) as u8).collect();
+                    encode_png_gray8(u.width, u.height, &gray)?
+                };
+            }
+            v1::RenderOutput::Unspecified => {}
+        }
+    }
+    Ok(response)
 }

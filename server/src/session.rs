@@ -8,9 +8,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use nalgebra::Isometry3;
 use scout_proto::v1;
 use scout_slam::geom::PinholeCamera;
 use scout_slam::image::{decode_color, decode_depth};
+use scout_slam::map::RenderedView;
+use scout_slam::map::worker::MapHandle;
 use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineConfig};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tracing::Instrument;
@@ -128,6 +131,10 @@ pub struct SessionHandle {
     inbox: mpsc::Sender<Command>,
     shared: Arc<Mutex<SessionShared>>,
     stream_epoch: Arc<AtomicU64>,
+    /// The session's mapping thread, when it maps: renders and exports go straight to it (never
+    /// behind the tracker's lock).
+    map: Option<MapHandle>,
+    scheduler: Scheduler,
 }
 
 /// Everything an actor needs besides its own state.
@@ -175,14 +182,52 @@ impl SessionHandle {
         };
         let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: Vec::new() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
-        let handle =
-            Self { id: id.clone(), owner: owner.clone(), inbox, shared, stream_epoch: Arc::new(AtomicU64::new(0)) };
+        let handle = Self {
+            id: id.clone(),
+            owner: owner.clone(),
+            inbox,
+            shared,
+            stream_epoch: Arc::new(AtomicU64::new(0)),
+            map: pipeline.map_handle(),
+            scheduler: context.scheduler.clone(),
+        };
         let actor =
             Actor { handle: handle.clone(), pipeline: Arc::new(Mutex::new(pipeline)), context, failed_epoch: None };
         // A root span: the session outlives the CreateSession request that started it.
         let span = tracing::info_span!(parent: None, "session", id = %id, tenant = %owner);
         tokio::spawn(actor.run(commands).instrument(span));
         Ok(handle)
+    }
+
+    /// The mapping thread's handle, or FAILED_PRECONDITION when the session does not map.
+    pub(crate) fn map(&self) -> Result<MapHandle, ServerError> {
+        self.map.clone().ok_or_else(|| {
+            ServerError::FailedPrecondition(
+                "this session does not map: start the server with mapping.enabled = true (SCOUT_MAPPING_ENABLED=true)"
+                    .into(),
+            )
+        })
+    }
+
+    /// Renders the session's map from `camera` at `camera_from_world`, as a render-class job.
+    pub async fn render(
+        &self,
+        camera: PinholeCamera,
+        camera_from_world: Isometry3<f64>,
+    ) -> Result<(RenderedView, u64), ServerError> {
+        let map = self.map()?;
+        self.scheduler
+            .run(Priority::Render, &self.id, move || {
+                let view = map.render(camera, camera_from_world)?;
+                Ok::<_, ServerError>((view, map.status().version))
+            })
+            .await?
+    }
+
+    /// The session's map as a 3DGS PLY file, as a render-class job.
+    pub async fn export_ply(&self) -> Result<Vec<u8>, ServerError> {
+        let map = self.map()?;
+        self.scheduler.run(Priority::Render, &self.id, move || map.export_ply().map_err(ServerError::from)).await?
     }
 
     /// A snapshot of the description and progress.

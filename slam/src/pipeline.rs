@@ -17,7 +17,10 @@ use crate::EngineError;
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
+use crate::gpu::{GpuContext, GpuRasterizer, Rasterizer};
 use crate::image::{DepthImage, ImageF32, RgbImage};
+use crate::map::worker::{MapHandle, MapWorker};
+use crate::map::{KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
 use crate::track::bundle::{BundleConfig, BundleTracker};
@@ -46,6 +49,57 @@ pub struct PipelineConfig {
     pub bundle: BundleConfig,
     /// Learned models over ONNX Runtime; each one absent falls back (see [`ModelPaths`]).
     pub models: ModelPaths,
+    /// The 3DGS mapper, when the session maps (`None`: tracking only).
+    pub mapping: Option<MappingSettings>,
+}
+
+/// How a session maps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MappingSettings {
+    /// The mapper's tuning; `None` picks the preset for the rasteriser found
+    /// ([`MapperConfig::for_backend`]).
+    pub config: Option<MapperConfig>,
+    /// Keyframes and pose updates queued for the mapping thread, at most.
+    pub inbox: usize,
+    /// Block the tracker while the inbox is full (offline runs map every keyframe); otherwise a
+    /// keyframe that finds it full is left out of the map (live sessions never stall).
+    pub wait_for_mapper: bool,
+}
+
+impl Default for MappingSettings {
+    fn default() -> Self {
+        Self { config: None, inbox: 16, wait_for_mapper: false }
+    }
+}
+
+/// The rasteriser for mapping: the GPU when a real one is there; otherwise the CPU reference,
+/// which beats Mesa's lavapipe (a CPU Vulkan driver) by about 2.5× on this workload. Logs which.
+fn mapping_rasterizer() -> Rasterizer {
+    match GpuContext::new() {
+        Ok(context) if context.adapter_info().device_type != wgpu::DeviceType::Cpu => match GpuRasterizer::new(context)
+        {
+            Ok(gpu) => {
+                let rasterizer = Rasterizer::Gpu(Box::new(gpu));
+                tracing::info!(backend = %rasterizer.backend_name(), "mapping rasteriser: GPU");
+                rasterizer
+            }
+            Err(error) => {
+                tracing::warn!(%error, "mapping rasteriser: the GPU failed to start; using the CPU reference");
+                Rasterizer::Cpu(Box::default())
+            }
+        },
+        Ok(context) => {
+            tracing::info!(
+                adapter = %context.adapter_info().name,
+                "mapping rasteriser: CPU reference (the only adapter is a CPU driver, slower than the reference)"
+            );
+            Rasterizer::Cpu(Box::default())
+        }
+        Err(error) => {
+            tracing::info!(%error, "mapping rasteriser: CPU reference (no GPU adapter)");
+            Rasterizer::Cpu(Box::default())
+        }
+    }
 }
 
 /// Paths of the optional learned models. Without DINOv2 the BA tracker's uncertainty uses the
@@ -110,6 +164,14 @@ pub struct Pipeline {
     trajectory: Vec<FrameResult>,
     /// The metric depth network of a monocular session, when configured.
     depth_model: Option<MetricDepthModel>,
+    /// The mapping thread, when the session maps.
+    mapper: Option<MapWorker>,
+    /// Final refinement iterations at [`Self::finish`].
+    final_refine_iterations: usize,
+    /// Whether keyframe submission blocks on a full mapper inbox.
+    wait_for_mapper: bool,
+    /// The mapper's MUNet version last handed to the tracker.
+    munet_version: u64,
 }
 
 impl Pipeline {
@@ -160,6 +222,16 @@ impl Pipeline {
             }
             None
         };
+        let (mut mapper, mut final_refine_iterations, mut wait_for_mapper) = (None, 0, false);
+        if let Some(settings) = &config.mapping {
+            let rasterizer = mapping_rasterizer();
+            let map_config = settings.config.clone().unwrap_or_else(|| MapperConfig::for_backend(&rasterizer));
+            final_refine_iterations = map_config.final_refine_iterations;
+            wait_for_mapper = settings.wait_for_mapper;
+            let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
+            let map_camera = PinholeCamera { distortion: None, ..map_camera };
+            mapper = Some(MapWorker::spawn(Mapper::new(map_camera, map_config, rasterizer)?, settings.inbox)?);
+        }
         Ok(Self {
             camera,
             config,
@@ -169,6 +241,10 @@ impl Pipeline {
             keyframe_count: 0,
             trajectory: Vec::new(),
             depth_model,
+            mapper,
+            final_refine_iterations,
+            wait_for_mapper,
+            munet_version: 0,
         })
     }
 
@@ -236,6 +312,18 @@ impl Pipeline {
                 u_track: None,
             }
         };
+        if result.is_keyframe {
+            let data = KeyframeData {
+                index: result.keyframe_index,
+                timestamp_s: frame.timestamp_s,
+                camera_from_world: result.world_from_camera.inverse(),
+                color: frame.color.clone(),
+                depth_m: Some(depth.clone()),
+                patch_features: None,
+                tua_confidence: None,
+            };
+            self.submit_keyframe(data)?;
+        }
         let result = FrameResult { compute_ms: started.elapsed().as_secs_f64() * 1e3, ..result };
         tracing::debug!(
             sequence = result.sequence,
@@ -268,6 +356,21 @@ impl Pipeline {
         let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
         self.keyframe_count = bundle.keyframe_count();
         let u_track = tracked.keyframe.and_then(|k| bundle.u_track(k).cloned());
+        let mut keyframe_data = None;
+        if let (Some(k), Some(_)) = (tracked.keyframe, &self.mapper) {
+            let (color, depth_m) = bundle.prepare_for_map(&frame.color, depth)?;
+            let (patch_features, tua_confidence) = bundle.keyframe_uncertainty_inputs(k);
+            keyframe_data = Some(KeyframeData {
+                index: k as u32,
+                timestamp_s: frame.timestamp_s,
+                camera_from_world: tracked.world_from_camera.inverse(),
+                color,
+                depth_m,
+                patch_features,
+                tua_confidence,
+            });
+        }
+        let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
         let result = FrameResult {
             sequence: frame.sequence,
             timestamp_s: frame.timestamp_s,
@@ -280,17 +383,58 @@ impl Pipeline {
             compute_ms: started.elapsed().as_secs_f64() * 1e3,
             u_track,
         };
+        if let Some(data) = keyframe_data {
+            // BA moved the window: the mapper deforms their Gaussians first, then maps the new one.
+            if let (Some(handle), Some(poses)) = (self.map_handle(), window_poses) {
+                handle.update_poses(poses.into_iter().filter(|(k, _)| *k != data.index).collect());
+            }
+            self.submit_keyframe(data)?;
+            self.share_munet()?;
+        }
         self.trajectory.push(FrameResult { u_track: None, ..result.clone() });
         Ok(result)
     }
 
-    /// Runs the final optimisation (the BA tracker's final global BA; nothing for the odometry).
-    /// Call once when the session ends; later frames are still accepted.
+    /// Runs the final optimisation: the BA tracker's final global BA, then (when mapping) the
+    /// map follows the final poses and runs its final refinement. Call once when the session
+    /// ends; later frames are still accepted.
     pub fn finish(&mut self) -> Result<(), EngineError> {
-        match self.bundle.as_mut() {
-            Some(bundle) => bundle.finish(),
-            None => Ok(()),
+        if let Some(bundle) = self.bundle.as_mut() {
+            bundle.finish()?;
         }
+        if let Some(handle) = self.map_handle() {
+            if let Some(bundle) = &self.bundle {
+                handle.update_poses(bundle.keyframe_poses(true));
+            }
+            handle.refine(self.final_refine_iterations)?;
+        }
+        Ok(())
+    }
+
+    /// The mapping thread's handle (renders, export, status), when the session maps.
+    pub fn map_handle(&self) -> Option<MapHandle> {
+        self.mapper.as_ref().and_then(MapWorker::handle)
+    }
+
+    fn submit_keyframe(&mut self, data: KeyframeData) -> Result<(), EngineError> {
+        if let Some(handle) = self.map_handle() {
+            handle.submit_keyframe(data, self.wait_for_mapper)?;
+        }
+        Ok(())
+    }
+
+    /// Hands the tracker's adapter the MUNet the mapper trained (when it trained a newer one).
+    fn share_munet(&mut self) -> Result<(), EngineError> {
+        let (Some(handle), Some(bundle)) = (self.map_handle(), self.bundle.as_mut()) else { return Ok(()) };
+        let status = handle.status();
+        if let Some(munet) = status.munet
+            && status.version != self.munet_version
+            && status.stats.iterations > 0
+        {
+            self.munet_version = status.version;
+            bundle.set_munet(&munet)?;
+        }
+        Ok(())
     }
 
     /// Every processed frame, in order, with its current best pose (the BA tracker refines poses

@@ -180,17 +180,17 @@ async fn bad_requests_get_the_right_status() {
     };
     assert_eq!(status.code(), Code::InvalidArgument);
 
-    // Mapping is not built yet: Render and ExportMap say so.
+    // A session of a server without mapping: Render and ExportMap say how to turn it on.
     let session = client.create_session(good).await.unwrap().into_inner().id;
     let status =
         client.render(v1::RenderRequest { session_id: session.clone(), ..Default::default() }).await.unwrap_err();
-    assert_eq!(status.code(), Code::Unimplemented);
-    assert!(status.message().contains("mapping is not built yet"));
+    assert_eq!(status.code(), Code::FailedPrecondition);
+    assert!(status.message().contains("mapping.enabled"), "{}", status.message());
     let status = match client.export_map(v1::ExportMapRequest { session_id: session.clone() }).await {
         Err(status) => status,
         Ok(response) => response.into_inner().message().await.unwrap_err(),
     };
-    assert_eq!(status.code(), Code::Unimplemented);
+    assert_eq!(status.code(), Code::FailedPrecondition);
 
     let closed =
         client.close_session(v1::CloseSessionRequest { session_id: session.clone() }).await.unwrap().into_inner();

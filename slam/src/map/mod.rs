@@ -36,6 +36,7 @@ mod optim;
 pub mod ply;
 mod store;
 mod uncertainty;
+pub mod worker;
 
 #[cfg(test)]
 mod tests;

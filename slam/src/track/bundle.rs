@@ -289,6 +289,48 @@ impl BundleTracker {
         self.graph.keyframes.get(index).and_then(|k| k.u_track.as_ref())
     }
 
+    /// The camera of frames at the processing size (what the mapper of a BA session maps).
+    pub fn processing_camera(&self) -> PinholeCamera {
+        self.prep.processing_camera()
+    }
+
+    /// A frame's colour and depth at the processing size, for the mapper.
+    pub fn prepare_for_map(
+        &self,
+        color: &RgbImage,
+        depth: Option<&DepthImage>,
+    ) -> Result<(RgbImage, Option<DepthImage>), EngineError> {
+        let depth = if self.monocular { None } else { depth };
+        let prepared = self.prep.prepare(color, depth)?;
+        Ok((self.prep.prepare_color(color)?, prepared.depth))
+    }
+
+    /// `camera_from_world` of the window's keyframes (those bundle adjustment still moves), or
+    /// of every keyframe with `all`.
+    pub fn keyframe_poses(&self, all: bool) -> Vec<(u32, Isometry3<f64>)> {
+        let start = if all { 0 } else { self.graph.window_start };
+        (start..self.graph.len()).map(|k| (k as u32, self.graph.keyframes[k].camera_from_world)).collect()
+    }
+
+    /// Keyframe `index`'s patch features and the TUA's confidence per patch cell, while it is in
+    /// the window and features are extracted.
+    pub fn keyframe_uncertainty_inputs(&self, index: usize) -> (Option<FeatureMap>, Option<ImageF32>) {
+        let Some(keyframe) = self.graph.keyframes.get(index) else { return (None, None) };
+        let confidence = match (&self.uncertainty, &keyframe.u_track) {
+            (Some(uncertainty), Some(u)) => Some(ImageF32 {
+                width: u.width,
+                height: u.height,
+                data: u
+                    .data
+                    .iter()
+                    .map(|&u| crate::uncertainty::confidence::confidence(u, &uncertainty.config().confidence))
+                    .collect(),
+            }),
+            _ => None,
+        };
+        (keyframe.patch_features.clone(), confidence)
+    }
+
     /// The camera of the BA grid.
     pub fn grid_camera(&self) -> PinholeCamera {
         self.grid
