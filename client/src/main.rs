@@ -7,13 +7,13 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use scout_client::connect::connect;
 use scout_client::demo::{DemoOptions, run_demo};
-use scout_client::offline::run_offline;
+use scout_client::offline::run_offline_then;
 use scout_client::report::{format_ate, frame_progress};
 use scout_client::source::{CameraChoice, FrameSource, TumSource};
 use scout_client::stream::{SessionOptions, StreamOptions, close_session, create_session_with, stream_session};
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::{read_trajectory, write_trajectory};
-use scout_slam::pipeline::{PipelineConfig, TrackerKind};
+use scout_slam::pipeline::{MappingSettings, Pipeline, PipelineConfig, TrackerKind};
 
 /// Scout command-line client.
 ///
@@ -41,6 +41,8 @@ enum Command {
     Eval(EvalArgs),
     /// List the sessions open on a server.
     Sessions(SessionsArgs),
+    /// Render a session's map from any pose (the server must run with mapping.enabled = true).
+    Render(RenderArgs),
     /// Write a generated scene to disk in TUM layout (with ground truth, masks, static views).
     Synth(SynthArgs),
 }
@@ -193,6 +195,11 @@ struct RunArgs {
     camera: CameraArgs,
     #[command(flatten)]
     tracker: TrackerArgs,
+    /// Also build the 3DGS map, and after its final refinement write one render per keyframe at
+    /// its estimated pose and the input size into this folder, named exactly like the keyframe's
+    /// colour file (for evaluation against the inputs). Mapping on a CPU takes seconds per keyframe.
+    #[arg(long)]
+    render_dir: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -218,6 +225,25 @@ struct EvalArgs {
 struct SessionsArgs {
     #[command(flatten)]
     server: ServerArgs,
+}
+
+#[derive(Debug, Args)]
+struct RenderArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// The session to render.
+    #[arg(long)]
+    session: String,
+    /// `world_from_camera` as "tx ty tz qx qy qz qw" (TUM trajectory order; the session's world
+    /// is its first camera).
+    #[arg(long, allow_hyphen_values = true)]
+    pose: String,
+    /// PNG output.
+    #[arg(long)]
+    out: PathBuf,
+    /// Image width (default: the session camera's); the intrinsics scale with it.
+    #[arg(long)]
+    width: Option<u32>,
 }
 
 #[derive(Debug, Args)]
@@ -262,6 +288,7 @@ async fn run(command: Command) -> anyhow::Result<()> {
         Command::Run(args) => offline(args),
         Command::Eval(args) => eval(args),
         Command::Sessions(args) => sessions(args).await,
+        Command::Render(args) => render(args).await,
         Command::Synth(args) => synth(args),
     }
 }
@@ -371,7 +398,31 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
 fn offline(args: RunArgs) -> anyhow::Result<()> {
     let source = TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?;
     let bar = frame_progress(source.len(), "tracking", args.quiet);
-    let report = run_offline(&source, args.tracker.pipeline_config(), &|done| bar.set_position(done as u64))?;
+    let mut config = args.tracker.pipeline_config();
+    if let Some(dir) = &args.render_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create --render-dir {}", dir.display()))?;
+        // Offline: every keyframe is mapped, the tracker waits for the mapper when it is behind.
+        config.mapping = Some(MappingSettings { wait_for_mapper: true, ..MappingSettings::default() });
+    }
+    let camera = source.camera();
+    let write_renders = |pipeline: &Pipeline| -> anyhow::Result<()> {
+        let (Some(dir), Some(map)) = (&args.render_dir, pipeline.map_handle()) else { return Ok(()) };
+        let render_camera = scout_slam::geom::PinholeCamera { distortion: None, ..camera };
+        let mut written = 0;
+        for (index, result) in pipeline.trajectory().iter().enumerate().filter(|(_, r)| r.is_keyframe) {
+            let Some(name) = source.color_path(index).and_then(|p| p.file_name().map(ToOwned::to_owned)) else {
+                continue;
+            };
+            let view = map.render(render_camera, result.world_from_camera.inverse())?;
+            let png = scout_slam::image::decode::encode_png_rgb(&view.color)?;
+            let path = dir.join(name).with_extension("png");
+            std::fs::write(&path, png).with_context(|| format!("cannot write {}", path.display()))?;
+            written += 1;
+        }
+        println!("{written} keyframe renders -> {}", dir.display());
+        Ok(())
+    };
+    let report = run_offline_then(&source, config, &|done| bar.set_position(done as u64), &write_renders)?;
     bar.finish_and_clear();
     write_trajectory(&args.out, &report.trajectory)?;
     let frames = report.trajectory.len();
@@ -387,6 +438,55 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
         println!("ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
     }
+    Ok(())
+}
+
+async fn render(args: RenderArgs) -> anyhow::Result<()> {
+    let values: Vec<f64> = args
+        .pose
+        .split_whitespace()
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--pose {:?} must be 7 numbers: tx ty tz qx qy qz qw", args.pose))?;
+    let [tx, ty, tz, qx, qy, qz, qw] = values[..] else {
+        bail!("--pose needs 7 numbers (tx ty tz qx qy qz qw), got {}", values.len());
+    };
+    let pose = scout_proto::v1::Pose {
+        translation: Some(scout_proto::v1::Vector3 { x: tx, y: ty, z: tz }),
+        rotation: Some(scout_proto::v1::Quaternion { x: qx, y: qy, z: qz, w: qw }),
+    };
+    let mut client = args.server.connect().await?;
+    let session = client
+        .get_session(scout_proto::v1::GetSessionRequest { session_id: args.session.clone() })
+        .await
+        .with_context(|| format!("session {} not found on {}", args.session, args.server.server))?
+        .into_inner();
+    let mut intrinsics = session.intrinsics.context("the session has no intrinsics")?;
+    let (mut width, mut height) = (session.width, session.height);
+    if let Some(w) = args.width {
+        let scale = f64::from(w) / f64::from(width);
+        intrinsics.fx *= scale;
+        intrinsics.fy *= scale;
+        intrinsics.cx = (intrinsics.cx + 0.5) * scale - 0.5;
+        intrinsics.cy = (intrinsics.cy + 0.5) * scale - 0.5;
+        (width, height) = (w, (f64::from(height) * scale).round() as u32);
+    }
+    intrinsics.distortion = None;
+    let response = client
+        .render(scout_proto::v1::RenderRequest {
+            session_id: args.session,
+            world_from_camera: Some(pose),
+            intrinsics: Some(intrinsics),
+            width,
+            height,
+            outputs: vec![scout_proto::v1::RenderOutput::Rgb as i32],
+            encoding: scout_proto::v1::ImageEncoding::Png as i32,
+        })
+        .await
+        .context("Render failed")?
+        .into_inner();
+    std::fs::write(&args.out, &response.rgb).with_context(|| format!("cannot write {}", args.out.display()))?;
+    println!("{width}x{height} render of map version {} -> {}", response.map_version, args.out.display());
     Ok(())
 }
 

@@ -26,6 +26,16 @@ pub fn run_offline(
     config: PipelineConfig,
     progress: &dyn Fn(usize),
 ) -> anyhow::Result<OfflineReport> {
+    run_offline_then(source, config, progress, &|_| Ok(()))
+}
+
+/// [`run_offline`], then `after` with the finished pipeline (its map is still alive then).
+pub fn run_offline_then(
+    source: &dyn FrameSource,
+    config: PipelineConfig,
+    progress: &dyn Fn(usize),
+    after: &dyn Fn(&Pipeline) -> anyhow::Result<()>,
+) -> anyhow::Result<OfflineReport> {
     let camera = source.camera();
     let mut pipeline = Pipeline::new(camera, config)?;
     let started = Instant::now();
@@ -37,6 +47,7 @@ pub fn run_offline(
         progress(index + 1);
     }
     pipeline.finish()?;
+    after(&pipeline)?;
     let trajectory = pipeline
         .trajectory()
         .iter()
