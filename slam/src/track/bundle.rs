@@ -67,6 +67,9 @@ pub struct BundleConfig {
     /// keyframes and edges it holds (about 150 KB per edge at the 48×64 grid, plus the dense
     /// 6K × 6K pose system), so this bounds the peak on long sessions. 0: no bound.
     pub global_window: usize,
+    /// Keyframes that keep their BA data (grid inverse depth, prior, edges) for global BA; older
+    /// ones keep only their pose, so memory stops growing with the session's length. 0: all.
+    pub history_keyframes: usize,
     /// Iterations of the final global BA: with the depth prior, then (if `final_without_prior`) without.
     pub final_iterations: (u32, u32),
     /// Drop the depth prior in the second final stage (DESIGN: "depth prior off at the end").
@@ -144,6 +147,7 @@ impl Default for BundleConfig {
             global_every: 20,
             global_iterations: 2,
             global_window: 100,
+            history_keyframes: 200,
             final_iterations: (7, 12),
             final_without_prior: true,
             motion_sources: 2,
@@ -681,6 +685,9 @@ impl BundleTracker {
         }
         iterations += self.local_ba(self.config.local_iterations.1)?;
         self.graph.slide(self.config.window, self.config.max_edges, self.config.edge_radius);
+        if self.config.history_keyframes > 0 {
+            self.graph.forget_before(self.graph.len().saturating_sub(self.config.history_keyframes));
+        }
         self.keyframes_since_global += 1;
         if self.config.global_every > 0 && self.keyframes_since_global >= self.config.global_every {
             self.keyframes_since_global = 0;
@@ -896,7 +903,8 @@ impl BundleTracker {
             return Ok(0);
         }
         let span = self.global_span();
-        self.solve_range(self.graph.len().saturating_sub(span), iterations, with_prior, true)
+        let start = self.graph.len().saturating_sub(span).max(self.graph.history_start);
+        self.solve_range(start, iterations, with_prior, true)
     }
 
     /// Final global BA: spans of [`BundleConfig::global_window`] keyframes, oldest first, each
@@ -908,7 +916,7 @@ impl BundleTracker {
         }
         let span = self.global_span();
         let mut done = 0;
-        let mut start = 0;
+        let mut start = self.graph.history_start;
         loop {
             let end = (start + span).min(count);
             // Two anchors fix a monocular span's scale to its already-refined predecessor's.

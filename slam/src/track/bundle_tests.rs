@@ -63,7 +63,7 @@ fn monocular_static_sequence_is_tracked_up_to_scale() {
 fn a_bounded_global_window_sweeps_the_whole_graph() {
     // Spans of 3 keyframes: the periodic global BA covers only the newest three, and the final
     // one sweeps the graph in overlapping spans; accuracy must not suffer on a static scene.
-    let config = BundleConfig { global_window: 3, global_every: 2, ..config(true) };
+    let config = BundleConfig { global_window: 3, global_every: 2, history_keyframes: 0, ..config(true) };
     let (online, final_ate, keyframes) = run_with("static_xyz", 40, false, config);
     assert!(keyframes > 3, "{keyframes} keyframes: more than one span");
     assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
@@ -115,4 +115,14 @@ fn u_track_is_higher_on_moving_people_than_on_the_room() {
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
     assert!(!dynamic.is_empty() && !fixed.is_empty(), "people and room both in view");
     assert!(mean(&dynamic) > mean(&fixed) + 0.2, "u_track people {:.2}, room {:.2}", mean(&dynamic), mean(&fixed));
+}
+
+#[test]
+fn old_keyframes_keep_only_their_poses() {
+    // A short history: keyframes beyond it drop their depths and edges, and tracking (and every
+    // frame's pose) goes on.
+    let config = BundleConfig { window: 3, global_window: 3, global_every: 2, history_keyframes: 4, ..config(true) };
+    let (online, final_ate, keyframes) = run_with("static_xyz", 60, false, config);
+    assert!(keyframes > 6, "{keyframes} keyframes: some were forgotten");
+    assert!(online < 0.015 && final_ate < 0.015, "ATE online {online:.4} m, final {final_ate:.4} m");
 }

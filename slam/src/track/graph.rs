@@ -114,6 +114,9 @@ pub struct FrameGraph {
     pub retired: Vec<RetiredEdge>,
     /// Index of the oldest keyframe in the window.
     pub window_start: usize,
+    /// Keyframes before this one keep only their pose and timestamp (their depths, priors and
+    /// edges were dropped by [`Self::forget_before`]); global BA starts here.
+    pub history_start: usize,
 }
 
 impl FrameGraph {
@@ -183,6 +186,24 @@ impl FrameGraph {
             }
         }
         self.active = kept;
+    }
+
+    /// Drops the BA data of keyframes before `keyframe` (inverse depth, prior, confidence) and
+    /// every retired edge touching them: they keep their pose (for the trajectory) and nothing
+    /// else, so a long session's memory stops growing with its length.
+    pub fn forget_before(&mut self, keyframe: usize) {
+        let keyframe = keyframe.min(self.window_start);
+        if keyframe <= self.history_start {
+            return;
+        }
+        for node in &mut self.keyframes[self.history_start..keyframe] {
+            node.inverse_depth = Vec::new();
+            node.depth_prior = None;
+            node.confidence = None;
+        }
+        self.retired.retain(|e| e.source >= keyframe && e.target >= keyframe);
+        self.retired.shrink_to_fit();
+        self.history_start = keyframe;
     }
 
     /// Every edge, active and retired, for global BA.
