@@ -402,7 +402,7 @@ fn render_response(
     outputs: &[v1::RenderOutput],
     encoding: v1::ImageEncoding,
 ) -> Result<v1::RenderResponse, ServerError> {
-    use scout_slam::image::decode::{encode_png_gray8, encode_png_rgb, encode_png_u16};
+    use scout_slam::image::decode::{encode_png_rgb, encode_png_u16};
     let mut response = v1::RenderResponse { map_version, ..Default::default() };
     let (w, h) = (view.color.width, view.color.height);
     for output in outputs {
@@ -433,9 +433,7 @@ fn render_response(
                 response.u_map = if encoding == v1::ImageEncoding::Raw {
                     u.data.iter().flat_map(|v| v.to_le_bytes()).collect()
                 } else {
-                    let gray: Vec<u8> =
-                        u.data.iter().map(|v| (v * 255.0 / 4.0).round().clamp(0.0, 255.0) as u8).collect();
-                    encode_png_gray8(u.width, u.height, &gray)?
+                    scout_proto::convert::pixel_map(u, v1::MapEncoding::Png8)?.data
                 };
             }
             v1::RenderOutput::Unspecified => {}

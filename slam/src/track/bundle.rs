@@ -321,15 +321,9 @@ impl BundleTracker {
     pub fn keyframe_uncertainty_inputs(&self, index: usize) -> (Option<FeatureMap>, Option<ImageF32>) {
         let Some(keyframe) = self.graph.keyframes.get(index) else { return (None, None) };
         let confidence = match (&self.uncertainty, &keyframe.u_track) {
-            (Some(uncertainty), Some(u)) => Some(ImageF32 {
-                width: u.width,
-                height: u.height,
-                data: u
-                    .data
-                    .iter()
-                    .map(|&u| crate::uncertainty::confidence::confidence(u, &uncertainty.config().confidence))
-                    .collect(),
-            }),
+            (Some(uncertainty), Some(u)) => {
+                Some(crate::uncertainty::confidence::confidence_map(u, &uncertainty.config().confidence))
+            }
             _ => None,
         };
         (keyframe.patch_features.clone(), confidence)
