@@ -5,6 +5,10 @@
 //! exact masks, at patch resolution).
 //!
 //! `cargo run --release -p scout-slam --example bench_uncertainty -- [FRAMES] [PRESET...]`
+//!
+//! Diagnostics: `ERR_TRACE=1` prints every keyframe's mean `u_track` on static and dynamic cells
+//! and the aligned position error every `ERR_STEP` (10) frames beside the people's coverage;
+//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES` override the uncertainty settings.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -63,6 +67,25 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
                 latest_u.insert(k, (frame_index, u.clone()));
             }
         }
+        if let (Some(k), true) = (result.keyframe, std::env::var("ERR_TRACE").is_ok())
+            && let Some(u) = tracker.u_track(k)
+        {
+            let config = synth.config();
+            let fraction = dynamic_fraction(frame, config.width, config.height, u.width as usize, u.height as usize);
+            let (mut s, mut d) = ((0.0f32, 0usize), (0.0f32, 0usize));
+            for (&u, &f) in u.data.iter().zip(&fraction) {
+                let slot = if f > 0.5 { &mut d } else { &mut s };
+                slot.0 += u;
+                slot.1 += 1;
+            }
+            eprintln!(
+                "keyframe {k} at frame {i}: mean u static {:.2} ({} cells), dynamic {:.2} ({} cells)",
+                s.0 / s.1.max(1) as f32,
+                s.1,
+                d.0 / d.1.max(1) as f32,
+                d.1
+            );
+        }
         if let Some(k) = result.keyframe {
             if let Some(entry) = latest_u.get_mut(&k) {
                 entry.0 = i;
@@ -78,6 +101,21 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
         .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
         .collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
+    if std::env::var("ERR_TRACE").is_ok() {
+        // Per-frame position error after the alignment, beside how much of the view people cover.
+        let config = synth.config();
+        for (i, (estimate, truth)) in estimate
+            .iter()
+            .zip(&truth)
+            .enumerate()
+            .step_by(std::env::var("ERR_STEP").ok().and_then(|v| v.parse().ok()).unwrap_or(10))
+        {
+            let position = ate.alignment.transform_point(&estimate.world_from_camera.translation.vector.into());
+            let error_mm = (position.coords - truth.world_from_camera.translation.vector).norm() * 1e3;
+            let dynamic = dynamic_fraction(&frames[i], config.width, config.height, 1, 1)[0];
+            eprintln!("frame {i:3}: error {error_mm:6.1} mm, people cover {:3.0} %", dynamic * 100.0);
+        }
+    }
     let keyframe_frames: HashMap<usize, usize> =
         tracker.trajectory().iter().enumerate().filter_map(|(i, (_, _, k))| k.map(|k| (k, i))).collect();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
@@ -168,6 +206,9 @@ fn main() {
             }
             if let Some(steps) = env("BOOT_STEPS") {
                 u.bootstrap_steps = steps as u32;
+            }
+            if let Some(limit) = env("MAX_INCONSISTENT") {
+                u.max_inconsistent = (limit < 1.0).then_some(limit as f32);
             }
             if let Some(n) = env("TRAIN_SOURCES") {
                 u.train_sources = n as usize;

@@ -32,6 +32,10 @@ use crate::image::pyramid::{RgbdPyramid, clean_depth};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::uncertainty::tua::TuaInputs;
 
+/// The smallest mean confidence an edge is rescaled from (see `apply_confidence`): the code
+/// rule's floor is 0.01, so a view whose every pixel is at the floor keeps uniform weights.
+const MIN_MEAN_CONFIDENCE: f32 = 0.01;
+
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
 const REMEASURE_PX: f64 = 0.5;
@@ -692,10 +696,12 @@ impl BundleTracker {
     }
 
     /// Multiplies an outgoing edge's weights of keyframe `source` by its BA confidence,
-    /// rescaled so that its mean over the edge's measured pixels is 1 (at most ×10): the
-    /// confidence says which pixels to trust, not how much the whole edge counts. Without the
-    /// rescaling a view mostly covered by a moving object shrinks the whole system until the
-    /// solver's fixed damping freezes the pose.
+    /// rescaled so that its mean over the edge's measured pixels is 1 (at most
+    /// ×1/[`MIN_MEAN_CONFIDENCE`]): the confidence says which pixels to trust, not how much the
+    /// whole edge counts. Without the rescaling a view mostly covered by a moving object shrinks
+    /// the whole system until the solver's fixed damping freezes the pose; a cap of ×10 did
+    /// exactly that when a person filled 96 % of the view (dynamic_crowd: 300 mm → 7.9 mm ATE
+    /// with ×100).
     fn apply_confidence(&self, source: usize, weight: &mut [[f32; 2]]) {
         let Some(confidence) = self.graph.keyframes.get(source).and_then(|k| k.confidence.as_ref()) else {
             return;
@@ -708,7 +714,7 @@ impl BundleTracker {
         if count == 0 {
             return;
         }
-        let scale = 1.0 / (sum / count as f32).max(0.1);
+        let scale = 1.0 / (sum / count as f32).max(MIN_MEAN_CONFIDENCE);
         for (w, c) in weight.iter_mut().zip(confidence) {
             let c = c * scale;
             *w = [w[0] * c, w[1] * c];
@@ -764,6 +770,25 @@ impl BundleTracker {
             match uncertainty.u_track_and_confidence(patch, &self.grid) {
                 Ok((u, w)) => {
                     let keyframe = &mut self.graph.keyframes[k];
+                    keyframe.u_track = Some(u);
+                    keyframe.confidence = Some(w);
+                }
+                Err(error) => tracing::warn!(%error, "u_track failed"),
+            }
+        }
+    }
+
+    /// Recomputes `u_track` and the BA confidence of keyframes `from..` with the current
+    /// networks. A keyframe's confidence is otherwise frozen once it leaves the newest
+    /// training sources, at whatever the networks knew then: the first keyframes of a session
+    /// were weighted by networks that had seen one or two windows. The final optimisation
+    /// refreshes them all, so every keyframe is weighted by the best estimate of what moves.
+    fn refresh_confidences(&mut self, from: usize) {
+        let Some(uncertainty) = &self.uncertainty else { return };
+        for keyframe in &mut self.graph.keyframes[from..] {
+            let Some(patch) = &keyframe.patch_features else { continue };
+            match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((u, w)) => {
                     keyframe.u_track = Some(u);
                     keyframe.confidence = Some(w);
                 }
@@ -1012,6 +1037,7 @@ impl BundleTracker {
     /// The final optimisation at session close: global BA with, then without, the depth prior.
     pub fn finish(&mut self) -> Result<(), EngineError> {
         let (with, without) = self.config.final_iterations;
+        self.refresh_confidences(self.graph.history_start);
         self.sweep_ba(with, true)?;
         self.sweep_ba(without, !self.config.final_without_prior)?;
         Ok(())

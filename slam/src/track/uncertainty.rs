@@ -22,6 +22,9 @@ use crate::uncertainty::mlp::Mlp;
 use crate::uncertainty::tua::{TrackingAdapter, TuaConfig, TuaInputs, TuaReport};
 use crate::uncertainty::upsample::Resample;
 
+/// MFC above which a cell's features disagree across an edge (cosine below 0.5).
+const INCONSISTENT_MFC: f32 = 0.5;
+
 /// Settings of the tracker's uncertainty.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackUncertaintyConfig {
@@ -42,6 +45,14 @@ pub struct TrackUncertaintyConfig {
     pub train_sources: usize,
     /// Seed of MUNet's initial weights.
     pub munet_seed: u64,
+    /// Skip a training call when more than this fraction of the window's valid (edge, cell)
+    /// pairs is inconsistent (MFC > 0.5): the networks learn from the current pose estimate,
+    /// and a window where most of the view disagrees is one where that estimate is unreliable
+    /// (a person filling the view); training on it teaches the networks to trust the mover.
+    /// Off by default: at 0.4 it turned dynamic_crowd's 300 mm failure into 38 mm, but it also
+    /// froze training on dynamic_walk (10.1 → 22.7 mm), and the rescaling floor
+    /// (`MIN_MEAN_CONFIDENCE` in the bundle tracker) alone fixes dynamic_crowd (8.7 mm).
+    pub max_inconsistent: Option<f32>,
 }
 
 impl Default for TrackUncertaintyConfig {
@@ -53,6 +64,7 @@ impl Default for TrackUncertaintyConfig {
             bootstrap_steps: 2,
             train_sources: 4,
             munet_seed: 0x5C07_0000_0000_0001,
+            max_inconsistent: None,
         }
     }
 }
@@ -72,6 +84,9 @@ pub struct TrainReport {
     pub tua: TuaReport,
     /// MUNet's bootstrap loss before its first step, when it ran.
     pub bootstrap_loss: Option<f64>,
+    /// The window failed the consistency gate ([`TrackUncertaintyConfig::max_inconsistent`]):
+    /// nothing was trained.
+    pub skipped: bool,
 }
 
 impl TrackUncertainty {
@@ -113,6 +128,12 @@ impl TrackUncertainty {
     /// step on a fresh MUNet snapshot.
     pub fn train(&mut self, inputs: &TuaInputs<'_>) -> Result<TrainReport, EngineError> {
         let mut bootstrap_loss = None;
+        if let Some(limit) = self.config.max_inconsistent
+            && inconsistent_fraction(&self.adapter.edge_errors(inputs)?) > f64::from(limit)
+        {
+            let tua = TuaReport { loss: 0.0, sources: 0, valid_cells: 0, steps: self.adapter.steps() };
+            return Ok(TrainReport { tua, bootstrap_loss: None, skipped: true });
+        }
         if let Some(optimizer) = &mut self.bootstrap {
             let edges = self.adapter.edge_errors(inputs)?;
             for step in 0..self.config.bootstrap_steps {
@@ -129,7 +150,7 @@ impl TrackUncertainty {
             }
         }
         let tua = self.adapter.train_step(&self.munet, inputs)?;
-        Ok(TrainReport { tua, bootstrap_loss })
+        Ok(TrainReport { tua, bootstrap_loss, skipped: false })
     }
 
     /// `u_track` of a keyframe at patch resolution.
@@ -184,7 +205,36 @@ fn munet_nll_gradient(
     Ok((loss, valid, gradient))
 }
 
+/// The fraction of valid (edge, cell) pairs whose MFC says the features disagree.
+fn inconsistent_fraction(edges: &[MfcEdge]) -> f64 {
+    let (mut bad, mut valid) = (0usize, 0usize);
+    for edge in edges {
+        for (&error, &ok) in edge.error.iter().zip(&edge.valid) {
+            valid += usize::from(ok);
+            bad += usize::from(ok && error > INCONSISTENT_MFC);
+        }
+    }
+    bad as f64 / valid.max(1) as f64
+}
+
 /// Whether a keyframe can take part in uncertainty training (it has both feature maps).
 pub(super) fn has_features(keyframe: &KeyframeNode) -> bool {
     keyframe.features.is_some() && keyframe.patch_features.is_some()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_inconsistent_fraction_counts_valid_pairs_only() {
+        let edge = |error: Vec<f32>, valid: Vec<bool>| MfcEdge { source: 0, target: 1, error, valid };
+        let edges = [
+            edge(vec![0.9, 0.1, 1.0, 0.6], vec![true, true, false, true]),
+            edge(vec![0.2, 0.5, 0.0, 0.0], vec![true, true, false, false]),
+        ];
+        // Valid: 0.9, 0.1, 0.6, 0.2, 0.5; above 0.5: 0.9 and 0.6 (0.5 itself is not).
+        assert!((inconsistent_fraction(&edges) - 0.4).abs() < 1e-12);
+        assert_eq!(inconsistent_fraction(&[]), 0.0);
+    }
 }
