@@ -5,12 +5,20 @@
 //! measured job cost, so a session with expensive frames cannot starve a cheap one. At most
 //! `max_concurrent` jobs run at once, each on a dedicated engine worker thread: async code
 //! never runs engine work itself, it awaits the job's result.
+//!
+//! Threads the engine owns (a session's mapping thread) do their work on their own thread but
+//! still through the scheduler: [`Scheduler::grant`] queues a job whose run is a slot handed to
+//! that thread, held until it drops the permit, and [`Scheduler::run_blocking`] wraps that for
+//! a closure. The slot counts against `max_concurrent` and is charged to the session like any
+//! job, so a mapping iteration never runs while tracking or a render waits.
 
 use std::collections::{HashMap, VecDeque};
 use std::panic::AssertUnwindSafe;
+use std::sync::mpsc::sync_channel;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use scout_slam::compute::{ComputeGate, GateClosed, Grant, Permit};
 use thiserror::Error;
 use tokio::sync::oneshot;
 
@@ -78,6 +86,7 @@ struct State {
     classes: [ClassQueue; 3],
     shutting_down: bool,
     running: usize,
+    completed: [u64; 3],
 }
 
 struct Inner {
@@ -100,6 +109,8 @@ pub struct SchedulerSnapshot {
     pub waiting: [usize; 3],
     /// Jobs running now.
     pub running: usize,
+    /// Jobs finished since start, per class, in [`Priority::ALL`] order.
+    pub completed: [u64; 3],
 }
 
 const COST_SMOOTHING: f64 = 0.3;
@@ -108,7 +119,12 @@ impl Scheduler {
     /// Starts `max_concurrent` worker threads.
     pub fn new(max_concurrent: usize, quantum_ms: f64, metrics: Metrics) -> std::io::Result<Self> {
         let inner = Arc::new(Inner {
-            state: Mutex::new(State { classes: Default::default(), shutting_down: false, running: 0 }),
+            state: Mutex::new(State {
+                classes: Default::default(),
+                shutting_down: false,
+                running: 0,
+                completed: [0; 3],
+            }),
             wake: Condvar::new(),
             quantum_ms,
             metrics,
@@ -141,6 +157,53 @@ impl Scheduler {
         });
         self.submit(priority, session, task)?;
         result.await.map_err(|_| SchedulerError::ShuttingDown)?
+    }
+
+    /// Queues a slot for work that runs on the caller's own thread: when its turn comes, a
+    /// worker hands `grant` a [`Permit`] and stays occupied (and charged to `session`) until the
+    /// permit is dropped. A scheduler that is shutting down gives [`GateClosed`].
+    pub fn grant(&self, priority: Priority, session: &str, grant: Grant) {
+        let slot = Arc::new(Mutex::new(Some(grant)));
+        let in_task = Arc::clone(&slot);
+        let task: Task = Box::new(move || {
+            let Some(grant) = in_task.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take() else {
+                return;
+            };
+            let (release, released) = sync_channel::<()>(1);
+            grant.give(Ok(Permit::releasing(release)));
+            // Returns when the holder drops the permit (the sender), which ends the job.
+            let _ = released.recv();
+        });
+        if self.submit(priority, session, task).is_err() {
+            // Refused: the grant (still in the slot) learns it now. A task dropped unrun at
+            // shutdown drops its grant, which reports the same.
+            let grant = slot.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take();
+            if let Some(grant) = grant {
+                grant.give(Err(GateClosed));
+            }
+        }
+    }
+
+    /// Runs `job` on the calling (non-async, non-worker) thread once the scheduler grants it a
+    /// slot of `priority` for `session`, and returns its result. Must not be called from inside
+    /// a scheduler job: that job's slot would wait for another.
+    pub fn run_blocking<T>(
+        &self,
+        priority: Priority,
+        session: &str,
+        job: impl FnOnce() -> T,
+    ) -> Result<T, SchedulerError> {
+        let (deliver, delivered) = sync_channel(1);
+        self.grant(
+            priority,
+            session,
+            Grant::new(move |outcome| {
+                let _ = deliver.send(outcome);
+            }),
+        );
+        let _permit =
+            delivered.recv().map_err(|_| SchedulerError::ShuttingDown)?.map_err(|_| SchedulerError::ShuttingDown)?;
+        Ok(job())
     }
 
     fn submit(&self, priority: Priority, session: &str, task: Task) -> Result<(), SchedulerError> {
@@ -182,6 +245,7 @@ impl Scheduler {
         SchedulerSnapshot {
             waiting: [state.classes[0].waiting, state.classes[1].waiting, state.classes[2].waiting],
             running: state.running,
+            completed: state.completed,
         }
     }
 
@@ -201,6 +265,27 @@ impl Scheduler {
 
     fn lock(&self) -> MutexGuard<'_, State> {
         lock(&self.inner.state)
+    }
+}
+
+/// The compute gate of one session's engine-owned thread (its mapper): every unit of work is a
+/// slot of class `priority` charged to the session.
+pub struct SessionGate {
+    scheduler: Scheduler,
+    session: String,
+    priority: Priority,
+}
+
+impl SessionGate {
+    /// A gate whose units are `priority` slots of `session` on `scheduler`.
+    pub fn new(scheduler: Scheduler, session: String, priority: Priority) -> Self {
+        Self { scheduler, session, priority }
+    }
+}
+
+impl ComputeGate for SessionGate {
+    fn request(&self, grant: Grant) {
+        self.scheduler.grant(self.priority, &self.session, grant);
     }
 }
 
@@ -274,6 +359,7 @@ fn worker(inner: &Inner) {
             .inc_by(u64::try_from(elapsed.as_micros()).unwrap_or(u64::MAX));
         let mut state = lock(&inner.state);
         state.running -= 1;
+        state.completed[priority as usize] += 1;
         if let Some(queue) = state.classes[priority as usize].sessions.get_mut(&session) {
             let measured_ms = duration_ms(elapsed).max(0.01);
             queue.cost_ms = (1.0 - COST_SMOOTHING) * queue.cost_ms + COST_SMOOTHING * measured_ms;
@@ -410,7 +496,67 @@ mod tests {
         while s.snapshot().running > 0 {
             tokio::task::yield_now().await;
         }
-        assert_eq!(s.snapshot(), SchedulerSnapshot { waiting: [0, 0, 0], running: 0 });
+        assert_eq!(s.snapshot(), SchedulerSnapshot { waiting: [0, 0, 0], running: 0, completed: [128, 0, 0] });
+    }
+
+    fn push_label(order: &Arc<Mutex<Vec<String>>>, label: &str) -> Task {
+        let (order, label) = (Arc::clone(order), label.to_string());
+        Box::new(move || order.lock().unwrap().push(label))
+    }
+
+    #[test]
+    fn map_slots_yield_to_track_and_render_jobs_queued_meanwhile() {
+        // A mapping thread does three units through `run_blocking` on the only worker; while its
+        // first unit runs, a track and a render job arrive. They run before its second unit.
+        let s = scheduler(1);
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let (in_unit, unit_started) = std::sync::mpsc::sync_channel::<()>(1);
+        let (go, proceed) = std::sync::mpsc::sync_channel::<()>(1);
+        let mapper = {
+            let (s, order) = (s.clone(), Arc::clone(&order));
+            std::thread::spawn(move || {
+                for unit in 0..3 {
+                    s.run_blocking(Priority::Map, "mapper", || {
+                        order.lock().unwrap().push(format!("map{unit}"));
+                        if unit == 0 {
+                            in_unit.send(()).unwrap();
+                            proceed.recv().unwrap();
+                        }
+                    })
+                    .unwrap();
+                }
+            })
+        };
+        unit_started.recv().unwrap();
+        s.submit(Priority::Render, "viewer", push_label(&order, "render")).unwrap();
+        s.submit(Priority::Track, "camera", push_label(&order, "track")).unwrap();
+        assert_eq!(s.snapshot().waiting, [1, 1, 0]);
+        assert_eq!(s.snapshot().running, 1, "the map unit holds the worker");
+        go.send(()).unwrap();
+        mapper.join().unwrap();
+        while s.snapshot().running > 0 {
+            std::thread::yield_now();
+        }
+        assert_eq!(*order.lock().unwrap(), ["map0", "track", "render", "map1", "map2"]);
+        assert_eq!(s.snapshot().completed, [1, 1, 3]);
+        s.shutdown();
+    }
+
+    #[test]
+    fn a_slot_waiting_at_shutdown_is_refused_not_lost() {
+        let s = scheduler(1);
+        let release = block_worker(&s);
+        let waiter = {
+            let s = s.clone();
+            std::thread::spawn(move || s.run_blocking(Priority::Map, "mapper", || 1))
+        };
+        while s.snapshot().waiting[2] == 0 {
+            std::thread::yield_now();
+        }
+        s.shutdown();
+        assert_eq!(waiter.join().unwrap(), Err(SchedulerError::ShuttingDown));
+        release.send(()).unwrap();
+        assert_eq!(s.run_blocking(Priority::Map, "mapper", || 1), Err(SchedulerError::ShuttingDown));
     }
 
     #[tokio::test]

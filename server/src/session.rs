@@ -20,7 +20,7 @@ use tracing::Instrument;
 
 use crate::error::ServerError;
 use crate::metrics::Metrics;
-use crate::scheduler::{Priority, Scheduler};
+use crate::scheduler::{Priority, Scheduler, SessionGate};
 
 /// What a session was created with.
 #[derive(Debug, Clone)]
@@ -166,7 +166,9 @@ impl SessionHandle {
         spec: SessionSpec,
         context: ActorContext,
     ) -> Result<Self, ServerError> {
-        let pipeline = Pipeline::new(spec.camera, spec.pipeline.clone())?;
+        // The mapping thread's units of work are map-class scheduler slots of this session.
+        let gate = Arc::new(SessionGate::new(context.scheduler.clone(), id.clone(), Priority::Map));
+        let pipeline = Pipeline::with_gate(spec.camera, spec.pipeline.clone(), gate)?;
         let now = unix_ms();
         let info = SessionInfo {
             id: id.clone(),
@@ -358,8 +360,9 @@ impl Actor {
         (self.context.on_exit)(&self.handle.id);
     }
 
-    /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory.
-    /// A failure is logged and the session still closes with the poses it had.
+    /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory,
+    /// then the map's final refinement. A failure is logged and the session still closes with
+    /// the poses it had.
     async fn final_optimisation(&mut self) {
         let pipeline = Arc::clone(&self.pipeline);
         let outcome = self
@@ -367,13 +370,31 @@ impl Actor {
             .scheduler
             .run(Priority::Map, &self.handle.id, move || {
                 let mut pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-                pipeline.finish().map(|()| pipeline.trajectory())
+                pipeline.finish_tracking().map(|()| (pipeline.trajectory(), pipeline.final_refine_iterations()))
             })
             .await;
-        match outcome {
-            Ok(Ok(trajectory)) => lock(&self.handle.shared).trajectory = trajectory,
-            Ok(Err(error)) => tracing::warn!(%error, "final optimisation failed; keeping the online poses"),
-            Err(error) => tracing::warn!(%error, "final optimisation did not run"),
+        let iterations = match outcome {
+            Ok(Ok((trajectory, iterations))) => {
+                lock(&self.handle.shared).trajectory = trajectory;
+                iterations
+            }
+            Ok(Err(error)) => {
+                tracing::warn!(%error, "final optimisation failed; keeping the online poses");
+                return;
+            }
+            Err(error) => {
+                tracing::warn!(%error, "final optimisation did not run");
+                return;
+            }
+        };
+        // The refinement's units are scheduler slots of their own, so it is awaited here, not
+        // from inside a job (which would hold a slot while they wait for one).
+        if let Some(map) = self.handle.map.clone() {
+            match tokio::task::spawn_blocking(move || map.refine(iterations)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(error)) => tracing::warn!(%error, "final map refinement failed"),
+                Err(error) => tracing::warn!(%error, "final map refinement did not run"),
+            }
         }
     }
 

@@ -9,6 +9,7 @@
 //! and maps camera coordinates to world coordinates; units in names (`depth_m`, `latency_ms`);
 //! images are row-major with pixel centres at integer coordinates, (0, 0) top-left.
 
+pub mod compute;
 pub mod error;
 pub mod eval;
 pub mod features;

@@ -14,12 +14,13 @@ use std::time::Instant;
 use nalgebra::Isometry3;
 
 use crate::EngineError;
+use crate::compute::{SharedGate, inline_gate};
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
 use crate::gpu::{GpuContext, GpuRasterizer, Rasterizer};
 use crate::image::{DepthImage, ImageF32, RgbImage};
-use crate::map::worker::{MapHandle, MapWorker};
+use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
@@ -176,8 +177,14 @@ pub struct Pipeline {
 
 impl Pipeline {
     /// A pipeline for frames from `camera`; validates the camera and the config. Lens distortion
-    /// on the camera is not applied: frames must already be undistorted.
+    /// on the camera is not applied: frames must already be undistorted. Mapping work runs as
+    /// it comes (the inline gate).
     pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
+        Self::with_gate(camera, config, inline_gate())
+    }
+
+    /// [`Self::new`] whose mapping thread runs each unit of work under a permit of `gate`.
+    pub fn with_gate(camera: PinholeCamera, config: PipelineConfig, gate: SharedGate) -> Result<Self, EngineError> {
         camera.validate()?;
         let odometry = DirectOdometry::new(config.odometry.clone())?;
         let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
@@ -230,7 +237,8 @@ impl Pipeline {
             wait_for_mapper = settings.wait_for_mapper;
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
-            mapper = Some(MapWorker::spawn(Mapper::new(map_camera, map_config, rasterizer)?, settings.inbox)?);
+            let mapper_state = Mapper::new(map_camera, map_config, rasterizer)?;
+            mapper = Some(MapWorker::spawn_gated(mapper_state, settings.inbox, gate, DEFAULT_UNIT_ITERATIONS)?);
         }
         Ok(Self {
             camera,
@@ -399,16 +407,30 @@ impl Pipeline {
     /// map follows the final poses and runs its final refinement. Call once when the session
     /// ends; later frames are still accepted.
     pub fn finish(&mut self) -> Result<(), EngineError> {
-        if let Some(bundle) = self.bundle.as_mut() {
-            bundle.finish()?;
-        }
+        self.finish_tracking()?;
         if let Some(handle) = self.map_handle() {
-            if let Some(bundle) = &self.bundle {
-                handle.update_poses(bundle.keyframe_poses(true));
-            }
             handle.refine(self.final_refine_iterations)?;
         }
         Ok(())
+    }
+
+    /// The first half of [`Self::finish`]: the tracker's final optimisation, and the map told
+    /// the final poses. The second half is [`MapHandle::refine`] with
+    /// [`Self::final_refine_iterations`], which a host with a compute gate must wait for outside
+    /// its own jobs (the refinement's units need permits of their own).
+    pub fn finish_tracking(&mut self) -> Result<(), EngineError> {
+        if let Some(bundle) = self.bundle.as_mut() {
+            bundle.finish()?;
+        }
+        if let (Some(handle), Some(bundle)) = (self.map_handle(), &self.bundle) {
+            handle.update_poses(bundle.keyframe_poses(true));
+        }
+        Ok(())
+    }
+
+    /// Iterations of the map's final refinement at close.
+    pub fn final_refine_iterations(&self) -> usize {
+        self.final_refine_iterations
     }
 
     /// The mapping thread's handle (renders, export, status), when the session maps.

@@ -145,6 +145,31 @@ pub struct KeyframeReport {
     pub elapsed_ms: f64,
 }
 
+/// Mapping iterations still to run: a keyframe's ([`Mapper::begin_keyframe`]) or the final
+/// refinement's ([`Mapper::begin_refine`]). The mapping thread runs them a few at a time
+/// ([`Mapper::run_iterations`]) so renders and other sessions' work interleave, then
+/// [`Mapper::complete`]s the job.
+#[derive(Debug)]
+pub struct IterationJob {
+    kind: JobKind,
+    total: usize,
+    done: usize,
+    start: Instant,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum JobKind {
+    Keyframe { slot: usize, new_gaussians: usize },
+    Refine { active: bool },
+}
+
+impl IterationJob {
+    /// Iterations not run yet.
+    pub fn remaining(&self) -> usize {
+        self.total - self.done
+    }
+}
+
 /// The map of one session: Gaussians, keyframes, MUNet, and the rasteriser they are rendered with.
 #[derive(Debug)]
 pub struct Mapper {
@@ -273,7 +298,18 @@ impl Mapper {
 
     /// Adds a keyframe: new Gaussians from its depth (anchored to it), then its iterations
     /// (none while the warm-up collects keyframes; the initial optimisation once it has them).
+    /// The same as [`Self::begin_keyframe`], [`Self::run_iterations`] to the end and
+    /// [`Self::complete`], which let a caller run the iterations in chunks.
     pub fn add_keyframe(&mut self, data: KeyframeData) -> Result<KeyframeReport, EngineError> {
+        let mut job = self.begin_keyframe(data)?;
+        self.run_iterations(&mut job, usize::MAX)?;
+        let report = self.complete(job);
+        Ok(report.unwrap_or_default())
+    }
+
+    /// The first step of [`Self::add_keyframe`]: validates and inserts the keyframe and
+    /// initialises its Gaussians; returns the job of its iterations (none during the warm-up).
+    pub fn begin_keyframe(&mut self, data: KeyframeData) -> Result<IterationJob, EngineError> {
         let start = Instant::now();
         if self.keyframes.iter().any(|k| k.index == data.index) {
             return Err(EngineError::InvalidInput(format!("keyframe {} was already added", data.index)));
@@ -294,24 +330,63 @@ impl Mapper {
         } else {
             0
         };
-        for _ in 0..iterations {
-            let slot = self.draw_keyframe();
-            self.iterate(slot)?;
+        Ok(IterationJob { kind: JobKind::Keyframe { slot, new_gaussians }, total: iterations, done: 0, start })
+    }
+
+    /// The first step of [`Self::refine`]: the job of `iterations` final-refinement iterations
+    /// (empty without keyframes).
+    pub fn begin_refine(&mut self, iterations: usize) -> IterationJob {
+        let start = Instant::now();
+        if self.keyframes.is_empty() || iterations == 0 {
+            return IterationJob { kind: JobKind::Refine { active: false }, total: 0, done: 0, start };
         }
-        self.version += 1;
-        let elapsed_ms = ms_since(start);
-        self.stats.keyframes += 1;
-        self.stats.keyframe_ms_total += elapsed_ms;
-        self.stats.last_keyframe_ms = elapsed_ms;
-        tracing::debug!(
-            keyframe = self.keyframes[slot].index,
-            new_gaussians,
-            iterations,
-            gaussians = self.store.len(),
-            elapsed_ms,
-            "mapper keyframe"
-        );
-        Ok(KeyframeReport { new_gaussians, iterations, elapsed_ms })
+        self.initialised = true;
+        IterationJob { kind: JobKind::Refine { active: true }, total: iterations, done: 0, start }
+    }
+
+    /// Runs up to `max` of `job`'s remaining iterations; returns how many ran.
+    pub fn run_iterations(&mut self, job: &mut IterationJob, max: usize) -> Result<usize, EngineError> {
+        let count = job.remaining().min(max);
+        for _ in 0..count {
+            let slot = match job.kind {
+                JobKind::Keyframe { .. } => self.draw_keyframe(),
+                JobKind::Refine { .. } => (self.rng.next_u64() % self.keyframes.len() as u64) as usize,
+            };
+            self.iterate(slot)?;
+            job.done += 1;
+        }
+        Ok(count)
+    }
+
+    /// Completes `job` (whether or not every iteration ran): bumps the map version and records
+    /// the timings; a keyframe's job returns its report.
+    pub fn complete(&mut self, job: IterationJob) -> Option<KeyframeReport> {
+        let elapsed_ms = ms_since(job.start);
+        match job.kind {
+            JobKind::Keyframe { slot, new_gaussians } => {
+                self.version += 1;
+                self.stats.keyframes += 1;
+                self.stats.keyframe_ms_total += elapsed_ms;
+                self.stats.last_keyframe_ms = elapsed_ms;
+                let iterations = job.done;
+                tracing::debug!(
+                    keyframe = self.keyframes[slot].index,
+                    new_gaussians,
+                    iterations,
+                    gaussians = self.store.len(),
+                    elapsed_ms,
+                    "mapper keyframe"
+                );
+                Some(KeyframeReport { new_gaussians, iterations, elapsed_ms })
+            }
+            JobKind::Refine { active } => {
+                if active {
+                    self.version += 1;
+                    self.stats.refine_ms_total += elapsed_ms;
+                }
+                None
+            }
+        }
     }
 
     /// New Gaussians from keyframe `slot`'s depth, or from the rendered depth without one.
@@ -586,19 +661,12 @@ impl Mapper {
     }
 
     /// The final refinement: `iterations` iterations on keyframes drawn uniformly from all of
-    /// them (densification stays on schedule). Completes a warm-up that never filled.
+    /// them (densification stays on schedule). Completes a warm-up that never filled. The same
+    /// as [`Self::begin_refine`], [`Self::run_iterations`] to the end and [`Self::complete`].
     pub fn refine(&mut self, iterations: usize) -> Result<(), EngineError> {
-        if self.keyframes.is_empty() || iterations == 0 {
-            return Ok(());
-        }
-        let start = Instant::now();
-        self.initialised = true;
-        for _ in 0..iterations {
-            let slot = (self.rng.next_u64() % self.keyframes.len() as u64) as usize;
-            self.iterate(slot)?;
-        }
-        self.version += 1;
-        self.stats.refine_ms_total += ms_since(start);
+        let mut job = self.begin_refine(iterations);
+        self.run_iterations(&mut job, usize::MAX)?;
+        self.complete(job);
         Ok(())
     }
 

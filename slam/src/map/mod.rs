@@ -21,6 +21,8 @@
 //! - `densify`: prune, clone, split.
 //! - `uncertainty`: MUNet's online training from the render residuals.
 //! - `mapper`: the [`Mapper`] itself.
+//! - `mailbox`: the mapping thread's inbox (ordered and urgent lanes, the compute grant).
+//! - [`worker`]: the mapping thread, one unit of work per compute permit.
 //! - [`ply`]: the 3DGS PLY export.
 //! - [`checkpoint`]: the binary checkpoint format.
 
@@ -31,6 +33,7 @@ mod dssim;
 mod init;
 mod keyframe;
 mod loss;
+mod mailbox;
 mod mapper;
 mod optim;
 pub mod ply;
@@ -46,7 +49,9 @@ pub use densify::DensifyOutcome;
 pub(crate) use dssim::{blur as dssim_blur, gaussian_taps as dssim_taps};
 pub use keyframe::KeyframeData;
 pub use loss::Exposure;
-pub use mapper::{DensifyOutcomeTotals, KeyframeReport, Mapper, MapperStats, RENDER_DEPTH_MIN_ALPHA, RenderedView};
+pub use mapper::{
+    DensifyOutcomeTotals, IterationJob, KeyframeReport, Mapper, MapperStats, RENDER_DEPTH_MIN_ALPHA, RenderedView,
+};
 
 impl Mapper {
     /// Writes the map's Gaussians to `out` as a 3DGS PLY file (see [`ply`]); returns the bytes

@@ -1,20 +1,31 @@
 //! The session's mapper on its own thread: the tracker hands it keyframes and pose updates by
-//! message and never waits for its iterations; renders, exports and the final refinement are
-//! requests answered in order between keyframes.
+//! message and never waits for its iterations; the final refinement is a request answered in
+//! order; renders and exports are answered between units of work, never behind a whole keyframe.
 //!
-//! The inbox is a bounded channel. Pose updates are superseded by the next one, so a full inbox
-//! drops them; a keyframe either waits for room (offline runs, where every keyframe should be
-//! mapped) or is left out of the map with a warning (live sessions, where the tracker must not
-//! stall behind the mapper), as [`MapWorker::submit_keyframe`]'s caller chooses.
+//! Every unit of work (a keyframe's initialisation, [`DEFAULT_UNIT_ITERATIONS`] mapping
+//! iterations, one pose-update deformation) runs only while the thread holds a permit of its
+//! [`crate::compute::ComputeGate`]: the server's gate is its compute scheduler (map class, below tracking and
+//! renders), the default [`crate::compute::InlineGate`] grants at once. While it waits for a
+//! permit the thread keeps serving renders. Renders and exports run without a permit of their
+//! own: their requester (a render-class scheduler job) holds one while it waits for the answer.
+//! For the same reason nobody may wait for an *ordered* message (the final refinement) from
+//! inside a scheduler job: its units need permits of their own.
+//!
+//! The inbox is bounded ([`super::mailbox`]). Pose updates are superseded by the next one, so a
+//! full inbox drops them; a keyframe either waits for room (offline runs, where every keyframe
+//! should be mapped) or is left out of the map with a warning (live sessions, where the tracker
+//! must not stall behind the mapper), as [`MapHandle::submit_keyframe`]'s caller chooses.
 
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{SyncSender, sync_channel};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 
 use nalgebra::Isometry3;
 
-use super::{KeyframeData, Mapper, MapperStats, RenderedView};
+use super::mailbox::{Lane, Mailbox, TrySendError, Wake};
+use super::{IterationJob, KeyframeData, Mapper, MapperStats, RenderedView};
 use crate::EngineError;
+use crate::compute::{Grant, Permit, SharedGate, inline_gate};
 use crate::geom::PinholeCamera;
 use crate::uncertainty::mlp::Mlp;
 
@@ -64,10 +75,18 @@ enum Command {
     Stop,
 }
 
+/// Mapping iterations per unit of work between two permits. With the `cpu` preset at 80×60 an
+/// iteration takes about 3–4 ms on one core, so a unit is ~15 ms: a render waits at most that
+/// long for the mapper, and a scheduler quantum (20 ms) covers a unit.
+pub const DEFAULT_UNIT_ITERATIONS: usize = 4;
+
+/// Requests (renders, exports) that may wait for the thread at once; more wait for room.
+const URGENT_CAPACITY: usize = 8;
+
 /// A cloneable handle to a session's mapping thread.
 #[derive(Clone)]
 pub struct MapHandle {
-    sender: SyncSender<Command>,
+    mailbox: Arc<Mailbox<Command>>,
     status: Arc<Mutex<MapStatus>>,
 }
 
@@ -82,20 +101,41 @@ fn stopped() -> EngineError {
 }
 
 impl MapWorker {
-    /// Starts the thread with an inbox of `capacity` messages.
+    /// Starts the thread with an inbox of `capacity` messages; every unit runs at once (the
+    /// inline gate).
     pub fn spawn(mapper: Mapper, capacity: usize) -> Result<Self, EngineError> {
-        let (sender, receiver) = sync_channel(capacity.max(1));
+        Self::spawn_gated(mapper, capacity, inline_gate(), DEFAULT_UNIT_ITERATIONS)
+    }
+
+    /// Starts the thread with an inbox of `capacity` messages; each unit of work (at most
+    /// `unit_iterations` iterations) waits for a permit of `gate`.
+    pub fn spawn_gated(
+        mapper: Mapper,
+        capacity: usize,
+        gate: SharedGate,
+        unit_iterations: usize,
+    ) -> Result<Self, EngineError> {
+        let mailbox = Arc::new(Mailbox::new(capacity, URGENT_CAPACITY));
         let status = Arc::new(Mutex::new(MapStatus { backend: mapper.backend_name(), ..MapStatus::default() }));
-        let shared = Arc::clone(&status);
+        let mut runner = Runner {
+            mapper,
+            mailbox: Arc::clone(&mailbox),
+            status: Arc::clone(&status),
+            gate,
+            unit_iterations: unit_iterations.max(1),
+            munet_version: u64::MAX,
+        };
         let span = tracing::Span::current();
         let thread = std::thread::Builder::new()
             .name("scout-mapper".into())
             .spawn(move || {
                 let _entered = span.enter();
-                run(mapper, &receiver, &shared);
+                // Closed even if the thread panics, so no requester waits forever.
+                let _close = CloseOnExit(Arc::clone(&runner.mailbox));
+                runner.run();
             })
             .map_err(|e| EngineError::Numerical(format!("cannot start the mapping thread: {e}")))?;
-        Ok(Self { handle: Some(MapHandle { sender, status }), thread: Some(thread) })
+        Ok(Self { handle: Some(MapHandle { mailbox, status }), thread: Some(thread) })
     }
 
     /// A handle for requests from other threads.
@@ -107,8 +147,8 @@ impl MapWorker {
 impl Drop for MapWorker {
     fn drop(&mut self) {
         if let Some(handle) = self.handle.take() {
-            // Handles cloned to other owners keep the channel open: stop explicitly.
-            let _ = handle.sender.send(Command::Stop);
+            // Handles cloned to other owners keep the inbox open: stop explicitly.
+            let _ = handle.mailbox.send(Command::Stop, Lane::Ordered);
         }
         if let Some(thread) = self.thread.take()
             && thread.join().is_err()
@@ -125,9 +165,9 @@ impl MapHandle {
     pub fn submit_keyframe(&self, data: KeyframeData, wait: bool) -> Result<bool, EngineError> {
         let command = Command::Keyframe(Box::new(data));
         if wait {
-            return self.sender.send(command).map(|()| true).map_err(|_| stopped());
+            return self.mailbox.send(command, Lane::Ordered).map(|()| true).map_err(|_| stopped());
         }
-        match self.sender.try_send(command) {
+        match self.mailbox.try_send(command, Lane::Ordered) {
             Ok(()) => Ok(true),
             Err(TrySendError::Full(_)) => {
                 let mut status = self.status.lock().unwrap_or_else(PoisonError::into_inner);
@@ -135,7 +175,7 @@ impl MapHandle {
                 tracing::warn!(dropped = status.dropped_keyframes, "mapper behind: keyframe left out of the map");
                 Ok(false)
             }
-            Err(TrySendError::Disconnected(_)) => Err(stopped()),
+            Err(TrySendError::Closed(_)) => Err(stopped()),
         }
     }
 
@@ -145,39 +185,40 @@ impl MapHandle {
         if poses.is_empty() {
             return;
         }
-        if let Err(TrySendError::Disconnected(_)) = self.sender.try_send(Command::Poses(poses)) {
+        if let Err(TrySendError::Closed(_)) = self.mailbox.try_send(Command::Poses(poses), Lane::Ordered) {
             tracing::warn!("pose update for a stopped mapping thread");
         }
     }
 
-    fn request<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, EngineError> {
+    fn request<T>(&self, lane: Lane, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, EngineError> {
         let (reply, answer) = sync_channel(1);
-        self.sender.send(make(reply)).map_err(|_| stopped())?;
+        self.mailbox.send(make(reply), lane).map_err(|_| stopped())?;
         answer.recv().map_err(|_| stopped())?
     }
 
-    /// Renders the map from any camera (waits for the keyframe in progress).
+    /// Renders the map from any camera (waits at most for the unit of work in progress).
     pub fn render(
         &self,
         camera: PinholeCamera,
         camera_from_world: Isometry3<f64>,
     ) -> Result<RenderedView, EngineError> {
-        self.request(|reply| Command::Render { camera, camera_from_world, reply })
+        self.request(Lane::Urgent, |reply| Command::Render { camera, camera_from_world, reply })
     }
 
     /// Renders keyframe `index` at its pose, with its exposure and `u_map`.
     pub fn render_keyframe(&self, index: u32) -> Result<RenderedView, EngineError> {
-        self.request(|reply| Command::RenderKeyframe { index, reply })
+        self.request(Lane::Urgent, |reply| Command::RenderKeyframe { index, reply })
     }
 
     /// The map as a 3DGS PLY file.
     pub fn export_ply(&self) -> Result<Vec<u8>, EngineError> {
-        self.request(|reply| Command::ExportPly { reply })
+        self.request(Lane::Urgent, |reply| Command::ExportPly { reply })
     }
 
-    /// Runs `iterations` of final refinement and waits for them.
+    /// Runs `iterations` of final refinement after everything queued before, and waits for
+    /// them. Never call it from inside a job of the gate's host (see the module docs).
     pub fn refine(&self, iterations: usize) -> Result<(), EngineError> {
-        self.request(|reply| Command::Refine { iterations, reply })
+        self.request(Lane::Ordered, |reply| Command::Refine { iterations, reply })
     }
 
     /// The latest published status.
@@ -186,40 +227,119 @@ impl MapHandle {
     }
 }
 
-fn run(mut mapper: Mapper, inbox: &Receiver<Command>, status: &Mutex<MapStatus>) {
-    let mut munet_version = u64::MAX;
-    while let Ok(command) = inbox.recv() {
-        let outcome = match command {
-            Command::Keyframe(data) => {
-                let index = data.index;
-                mapper.add_keyframe(*data).map(|report| {
-                    tracing::debug!(keyframe = index, ?report, "mapped keyframe");
-                })
+struct CloseOnExit(Arc<Mailbox<Command>>);
+
+impl Drop for CloseOnExit {
+    fn drop(&mut self) {
+        self.0.close();
+    }
+}
+
+/// The mapping thread's state.
+struct Runner {
+    mapper: Mapper,
+    mailbox: Arc<Mailbox<Command>>,
+    status: Arc<Mutex<MapStatus>>,
+    gate: SharedGate,
+    unit_iterations: usize,
+    munet_version: u64,
+}
+
+impl Runner {
+    fn run(&mut self) {
+        loop {
+            let outcome = match self.mailbox.recv() {
+                Command::Keyframe(data) => {
+                    let index = data.index;
+                    self.map_keyframe(*data).map(|report| {
+                        tracing::debug!(keyframe = index, ?report, "mapped keyframe");
+                    })
+                }
+                Command::Poses(poses) => self.gated(|mapper| mapper.update_poses(&poses)).map(|_| ()),
+                Command::Stop => return,
+                Command::Refine { iterations, reply } => {
+                    let job = self.mapper.begin_refine(iterations);
+                    let result = self.run_job(job).map(|_| ());
+                    let failed = result.as_ref().err().map(ToString::to_string);
+                    send(&reply, result);
+                    failed.map_or(Ok(()), |message| Err(EngineError::Numerical(message)))
+                }
+                request => {
+                    self.serve(request);
+                    Ok(())
+                }
+            };
+            self.publish(outcome);
+        }
+    }
+
+    /// Inserts a keyframe (one unit), then runs its iterations unit by unit.
+    fn map_keyframe(&mut self, data: KeyframeData) -> Result<super::KeyframeReport, EngineError> {
+        let job = self.gated(|mapper| mapper.begin_keyframe(data))?;
+        Ok(self.run_job(job)?.unwrap_or_default())
+    }
+
+    /// Runs `job` a unit at a time, serving requests in between, then completes it (also after
+    /// a failed unit, so the map's version and timings stay truthful).
+    fn run_job(&mut self, mut job: IterationJob) -> Result<Option<super::KeyframeReport>, EngineError> {
+        let unit = self.unit_iterations;
+        let mut outcome = Ok(());
+        while job.remaining() > 0 {
+            if let Err(error) = self.gated(|mapper| mapper.run_iterations(&mut job, unit)) {
+                outcome = Err(error);
+                break;
             }
-            Command::Poses(poses) => mapper.update_poses(&poses).map(|_| ()),
+        }
+        let report = self.mapper.complete(job);
+        outcome.map(|()| report)
+    }
+
+    /// Runs one unit of work under a permit, after serving the requests that are waiting.
+    fn gated<T>(&mut self, unit: impl FnOnce(&mut Mapper) -> Result<T, EngineError>) -> Result<T, EngineError> {
+        while let Some(request) = self.mailbox.try_recv_urgent() {
+            self.serve(request);
+        }
+        let _permit = self.acquire()?;
+        unit(&mut self.mapper)
+    }
+
+    /// Waits for the gate's permit, serving requests meanwhile.
+    fn acquire(&mut self) -> Result<Permit, EngineError> {
+        let mailbox = Arc::clone(&self.mailbox);
+        self.gate.request(Grant::new(move |outcome| mailbox.grant(outcome)));
+        loop {
+            match self.mailbox.recv_urgent_or_grant() {
+                Wake::Grant(Ok(permit)) => return Ok(permit),
+                Wake::Grant(Err(closed)) => return Err(EngineError::Numerical(format!("mapping stopped: {closed}"))),
+                Wake::Urgent(request) => self.serve(request),
+            }
+        }
+    }
+
+    /// Answers a render or export request (the requester holds the compute slot it runs in).
+    fn serve(&mut self, request: Command) {
+        match request {
             Command::Render { camera, camera_from_world, reply } => {
-                send(&reply, mapper.render(&camera, &camera_from_world));
-                Ok(())
+                send(&reply, self.mapper.render(&camera, &camera_from_world));
             }
-            Command::RenderKeyframe { index, reply } => {
-                send(&reply, mapper.render_keyframe(index));
-                Ok(())
-            }
+            Command::RenderKeyframe { index, reply } => send(&reply, self.mapper.render_keyframe(index)),
             Command::ExportPly { reply } => {
                 let mut bytes = Vec::new();
-                let result = mapper.export_ply(&mut bytes).map(|_| bytes).map_err(|e| EngineError::io("PLY export", e));
+                let result =
+                    self.mapper.export_ply(&mut bytes).map(|_| bytes).map_err(|e| EngineError::io("PLY export", e));
                 send(&reply, result);
-                Ok(())
             }
-            Command::Stop => return,
-            Command::Refine { iterations, reply } => {
-                let result = mapper.refine(iterations);
-                let failed = result.as_ref().err().map(ToString::to_string);
-                send(&reply, result);
-                failed.map_or(Ok(()), |message| Err(EngineError::Numerical(message)))
+            other => {
+                // Only the urgent lane's commands are served here; anything else is a bug in
+                // the caller, and dropping it is safer than running it out of order.
+                tracing::error!(command = command_name(&other), "ordered command served as a request; ignored");
             }
-        };
-        let mut shared = status.lock().unwrap_or_else(PoisonError::into_inner);
+        }
+    }
+
+    fn publish(&mut self, outcome: Result<(), EngineError>) {
+        let mapper = &self.mapper;
+        let mut shared = self.status.lock().unwrap_or_else(PoisonError::into_inner);
         if let Err(error) = outcome {
             tracing::warn!(%error, "mapping step failed; the map goes on with the next message");
             shared.last_error = Some(error.to_string());
@@ -228,10 +348,22 @@ fn run(mut mapper: Mapper, inbox: &Receiver<Command>, status: &Mutex<MapStatus>)
         shared.gaussians = mapper.gaussian_count();
         shared.keyframes = mapper.keyframe_count();
         shared.stats = mapper.stats();
-        if mapper.version() != munet_version {
-            munet_version = mapper.version();
+        if mapper.version() != self.munet_version {
+            self.munet_version = mapper.version();
             shared.munet = Some(Arc::new(mapper.munet().clone()));
         }
+    }
+}
+
+fn command_name(command: &Command) -> &'static str {
+    match command {
+        Command::Keyframe(_) => "keyframe",
+        Command::Poses(_) => "poses",
+        Command::Render { .. } => "render",
+        Command::RenderKeyframe { .. } => "render_keyframe",
+        Command::ExportPly { .. } => "export_ply",
+        Command::Refine { .. } => "refine",
+        Command::Stop => "stop",
     }
 }
 
