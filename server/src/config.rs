@@ -92,6 +92,10 @@ pub struct SchedulerConfig {
     pub max_concurrent: usize,
     /// Deficit round-robin quantum, milliseconds of compute a session may use per round.
     pub quantum_ms: f64,
+    /// Memory sessions may reserve on the compute device, MiB: each session reserves its
+    /// estimate at creation and one that does not fit is refused with RESOURCE_EXHAUSTED. 0
+    /// derives it (see `budget.rs`: a GPU default, or the CPU path's).
+    pub device_memory_budget_mb: u64,
 }
 
 /// Which tracker RGB-D sessions run by default.
@@ -234,7 +238,7 @@ impl Default for SessionsConfig {
 impl Default for SchedulerConfig {
     fn default() -> Self {
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2);
-        Self { max_concurrent: cores.max(1), quantum_ms: 20.0 }
+        Self { max_concurrent: cores.max(1), quantum_ms: 20.0, device_memory_budget_mb: 0 }
     }
 }
 
@@ -477,7 +481,10 @@ mod tests {
     fn the_documented_deploy_config_is_the_defaults() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/scout.toml");
         let loaded = Config::load(Some(&path), Vec::new(), &[]).unwrap();
-        let expected = Config { scheduler: loaded.scheduler.clone(), ..Config::default() };
+        // max_concurrent defaults to the core count; every other scheduler key must match.
+        let scheduler =
+            SchedulerConfig { max_concurrent: loaded.scheduler.max_concurrent, ..SchedulerConfig::default() };
+        let expected = Config { scheduler, ..Config::default() };
         assert_eq!(loaded, expected, "deploy/scout.toml drifted from Config::default()");
     }
 }

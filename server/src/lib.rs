@@ -5,11 +5,13 @@
 //! - [`auth`]: bearer tokens to tenants,
 //! - [`manager`] and [`session`]: the session manager and one actor per session,
 //! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
+//! - [`budget`]: device memory admission (each session reserves its estimate),
 //! - [`service`]: the `scout.v1.ScoutService` handlers, including the Track stream,
 //! - [`error`]: engine and server errors mapped to `tonic::Status` in one place,
 //! - [`metrics`]: Prometheus metrics and their endpoint.
 
 pub mod auth;
+pub mod budget;
 pub mod config;
 pub mod error;
 pub mod manager;

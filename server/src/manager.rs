@@ -1,16 +1,18 @@
-//! The session manager: creates, finds, lists and closes sessions, enforcing ownership and
-//! the session limit.
+//! The session manager: creates, finds, lists and closes sessions, enforcing ownership, the
+//! session limit and the device memory budget ([`crate::budget`]).
 
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use scout_proto::v1;
+use scout_slam::memory::estimate_session_memory;
 use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
 use scout_slam::uncertainty::confidence::ConfidenceRule;
 use tokio::sync::broadcast;
 
+use crate::budget::{DeviceProfile, MemoryBudget};
 use crate::config::{ConfidenceChoice, Config, TrackerChoice, UncertaintyConfig};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
@@ -31,18 +33,23 @@ pub struct SessionManager {
     config: Config,
     context: ActorContext,
     events: broadcast::Sender<OwnedEvent>,
+    budget: Arc<MemoryBudget>,
 }
 
 impl SessionManager {
     /// A manager whose sessions run their engine work on `scheduler`.
     pub fn new(config: Config, scheduler: Scheduler, metrics: Metrics) -> Self {
+        let profile = DeviceProfile::detect(config.scheduler.device_memory_budget_mb, config.mapping.enabled);
+        let budget = Arc::new(MemoryBudget::new(profile, metrics.clone()));
         let sessions: SessionMap = Arc::default();
         let (events, _) = broadcast::channel(EVENT_BUFFER);
         let on_exit = {
             let sessions = Arc::clone(&sessions);
             let metrics = metrics.clone();
             let scheduler = scheduler.clone();
+            let budget = Arc::clone(&budget);
             Arc::new(move |id: &str| {
+                budget.release(id);
                 let removed = write(&sessions).remove(id).is_some();
                 if removed {
                     metrics.sessions_active.dec();
@@ -59,7 +66,7 @@ impl SessionManager {
             frame_queue: config.sessions.frame_queue,
             on_exit,
         };
-        Self { sessions, config, context, events }
+        Self { sessions, config, context, events, budget }
     }
 
     /// Opens a session owned by `owner`.
@@ -75,7 +82,14 @@ impl SessionManager {
             )));
         }
         let id = uuid::Uuid::new_v4().simple().to_string();
-        let handle = SessionHandle::spawn(id.clone(), owner.to_string(), spec, self.context.clone())?;
+        self.budget.reserve(&id, &spec.memory)?;
+        let handle = match SessionHandle::spawn(id.clone(), owner.to_string(), spec, self.context.clone()) {
+            Ok(handle) => handle,
+            Err(error) => {
+                self.budget.release(&id);
+                return Err(error);
+            }
+        };
         let info = handle.info();
         sessions.insert(id, handle);
         drop(sessions);
@@ -162,7 +176,12 @@ impl SessionManager {
                 Err(_) => return Err(ServerError::InvalidArgument("unknown tracker.kind".into())),
             }
         }
-        Ok(SessionSpec { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding, pipeline })
+        let mapper = pipeline
+            .mapping
+            .as_ref()
+            .map(|m| m.config.clone().unwrap_or_else(|| self.budget.profile().mapper_preset.clone()));
+        let memory = estimate_session_memory(&camera, &pipeline, mapper.as_ref());
+        Ok(SessionSpec { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding, pipeline, memory })
     }
 
     /// The session `id` if `owner` owns it; another tenant's session is not found.
@@ -215,6 +234,11 @@ impl SessionManager {
     /// Subscribes to session events.
     pub fn subscribe(&self) -> broadcast::Receiver<OwnedEvent> {
         self.events.subscribe()
+    }
+
+    /// The device memory budget and its reservations.
+    pub fn budget(&self) -> &MemoryBudget {
+        &self.budget
     }
 
     /// The configuration the manager runs with.

@@ -16,7 +16,8 @@ pub struct Metrics {
     pub frame_latency: HistogramVec,
     /// Open sessions.
     pub sessions_active: IntGauge,
-    /// Sessions opened, by outcome (`created`, `refused`).
+    /// Sessions opened, by outcome (`created`, `refused` by the session limit, `refused_memory`
+    /// by the memory budget).
     pub sessions_created: IntCounterVec,
     /// Open Track streams.
     pub streams_active: IntGauge,
@@ -28,6 +29,10 @@ pub struct Metrics {
     pub scheduler_run: HistogramVec,
     /// Compute time per session, microseconds, by class.
     pub session_compute_us: IntCounterVec,
+    /// The device memory budget sessions are admitted against, bytes.
+    pub device_memory_budget_bytes: IntGauge,
+    /// Device memory reserved by open sessions (their estimates), bytes.
+    pub device_memory_reserved_bytes: IntGauge,
 }
 
 impl Metrics {
@@ -59,6 +64,12 @@ impl Metrics {
             Opts::new("session_compute_microseconds_total", "Compute time per session and class"),
             &["session", "class"],
         )?;
+        let device_memory_budget_bytes =
+            IntGauge::new("device_memory_budget_bytes", "Device memory budget for session admission")?;
+        let device_memory_reserved_bytes =
+            IntGauge::new("device_memory_reserved_bytes", "Device memory reserved by open sessions' estimates")?;
+        registry.register(Box::new(device_memory_budget_bytes.clone()))?;
+        registry.register(Box::new(device_memory_reserved_bytes.clone()))?;
         registry.register(Box::new(frames.clone()))?;
         registry.register(Box::new(frame_latency.clone()))?;
         registry.register(Box::new(sessions_active.clone()))?;
@@ -79,6 +90,8 @@ impl Metrics {
             scheduler_wait,
             scheduler_run,
             session_compute_us,
+            device_memory_budget_bytes,
+            device_memory_reserved_bytes,
         })
     }
 

@@ -14,6 +14,7 @@ use scout_slam::geom::PinholeCamera;
 use scout_slam::image::{decode_color, decode_depth};
 use scout_slam::map::RenderedView;
 use scout_slam::map::worker::MapHandle;
+use scout_slam::memory::MemoryEstimate;
 use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineConfig};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tracing::Instrument;
@@ -37,6 +38,8 @@ pub struct SessionSpec {
     pub uncertainty_encoding: v1::MapEncoding,
     /// Engine configuration after overrides.
     pub pipeline: PipelineConfig,
+    /// The session's estimated compute memory, reserved against the device budget.
+    pub memory: MemoryEstimate,
 }
 
 /// A session's description and progress, readable without waiting for the actor.
@@ -83,6 +86,7 @@ impl SessionInfo {
             last_activity_unix_ms: self.last_activity_unix_ms,
             streaming: self.streaming,
             uncertainty_encoding: self.spec.uncertainty_encoding as i32,
+            reserved_memory_bytes: self.spec.memory.total_bytes(),
         }
     }
 }

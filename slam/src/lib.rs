@@ -18,6 +18,7 @@ pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod map;
+pub mod memory;
 pub mod onnx;
 pub mod pipeline;
 pub mod synth;

@@ -32,6 +32,39 @@ pub struct GpuOptions {
     pub force_cas_atomics: bool,
 }
 
+/// What an adapter says about itself, without opening a device (for admission decisions).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AdapterSummary {
+    /// The adapter's name.
+    pub name: String,
+    /// Its backend (Vulkan, Metal, ...).
+    pub backend: String,
+    /// A CPU driver (Mesa's lavapipe), on which mapping uses the CPU reference instead.
+    pub is_cpu: bool,
+    /// The largest buffer it allows, bytes. wgpu 30 reports no total memory size; this is the
+    /// nearest figure it has, and only an upper bound of one allocation.
+    pub max_buffer_size: u64,
+}
+
+impl AdapterSummary {
+    /// The default adapter (as [`GpuContext::new`] would pick it), without creating a device.
+    pub fn probe() -> Result<Self, RasterError> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            ..wgpu::RequestAdapterOptions::default()
+        }))
+        .map_err(|e| RasterError::GpuUnavailable(e.to_string()))?;
+        let info = adapter.get_info();
+        Ok(Self {
+            name: info.name,
+            backend: format!("{:?}", info.backend),
+            is_cpu: info.device_type == wgpu::DeviceType::Cpu,
+            max_buffer_size: adapter.limits().max_buffer_size,
+        })
+    }
+}
+
 /// A wgpu device and queue, and what the kernels need to know about them. Cheap to clone.
 #[derive(Debug, Clone)]
 pub struct GpuContext {

@@ -28,7 +28,7 @@ mod wgpu_backend;
 #[cfg(test)]
 mod tests;
 
-pub use context::{GpuContext, GpuOptions, RasterError};
+pub use context::{AdapterSummary, GpuContext, GpuOptions, RasterError};
 pub use cpu_backend::CpuRasterizer;
 pub use types::*;
 pub use wgpu_backend::GpuRasterizer;

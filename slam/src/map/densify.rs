@@ -198,6 +198,22 @@ mod tests {
     }
 
     #[test]
+    fn splits_at_the_cap_stay_within_it() {
+        // Every Gaussian is large with a high gradient (a split: −1 parent, +2 children), and
+        // there is room for 2 more: exactly 2 are split and the count lands on the cap.
+        let mut store = GaussianStore::default();
+        let big: Vec<Gaussian> = (0..6).map(|i| gaussian(i as f32, 0.2, 3.0)).collect();
+        store.extend(&big, 0, 0);
+        store.grad_accum = vec![1e-3; 6];
+        store.grad_count = vec![1; 6];
+        let mut rng = SplitMix64::new(6);
+        let outcome = densify_and_prune(&mut store, &[0.0; 6], &config(), 10, 8, &mut rng);
+        assert_eq!(outcome, DensifyOutcome { cloned: 0, split: 2, pruned: 0 });
+        assert_eq!(store.len(), 8);
+        assert!(store.is_consistent());
+    }
+
+    #[test]
     fn non_finite_gaussians_are_pruned() {
         let mut store = GaussianStore::default();
         let mut bad = gaussian(0.0, 0.01, 3.0);

@@ -265,6 +265,11 @@ fn the_gaussian_cap_holds() {
     }
     assert!(mapper.gaussian_count() <= 150);
     assert!(mapper.stats().peak_gaussians <= 150);
+    // The memory estimate budgets exactly this cap, so it bounds what the mapper held.
+    let pipeline = crate::pipeline::PipelineConfig::default();
+    let estimate = crate::memory::estimate_session_memory(&synth.camera(), &pipeline, Some(mapper.config()));
+    assert_eq!(estimate.gaussians, 150);
+    assert!(mapper.stats().peak_gaussians as u64 <= estimate.gaussians);
 }
 
 #[test]
