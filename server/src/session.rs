@@ -354,8 +354,10 @@ impl Actor {
                 Some(Command::Close { reason, reply }) => {
                     self.final_optimisation().await;
                     let info = self.finish(&reason);
-                    let _ = reply.send((info, self.handle.trajectory()));
+                    // Forgotten (and its memory reservation released) before the reply, so a
+                    // client that creates a session right after CloseSession finds room.
                     (self.context.on_exit)(&self.handle.id);
+                    let _ = reply.send((info, self.handle.trajectory()));
                     return;
                 }
             }

@@ -211,5 +211,15 @@ mod tests {
         let cpu = estimate_session_memory(&cam, &bundle, Some(&MapperConfig::cpu()));
         assert!(cpu.total_bytes() * 10 < uncertain.total_bytes());
         assert_eq!(uncertain.gaussians, 2_000_000);
+        let mib = |e: &MemoryEstimate| e.total_bytes() as f64 / (1024.0 * 1024.0);
+        let small = estimate_session_memory(&camera(320, 240), &PipelineConfig::default(), Some(&MapperConfig::cpu()));
+        eprintln!(
+            "estimates: odometry 320x240 + cpu preset {:.1} MiB; bundle + paper {:.1} MiB, with uncertainty {:.1} MiB; \
+             bundle + cpu preset {:.1} MiB",
+            mib(&small),
+            mib(&plain),
+            mib(&uncertain),
+            mib(&cpu)
+        );
     }
 }

@@ -341,3 +341,29 @@ fn bad_keyframes_are_refused_without_changing_the_map() {
     assert_eq!(mapper.gaussian_count(), count);
     assert_eq!(mapper.keyframe_count(), 1);
 }
+
+/// Measures what one unit of the mapping thread's work costs with the `cpu` preset at its
+/// mapping size for 320×240 input (80×60); prints, asserts nothing about time. Run with
+/// `cargo test -p scout-slam --lib unit_cost -- --ignored --nocapture`.
+#[test]
+#[ignore = "a measurement, not a check"]
+fn unit_cost_of_the_cpu_preset() {
+    let synth = synth(320, 240, false);
+    let config =
+        MapperConfig { warmup_keyframes: 3, init_iterations: 0, iterations_per_keyframe: 0, ..MapperConfig::cpu() };
+    let mut mapper = Mapper::new(synth.camera(), config, cpu()).unwrap();
+    for i in [0, 12, 24] {
+        mapper.add_keyframe(keyframe(&synth.frame(i), true)).unwrap();
+    }
+    mapper.refine(120).unwrap();
+    let stats = mapper.stats();
+    let per_iteration = stats.refine_ms_total / 120.0;
+    eprintln!(
+        "cpu preset at {}x{}: {} Gaussians, {per_iteration:.2} ms per iteration, {:.1} ms per unit of {}",
+        mapper.mapping_camera().width,
+        mapper.mapping_camera().height,
+        stats.gaussians,
+        per_iteration * crate::map::worker::DEFAULT_UNIT_ITERATIONS as f64,
+        crate::map::worker::DEFAULT_UNIT_ITERATIONS
+    );
+}
