@@ -209,7 +209,8 @@ mod tests {
         // The bundle tracker maps at its processing size (512×384), not the camera's.
         assert_eq!(plain.map_image_bytes, 512 * 384 * MAP_BYTES_PER_PIXEL);
         let cpu = estimate_session_memory(&cam, &bundle, Some(&MapperConfig::cpu()));
-        assert!(cpu.total_bytes() * 10 < uncertain.total_bytes());
+        assert!(cpu.gaussian_bytes * 50 < uncertain.gaussian_bytes);
+        assert_eq!(cpu.tracker_bytes, uncertain.tracker_bytes);
         assert_eq!(uncertain.gaussians, 2_000_000);
         let mib = |e: &MemoryEstimate| e.total_bytes() as f64 / (1024.0 * 1024.0);
         let small = estimate_session_memory(&camera(320, 240), &PipelineConfig::default(), Some(&MapperConfig::cpu()));

@@ -3,7 +3,7 @@
 //! order; renders and exports are answered between units of work, never behind a whole keyframe.
 //!
 //! Every unit of work (a keyframe's initialisation, [`DEFAULT_UNIT_ITERATIONS`] mapping
-//! iterations, one pose-update deformation) runs only while the thread holds a permit of its
+//! iteration(s), one pose-update deformation) runs only while the thread holds a permit of its
 //! [`crate::compute::ComputeGate`]: the server's gate is its compute scheduler (map class, below tracking and
 //! renders), the default [`crate::compute::InlineGate`] grants at once. While it waits for a
 //! permit the thread keeps serving renders. Renders and exports run without a permit of their
@@ -75,10 +75,13 @@ enum Command {
     Stop,
 }
 
-/// Mapping iterations per unit of work between two permits. With the `cpu` preset at 80×60 an
-/// iteration takes about 3–4 ms on one core, so a unit is ~15 ms: a render waits at most that
-/// long for the mapper, and a scheduler quantum (20 ms) covers a unit.
-pub const DEFAULT_UNIT_ITERATIONS: usize = 4;
+/// Mapping iterations per unit of work between two permits. Measured with the `cpu` preset on
+/// the CPU reference at 80×60 (320×240 input): 15–86 ms per iteration (more with MUNet training
+/// on patch features), so one iteration is already a scheduler quantum or more, and a render
+/// answered between units waits at most that long (a whole keyframe's 200 initial iterations
+/// kept it waiting 3.3–5.2 s, one iteration 48 ms). The per-unit cost of a permit (a few channel hand-offs, tens of µs) is
+/// negligible even for the `paper` preset's few-ms GPU iterations.
+pub const DEFAULT_UNIT_ITERATIONS: usize = 1;
 
 /// Requests (renders, exports) that may wait for the thread at once; more wait for room.
 const URGENT_CAPACITY: usize = 8;
@@ -196,7 +199,8 @@ impl MapHandle {
         answer.recv().map_err(|_| stopped())?
     }
 
-    /// Renders the map from any camera (waits at most for the unit of work in progress).
+    /// Renders the map as it is now from any camera: waits at most for the unit of work in
+    /// progress, not for keyframes still queued.
     pub fn render(
         &self,
         camera: PinholeCamera,
@@ -405,6 +409,9 @@ mod tests {
             assert!(handle.submit_keyframe(data, true).unwrap());
         }
         handle.update_poses(vec![(0, synth.frame(0).world_from_camera.inverse())]);
+        // A render overtakes queued keyframes (it is answered between units of work); an
+        // ordered request first waits until both are mapped.
+        handle.refine(0).unwrap();
         let view = handle.render(camera, synth.frame(3).world_from_camera.inverse()).unwrap();
         assert_eq!((view.color.width, view.color.height), (64, 48));
         assert!(view.alpha.data.iter().any(|a| *a > 0.5), "the map covers the view");
@@ -417,5 +424,48 @@ mod tests {
         assert!(handle.render_keyframe(7).is_err(), "an unknown keyframe is an error, not a hang");
         drop(handle);
         drop(worker);
+    }
+
+    /// Render latency while a keyframe's 200 initial iterations run, with whole-keyframe units
+    /// (the behaviour before units) against [`DEFAULT_UNIT_ITERATIONS`]; prints, asserts
+    /// nothing about time. `cargo test -p scout-slam --lib render_wait -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn render_wait_while_mapping() {
+        let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
+        synth_config.width = 320;
+        synth_config.height = 240;
+        let synth = Synthesizer::new(synth_config).unwrap();
+        let camera = synth.camera();
+        for unit in [usize::MAX, DEFAULT_UNIT_ITERATIONS] {
+            let config = MapperConfig { warmup_keyframes: 1, init_iterations: 200, ..MapperConfig::cpu() };
+            let mapper = Mapper::new(camera, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+            let worker = MapWorker::spawn_gated(mapper, 4, inline_gate(), unit).unwrap();
+            let handle = worker.handle().unwrap();
+            let frame = synth.frame(0);
+            let data = KeyframeData {
+                index: 0,
+                timestamp_s: frame.timestamp_s,
+                camera_from_world: frame.world_from_camera.inverse(),
+                color: frame.color.clone(),
+                depth_m: Some(frame.depth.clone()),
+                patch_features: None,
+                tua_confidence: None,
+            };
+            handle.submit_keyframe(data, true).unwrap();
+            // Let the keyframe get into its iterations (a measurement: timing is the point).
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            let started = std::time::Instant::now();
+            handle.render(camera, frame.world_from_camera.inverse()).unwrap();
+            let waited_ms = started.elapsed().as_secs_f64() * 1e3;
+            handle.refine(0).unwrap();
+            let status = handle.status();
+            eprintln!(
+                "unit {}: render answered after {waited_ms:.1} ms while mapping ({} iterations, {:.1} ms each)",
+                if unit == usize::MAX { "whole keyframe".to_string() } else { unit.to_string() },
+                status.stats.iterations,
+                status.stats.total_ms_per_iteration()
+            );
+        }
     }
 }
