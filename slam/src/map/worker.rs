@@ -78,9 +78,9 @@ enum Command {
 /// Mapping iterations per unit of work between two permits. Measured with the `cpu` preset on
 /// the CPU reference at 80×60 (320×240 input): 15–86 ms per iteration (more with MUNet training
 /// on patch features), so one iteration is already a scheduler quantum or more, and a render
-/// answered between units waits at most that long (a whole keyframe's 200 initial iterations
-/// kept it waiting 3.3–5.2 s, one iteration 48 ms). The per-unit cost of a permit (a few channel hand-offs, tens of µs) is
-/// negligible even for the `paper` preset's few-ms GPU iterations.
+/// answered between units waits at most about that long: 48 ms, against 3.3–5.2 s behind a
+/// whole keyframe's 200 initial iterations. The cost of a permit (a few channel hand-offs, tens
+/// of µs) is negligible even next to the `paper` preset's few-ms GPU iterations.
 pub const DEFAULT_UNIT_ITERATIONS: usize = 1;
 
 /// Requests (renders, exports) that may wait for the thread at once; more wait for room.
