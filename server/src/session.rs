@@ -14,13 +14,14 @@ use scout_slam::geom::PinholeCamera;
 use scout_slam::image::{decode_color, decode_depth};
 use scout_slam::map::RenderedView;
 use scout_slam::map::worker::MapHandle;
+use scout_slam::memory::MemoryEstimate;
 use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineConfig};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tracing::Instrument;
 
 use crate::error::ServerError;
 use crate::metrics::Metrics;
-use crate::scheduler::{Priority, Scheduler};
+use crate::scheduler::{Priority, Scheduler, SessionGate};
 
 /// What a session was created with.
 #[derive(Debug, Clone)]
@@ -37,6 +38,8 @@ pub struct SessionSpec {
     pub uncertainty_encoding: v1::MapEncoding,
     /// Engine configuration after overrides.
     pub pipeline: PipelineConfig,
+    /// The session's estimated compute memory, reserved against the device budget.
+    pub memory: MemoryEstimate,
 }
 
 /// A session's description and progress, readable without waiting for the actor.
@@ -83,6 +86,7 @@ impl SessionInfo {
             last_activity_unix_ms: self.last_activity_unix_ms,
             streaming: self.streaming,
             uncertainty_encoding: self.spec.uncertainty_encoding as i32,
+            reserved_memory_bytes: self.spec.memory.total_bytes(),
         }
     }
 }
@@ -166,7 +170,9 @@ impl SessionHandle {
         spec: SessionSpec,
         context: ActorContext,
     ) -> Result<Self, ServerError> {
-        let pipeline = Pipeline::new(spec.camera, spec.pipeline.clone())?;
+        // The mapping thread's units of work are map-class scheduler slots of this session.
+        let gate = Arc::new(SessionGate::new(context.scheduler.clone(), id.clone(), Priority::Map));
+        let pipeline = Pipeline::with_gate(spec.camera, spec.pipeline.clone(), gate)?;
         let now = unix_ms();
         let info = SessionInfo {
             id: id.clone(),
@@ -348,8 +354,10 @@ impl Actor {
                 Some(Command::Close { reason, reply }) => {
                     self.final_optimisation().await;
                     let info = self.finish(&reason);
-                    let _ = reply.send((info, self.handle.trajectory()));
+                    // Forgotten (and its memory reservation released) before the reply, so a
+                    // client that creates a session right after CloseSession finds room.
                     (self.context.on_exit)(&self.handle.id);
+                    let _ = reply.send((info, self.handle.trajectory()));
                     return;
                 }
             }
@@ -358,8 +366,9 @@ impl Actor {
         (self.context.on_exit)(&self.handle.id);
     }
 
-    /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory.
-    /// A failure is logged and the session still closes with the poses it had.
+    /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory,
+    /// then the map's final refinement. A failure is logged and the session still closes with
+    /// the poses it had.
     async fn final_optimisation(&mut self) {
         let pipeline = Arc::clone(&self.pipeline);
         let outcome = self
@@ -367,13 +376,31 @@ impl Actor {
             .scheduler
             .run(Priority::Map, &self.handle.id, move || {
                 let mut pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-                pipeline.finish().map(|()| pipeline.trajectory())
+                pipeline.finish_tracking().map(|()| (pipeline.trajectory(), pipeline.final_refine_iterations()))
             })
             .await;
-        match outcome {
-            Ok(Ok(trajectory)) => lock(&self.handle.shared).trajectory = trajectory,
-            Ok(Err(error)) => tracing::warn!(%error, "final optimisation failed; keeping the online poses"),
-            Err(error) => tracing::warn!(%error, "final optimisation did not run"),
+        let iterations = match outcome {
+            Ok(Ok((trajectory, iterations))) => {
+                lock(&self.handle.shared).trajectory = trajectory;
+                iterations
+            }
+            Ok(Err(error)) => {
+                tracing::warn!(%error, "final optimisation failed; keeping the online poses");
+                return;
+            }
+            Err(error) => {
+                tracing::warn!(%error, "final optimisation did not run");
+                return;
+            }
+        };
+        // The refinement's units are scheduler slots of their own, so it is awaited here, not
+        // from inside a job (which would hold a slot while they wait for one).
+        if let Some(map) = self.handle.map.clone() {
+            match tokio::task::spawn_blocking(move || map.refine(iterations)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(error)) => tracing::warn!(%error, "final map refinement failed"),
+                Err(error) => tracing::warn!(%error, "final map refinement did not run"),
+            }
         }
     }
 

@@ -9,6 +9,7 @@
 //! and maps camera coordinates to world coordinates; units in names (`depth_m`, `latency_ms`);
 //! images are row-major with pixel centres at integer coordinates, (0, 0) top-left.
 
+pub mod compute;
 pub mod error;
 pub mod eval;
 pub mod features;
@@ -17,6 +18,7 @@ pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod map;
+pub mod memory;
 pub mod onnx;
 pub mod pipeline;
 pub mod synth;
