@@ -26,6 +26,9 @@ use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
 
+mod checkpoint;
+pub use checkpoint::PipelineCheckpoint;
+
 /// Which tracker a pipeline runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum TrackerKind {
@@ -178,6 +181,16 @@ impl Pipeline {
     /// A pipeline for frames from `camera`; validates the camera and the config. Lens distortion
     /// on the camera is not applied: frames must already be undistorted.
     pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
+        Self::with_map(camera, config, None)
+    }
+
+    /// [`Self::new`], with the mapper restored from `map_checkpoint` when the session maps and
+    /// the file is given (see [`Self::resume`]).
+    fn with_map(
+        camera: PinholeCamera,
+        config: PipelineConfig,
+        map_checkpoint: Option<&std::path::Path>,
+    ) -> Result<Self, EngineError> {
         camera.validate()?;
         let odometry = DirectOdometry::new(config.odometry.clone())?;
         let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
@@ -230,7 +243,11 @@ impl Pipeline {
             wait_for_mapper = settings.wait_for_mapper;
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
-            mapper = Some(MapWorker::spawn(Mapper::new(map_camera, map_config, rasterizer)?, settings.inbox)?);
+            let map = match map_checkpoint {
+                Some(path) => Mapper::load_checkpoint(path, map_config, rasterizer)?,
+                None => Mapper::new(map_camera, map_config, rasterizer)?,
+            };
+            mapper = Some(MapWorker::spawn(map, settings.inbox)?);
         }
         Ok(Self {
             camera,

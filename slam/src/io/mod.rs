@@ -1,6 +1,8 @@
-//! Dataset and file I/O: TUM / Bonn dataset readers, calibration files, TUM trajectory files.
+//! Dataset and file I/O: TUM / Bonn dataset readers, calibration files, TUM trajectory files,
+//! and the binary encoding of checkpoints.
 
 pub mod calib;
+pub mod codec;
 pub mod fixtures;
 pub mod tum;
 

@@ -32,6 +32,8 @@ use crate::image::pyramid::{RgbdPyramid, clean_depth};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::uncertainty::tua::TuaInputs;
 
+mod checkpoint;
+
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
 const REMEASURE_PX: f64 = 0.5;

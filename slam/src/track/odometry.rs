@@ -273,6 +273,11 @@ impl DirectOdometry {
         RgbdPyramid::new(camera, color.to_gray(), depth, self.config.pyramid_levels)
     }
 
+    /// The current keyframe's pyramid, as it was set (what a checkpoint keeps).
+    pub fn reference(&self) -> Option<&RgbdPyramid> {
+        self.reference.as_ref()
+    }
+
     /// Makes `pyramid` the reference keyframe.
     pub fn set_keyframe(&mut self, pyramid: &RgbdPyramid) {
         self.keyframe = Some(Keyframe::from_pyramid(pyramid, self.config.max_points_per_level as usize));

@@ -15,6 +15,7 @@ use crate::EngineError;
 use crate::features::FeatureMap;
 use crate::geom::PinholeCamera;
 use crate::image::ImageF32;
+use crate::io::codec::{Decoder, Encoder, invalid};
 use crate::uncertainty::adamw::{AdamW, AdamWConfig};
 use crate::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule, confidence};
 use crate::uncertainty::mfc::{MfcEdge, source_nll};
@@ -130,6 +131,53 @@ impl TrackUncertainty {
         }
         let tua = self.adapter.train_step(&self.munet, inputs)?;
         Ok(TrainReport { tua, bootstrap_loss })
+    }
+
+    /// Writes the networks' state for a checkpoint: MUNet, the adapter's frozen base and LoRA
+    /// factors, the adapter's AdamW moments and MUNet's bootstrap optimiser (when it still runs).
+    pub(crate) fn encode(&self, e: &mut Encoder) {
+        fn optimizer(e: &mut Encoder, o: &AdamW) {
+            let (m, v) = o.moments();
+            e.f64s(m);
+            e.f64s(v);
+            e.u64(o.steps());
+        }
+        e.f32s(&self.munet.parameters());
+        e.f32s(&self.adapter.base().parameters());
+        e.f32s(&self.adapter.lora().parameters());
+        optimizer(e, self.adapter.optimizer());
+        e.bool(self.bootstrap.is_some());
+        if let Some(o) = &self.bootstrap {
+            optimizer(e, o);
+        }
+    }
+
+    /// Restores what [`Self::encode`] wrote into networks of the same shape.
+    pub(crate) fn decode(&mut self, d: &mut Decoder<'_>) -> Result<(), EngineError> {
+        fn optimizer(d: &mut Decoder<'_>, o: &mut AdamW) -> Result<(), EngineError> {
+            let (m, v) = (d.f64s()?, d.f64s()?);
+            o.restore(m, v, d.u64()?).map_err(|e| invalid(format!("uncertainty optimiser: {e}")))
+        }
+        let count = self.munet.parameter_count();
+        self.munet.set_parameters(&d.finite_f32s(count, "MUNet parameters")?)?;
+        let mut base = self.munet.clone();
+        base.set_parameters(&d.finite_f32s(count, "TUA base parameters")?)?;
+        self.adapter.set_base(&base)?;
+        let mut lora = self.adapter.lora().clone();
+        lora.set_parameters(&d.finite_f32s(lora.parameter_count(), "LoRA parameters")?)?;
+        self.adapter.set_lora(lora)?;
+        optimizer(d, self.adapter.optimizer_mut())?;
+        if d.bool()? {
+            // A session saved while bootstrapping resumes bootstrapping (its config allows it).
+            match &mut self.bootstrap {
+                Some(o) => optimizer(d, o)?,
+                None => return Err(invalid("saved with a bootstrap optimiser this configuration lacks")),
+            }
+        } else {
+            // The mapper had handed MUNet over: bootstrapping had stopped for good.
+            self.bootstrap = None;
+        }
+        Ok(())
     }
 
     /// `u_track` of a keyframe at patch resolution.

@@ -76,6 +76,25 @@ impl AdamW {
         self.steps
     }
 
+    /// The first and second moments (for checkpoints).
+    pub fn moments(&self) -> (&[f64], &[f64]) {
+        (&self.m, &self.v)
+    }
+
+    /// Restores moments and step count saved from [`Self::moments`] and [`Self::steps`].
+    pub fn restore(&mut self, m: Vec<f64>, v: Vec<f64>, steps: u64) -> Result<(), EngineError> {
+        if m.len() != self.m.len() || v.len() != self.v.len() {
+            return Err(EngineError::InvalidInput(format!(
+                "AdamW moments of {} and {} values for {} parameters",
+                m.len(),
+                v.len(),
+                self.m.len()
+            )));
+        }
+        (self.m, self.v, self.steps) = (m, v, steps);
+        Ok(())
+    }
+
     /// One update of `params` with gradient `grads`. A non-finite gradient is refused before
     /// anything changes, so one bad batch cannot poison the state.
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) -> Result<(), EngineError> {

@@ -129,6 +129,16 @@ impl TrackingAdapter {
         Ok(())
     }
 
+    /// The LoRA factors' optimiser (its moments go into checkpoints).
+    pub fn optimizer(&self) -> &AdamW {
+        &self.optimizer
+    }
+
+    /// Mutable access to the optimiser, to restore its state from a checkpoint.
+    pub fn optimizer_mut(&mut self) -> &mut AdamW {
+        &mut self.optimizer
+    }
+
     /// Replaces the frozen base with a snapshot of `munet`.
     pub fn set_base(&mut self, munet: &Mlp) -> Result<(), EngineError> {
         self.lora.check_compatible(munet)?;

@@ -87,6 +87,11 @@ impl FlowImage {
         self.levels[0].gray.height
     }
 
+    /// Level 0, the processing-size intensity the pyramid was built from (what a checkpoint keeps).
+    pub fn base(&self) -> &ImageF32 {
+        &self.levels[0].gray
+    }
+
     /// Number of pyramid levels built (at least 1).
     pub fn level_count(&self) -> usize {
         self.levels.len()

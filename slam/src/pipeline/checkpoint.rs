@@ -1,0 +1,338 @@
+//! Checkpoints of a [`Pipeline`]: what a restarted server needs to continue a session.
+//!
+//! [`Pipeline::checkpoint`] serialises in memory (the caller writes the bytes wherever it keeps
+//! them; the server's session directory): a **state** (the trajectory of every frame with its
+//! tracking statistics, the keyframe count, and the tracker's own state) and **keyframe blobs**,
+//! the immutable data of the keyframes the state needs (the odometry's current keyframe; the
+//! BA tracker's window, see `track::bundle`'s checkpoint module), each written once: the caller
+//! says which it already holds. [`Pipeline::resume`] builds a pipeline from them (and the
+//! mapper from its own checkpoint, written by the mapping thread).
+//!
+//! The odometry resumes against its keyframe exactly as saved, except that the keyframe's
+//! points are selected again without the static-pixel check against the keyframe before it.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use super::{FrameResult, Pipeline, PipelineConfig};
+use crate::EngineError;
+use crate::geom::PinholeCamera;
+use crate::image::pyramid::RgbdPyramid;
+use crate::io::codec::{Decoder, Encoder, invalid};
+
+const STATE_MAGIC: [u8; 8] = *b"SCOUTPIP";
+const STATE_VERSION: u32 = 1;
+const ODOMETRY_KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTOKF";
+const ODOMETRY_KEYFRAME_VERSION: u32 = 1;
+
+/// A pipeline's checkpoint, serialised.
+#[derive(Debug, Clone, Default)]
+pub struct PipelineCheckpoint {
+    /// The mutable state, checksummed.
+    pub state: Vec<u8>,
+    /// Blobs of the keyframes the state needs that the caller did not already hold: `(index, bytes)`.
+    pub new_keyframes: Vec<(u32, Vec<u8>)>,
+    /// Every keyframe blob the state needs (blobs of other keyframes may be deleted).
+    pub needed_keyframes: Vec<u32>,
+    /// The last frame's sequence number in the state.
+    pub last_sequence: Option<u64>,
+}
+
+impl PipelineCheckpoint {
+    /// Bytes of the state and the new blobs.
+    pub fn bytes(&self) -> usize {
+        self.state.len() + self.new_keyframes.iter().map(|(_, b)| b.len()).sum::<usize>()
+    }
+}
+
+fn tracker_kind(pipeline: &Pipeline) -> u8 {
+    u8::from(pipeline.bundle.is_some())
+}
+
+impl Pipeline {
+    /// Serialises the session's engine state; blobs of keyframes in `held` are not produced again.
+    /// Costs a copy of the state (a few hundred kilobytes to a few megabytes at the default
+    /// processing size) and of each new keyframe's images.
+    pub fn checkpoint(&self, held: &BTreeSet<u32>) -> Result<PipelineCheckpoint, EngineError> {
+        let mut e = Encoder::new(&STATE_MAGIC, STATE_VERSION);
+        e.u8(tracker_kind(self));
+        e.camera(&self.camera);
+        e.bool(self.config.monocular);
+        e.size(self.keyframe_count);
+        e.size(self.trajectory.len());
+        for r in &self.trajectory {
+            e.u64(r.sequence);
+            e.f64(r.timestamp_s);
+            e.pose(&r.world_from_camera);
+            e.bool(r.is_keyframe);
+            e.u32(r.keyframe_index);
+            e.u32(r.iterations);
+            e.f64(r.inlier_ratio);
+            e.f64(if r.mean_flow_px.is_finite() { r.mean_flow_px } else { -1.0 });
+            e.f64(r.compute_ms);
+        }
+        let mut needed = Vec::new();
+        let mut new_keyframes = Vec::new();
+        match &self.bundle {
+            Some(bundle) => {
+                bundle.encode_state(&mut e);
+                for k in bundle.checkpoint_keyframes() {
+                    let index = k as u32;
+                    needed.push(index);
+                    if !held.contains(&index) {
+                        let blob = bundle
+                            .encode_keyframe(k)
+                            .ok_or_else(|| EngineError::Numerical(format!("window keyframe {k} has no image")))?;
+                        new_keyframes.push((index, blob));
+                    }
+                }
+            }
+            None => {
+                e.pose(&self.world_from_keyframe);
+                if let (Some(reference), Some(index)) = (self.odometry.reference(), self.keyframe_count.checked_sub(1))
+                {
+                    let index = index as u32;
+                    needed.push(index);
+                    if !held.contains(&index) {
+                        let level = &reference.levels[0];
+                        let mut k = Encoder::new(&ODOMETRY_KEYFRAME_MAGIC, ODOMETRY_KEYFRAME_VERSION);
+                        k.u32(index);
+                        k.image(&level.gray);
+                        k.image(&level.depth);
+                        new_keyframes.push((index, k.finish()));
+                    }
+                }
+            }
+        }
+        Ok(PipelineCheckpoint {
+            state: e.finish(),
+            new_keyframes,
+            needed_keyframes: needed,
+            last_sequence: self.last_sequence(),
+        })
+    }
+
+    /// A pipeline that continues from `state` (from [`Self::checkpoint`]), for the same camera
+    /// and configuration; `keyframe(k)` returns the blob of keyframe `k`. When the session maps,
+    /// the mapper is loaded from `map_checkpoint` (a fresh map when `None`).
+    pub fn resume(
+        camera: PinholeCamera,
+        config: PipelineConfig,
+        state: &[u8],
+        keyframe: &mut dyn FnMut(u32) -> Result<Vec<u8>, EngineError>,
+        map_checkpoint: Option<&Path>,
+    ) -> Result<Self, EngineError> {
+        let mut d = Decoder::new(state, &STATE_MAGIC, STATE_VERSION, "pipeline state")?;
+        let mut pipeline = Self::with_map(camera, config, map_checkpoint)?;
+        if d.u8()? != tracker_kind(&pipeline) {
+            return Err(invalid("saved by the other tracker (odometry / bundle adjustment)"));
+        }
+        let saved = d.camera()?;
+        if (saved.fx, saved.fy, saved.cx, saved.cy, saved.width, saved.height)
+            != (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+        {
+            return Err(invalid("saved for another camera"));
+        }
+        if d.bool()? != pipeline.config.monocular {
+            return Err(invalid("saved as monocular/RGB-D, configured the other way"));
+        }
+        let keyframe_count = d.size()?;
+        let frames = d.size()?;
+        let mut trajectory: Vec<FrameResult> = Vec::with_capacity(frames.min(1 << 20));
+        for _ in 0..frames {
+            let result = FrameResult {
+                sequence: d.u64()?,
+                timestamp_s: d.f64()?,
+                world_from_camera: d.pose()?,
+                is_keyframe: d.bool()?,
+                keyframe_index: d.u32()?,
+                iterations: d.u32()?,
+                inlier_ratio: d.f64()?,
+                mean_flow_px: d.f64()?,
+                compute_ms: d.f64()?,
+                u_track: None,
+            };
+            let result = FrameResult {
+                mean_flow_px: if result.mean_flow_px < 0.0 { f64::INFINITY } else { result.mean_flow_px },
+                ..result
+            };
+            if trajectory.last().is_some_and(|last| last.sequence >= result.sequence) {
+                return Err(invalid("sequence numbers are not increasing"));
+            }
+            trajectory.push(result);
+        }
+        match &mut pipeline.bundle {
+            Some(bundle) => {
+                bundle.restore_state(&mut d, &mut |k| keyframe(k as u32))?;
+                if bundle.keyframe_count() != keyframe_count || bundle.frame_count() != trajectory.len() {
+                    return Err(invalid("the tracker's frames or keyframes disagree with the trajectory"));
+                }
+            }
+            None => {
+                pipeline.world_from_keyframe = d.pose()?;
+                if let Some(index) = keyframe_count.checked_sub(1) {
+                    let bytes = keyframe(index as u32)?;
+                    let mut k =
+                        Decoder::new(&bytes, &ODOMETRY_KEYFRAME_MAGIC, ODOMETRY_KEYFRAME_VERSION, "odometry keyframe")?;
+                    if k.u32()? as usize != index {
+                        return Err(invalid("the odometry keyframe blob is another keyframe's"));
+                    }
+                    let gray = k.image("keyframe intensity")?;
+                    let depth = k.image("keyframe depth")?;
+                    let levels = pipeline.odometry.config().pyramid_levels;
+                    let pyramid = RgbdPyramid::new(&camera, gray, depth, levels)
+                        .map_err(|e| invalid(format!("odometry keyframe: {e}")))?;
+                    pipeline.odometry.set_keyframe(&pyramid);
+                } else if !trajectory.is_empty() {
+                    return Err(invalid("frames without a keyframe"));
+                }
+            }
+        }
+        if !d.is_done() {
+            return Err(invalid("pipeline state has trailing bytes"));
+        }
+        pipeline.keyframe_count = keyframe_count;
+        pipeline.trajectory = trajectory;
+        Ok(pipeline)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::eval::{Alignment, absolute_trajectory_error};
+    use crate::io::TrajectoryEntry;
+    use crate::pipeline::{InputFrame, TrackerKind};
+    use crate::synth::{SynthConfig, Synthesizer};
+
+    fn scene(frames: usize) -> Synthesizer {
+        let mut config = SynthConfig::preset("static_xyz").unwrap();
+        config.frames = frames;
+        config.width = 160;
+        config.height = 120;
+        Synthesizer::new(config).unwrap()
+    }
+
+    fn input(synth: &Synthesizer, i: usize) -> InputFrame {
+        let frame = synth.frame(i);
+        InputFrame {
+            sequence: i as u64,
+            timestamp_s: frame.timestamp_s,
+            color: frame.color.clone(),
+            depth: Some(frame.depth.clone()),
+        }
+    }
+
+    fn ate_m(synth: &Synthesizer, pipeline: &Pipeline) -> f64 {
+        let entry = |timestamp_s, world_from_camera| TrajectoryEntry { timestamp_s, world_from_camera };
+        let estimate: Vec<_> =
+            pipeline.trajectory().iter().map(|r| entry(r.timestamp_s, r.world_from_camera)).collect();
+        let truth: Vec<_> = (0..estimate.len())
+            .map(|i| {
+                let frame = synth.frame(i);
+                entry(frame.timestamp_s, frame.world_from_camera)
+            })
+            .collect();
+        absolute_trajectory_error(&truth, &estimate, Alignment::Se3, crate::eval::DEFAULT_MAX_DT_S).unwrap().rmse_m
+    }
+
+    /// Tracks `total` frames, checkpointing after `cut` (through `held` blobs, as the server
+    /// does), resumes into a new pipeline and tracks the rest; returns (uninterrupted, resumed).
+    fn interrupted_run(config: PipelineConfig, total: usize, cut: usize) -> (f64, f64, Pipeline, usize) {
+        let synth = scene(total);
+        let camera = synth.camera();
+        let mut straight = Pipeline::new(camera, config.clone()).unwrap();
+        for i in 0..total {
+            straight.process(input(&synth, i)).unwrap();
+        }
+        let mut first = Pipeline::new(camera, config.clone()).unwrap();
+        let mut blobs: BTreeMap<u32, Vec<u8>> = BTreeMap::new();
+        let mut bytes = 0;
+        for i in 0..cut {
+            let result = first.process(input(&synth, i)).unwrap();
+            if result.is_keyframe {
+                // Checkpoint on every keyframe, as `checkpoints.every_keyframes = 1` does.
+                let held: BTreeSet<u32> = blobs.keys().copied().collect();
+                let checkpoint = first.checkpoint(&held).unwrap();
+                bytes = checkpoint.bytes();
+                blobs.extend(checkpoint.new_keyframes);
+                blobs.retain(|k, _| checkpoint.needed_keyframes.contains(k));
+            }
+        }
+        let held: BTreeSet<u32> = blobs.keys().copied().collect();
+        let checkpoint = first.checkpoint(&held).unwrap();
+        blobs.extend(checkpoint.new_keyframes.clone());
+        assert_eq!(checkpoint.last_sequence, Some(cut as u64 - 1));
+        let before = first.trajectory();
+        drop(first);
+        let mut resumed = Pipeline::resume(
+            camera,
+            config,
+            &checkpoint.state,
+            &mut |k| blobs.get(&k).cloned().ok_or_else(|| EngineError::Dataset(format!("no blob {k}"))),
+            None,
+        )
+        .unwrap();
+        assert_eq!(resumed.trajectory(), before, "the trajectory resumes exactly");
+        assert_eq!(resumed.last_sequence(), Some(cut as u64 - 1));
+        for i in cut..total {
+            resumed.process(input(&synth, i)).unwrap();
+        }
+        assert_eq!(resumed.frames_tracked(), total as u64);
+        (ate_m(&synth, &straight), ate_m(&synth, &resumed), resumed, bytes)
+    }
+
+    #[test]
+    fn an_odometry_session_resumes_close_to_the_uninterrupted_run() {
+        let (straight, resumed, _, bytes) = interrupted_run(PipelineConfig::default(), 20, 9);
+        eprintln!("odometry ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B");
+        assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
+    }
+
+    #[test]
+    fn a_bundle_session_resumes_close_to_the_uninterrupted_run() {
+        let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
+        let (straight, resumed, _, bytes) = interrupted_run(config, 20, 9);
+        eprintln!("bundle ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B");
+        assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
+    }
+
+    #[test]
+    fn a_bundle_session_with_uncertainty_resumes_its_networks() {
+        let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
+        config.bundle.uncertainty = Some(Default::default());
+        let (straight, resumed, pipeline, bytes) = interrupted_run(config, 14, 7);
+        eprintln!(
+            "bundle+uncertainty ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B"
+        );
+        assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
+        assert!(pipeline.bundle.as_ref().and_then(|b| b.munet()).is_some());
+    }
+
+    #[test]
+    fn a_damaged_or_mismatched_checkpoint_is_refused() {
+        let synth = scene(4);
+        let camera = synth.camera();
+        let mut pipeline = Pipeline::new(camera, PipelineConfig::default()).unwrap();
+        for i in 0..4 {
+            pipeline.process(input(&synth, i)).unwrap();
+        }
+        let checkpoint = pipeline.checkpoint(&BTreeSet::new()).unwrap();
+        let blobs: BTreeMap<u32, Vec<u8>> = checkpoint.new_keyframes.iter().cloned().collect();
+        let mut get = |k: u32| blobs.get(&k).cloned().ok_or_else(|| EngineError::Dataset(format!("no blob {k}")));
+        let mut damaged = checkpoint.state.clone();
+        damaged[30] ^= 0x40;
+        let error = Pipeline::resume(camera, PipelineConfig::default(), &damaged, &mut get, None).err().unwrap();
+        assert!(error.to_string().contains("checksum"), "{error}");
+        let bundle = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        assert!(Pipeline::resume(camera, bundle, &checkpoint.state, &mut get, None).is_err());
+        let mut missing = |k: u32| Err(EngineError::Dataset(format!("no blob {k}")));
+        assert!(Pipeline::resume(camera, PipelineConfig::default(), &checkpoint.state, &mut missing, None).is_err());
+        assert!(Pipeline::resume(camera, PipelineConfig::default(), &checkpoint.state, &mut get, None).is_ok());
+    }
+}
