@@ -244,7 +244,21 @@ impl Pipeline {
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
             let map = match map_checkpoint {
-                Some(path) => Mapper::load_checkpoint(path, map_config, rasterizer)?,
+                Some(path) => {
+                    let map = Mapper::load_checkpoint(path, map_config, rasterizer)?;
+                    let saved = map.camera();
+                    if (saved.width, saved.height) != (map_camera.width, map_camera.height) {
+                        return Err(EngineError::Dataset(format!(
+                            "{}: the map was made at {}x{}, this session maps at {}x{}",
+                            path.display(),
+                            saved.width,
+                            saved.height,
+                            map_camera.width,
+                            map_camera.height
+                        )));
+                    }
+                    map
+                }
                 None => Mapper::new(map_camera, map_config, rasterizer)?,
             };
             mapper = Some(MapWorker::spawn(map, settings.inbox)?);

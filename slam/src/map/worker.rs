@@ -1,6 +1,6 @@
 //! The session's mapper on its own thread: the tracker hands it keyframes and pose updates by
 //! message and never waits for its iterations; renders, exports and the final refinement are
-//! requests answered in order between keyframes.
+//! requests answered in order between keyframes, and so are checkpoints of the map.
 //!
 //! The inbox is a bounded channel. Pose updates are superseded by the next one, so a full inbox
 //! drops them; a keyframe either waits for room (offline runs, where every keyframe should be
@@ -59,6 +59,11 @@ enum Command {
     Refine {
         iterations: usize,
         reply: Reply<()>,
+    },
+    /// Saves the map (atomically) to the path; the reply, when asked for, says it is on disk.
+    Checkpoint {
+        path: std::path::PathBuf,
+        reply: Option<Reply<()>>,
     },
     /// Ends the thread even while handles are still held elsewhere.
     Stop,
@@ -180,6 +185,21 @@ impl MapHandle {
         self.request(|reply| Command::Refine { iterations, reply })
     }
 
+    /// Saves the map to `path` (temporary file, then rename) after the messages already queued,
+    /// so it is written by the mapping thread between keyframes. With `wait`, waits for room in
+    /// the inbox and for the file; without, returns at once (`Ok(false)` when the full inbox
+    /// skips this checkpoint; a failed write shows in [`MapStatus::last_error`]).
+    pub fn checkpoint(&self, path: std::path::PathBuf, wait: bool) -> Result<bool, EngineError> {
+        if wait {
+            return self.request(|reply| Command::Checkpoint { path, reply: Some(reply) }).map(|()| true);
+        }
+        match self.sender.try_send(Command::Checkpoint { path, reply: None }) {
+            Ok(()) => Ok(true),
+            Err(TrySendError::Full(_)) => Ok(false),
+            Err(TrySendError::Disconnected(_)) => Err(stopped()),
+        }
+    }
+
     /// The latest published status.
     pub fn status(&self) -> MapStatus {
         self.status.lock().unwrap_or_else(PoisonError::into_inner).clone()
@@ -210,6 +230,14 @@ fn run(mut mapper: Mapper, inbox: &Receiver<Command>, status: &Mutex<MapStatus>)
                 let result = mapper.export_ply(&mut bytes).map(|_| bytes).map_err(|e| EngineError::io("PLY export", e));
                 send(&reply, result);
                 Ok(())
+            }
+            Command::Checkpoint { path, reply } => {
+                let result = mapper.save_checkpoint(&path);
+                let failed = result.as_ref().err().map(ToString::to_string);
+                if let Some(reply) = reply {
+                    send(&reply, result);
+                }
+                failed.map_or(Ok(()), |message| Err(EngineError::Numerical(message)))
             }
             Command::Stop => return,
             Command::Refine { iterations, reply } => {
@@ -279,6 +307,13 @@ mod tests {
         let ply = handle.export_ply().unwrap();
         assert!(ply.starts_with(b"ply\n"));
         handle.refine(2).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.ckpt");
+        assert!(handle.checkpoint(path.clone(), true).unwrap());
+        let config =
+            MapperConfig { warmup_keyframes: 1, init_iterations: 5, iterations_per_keyframe: 3, ..MapperConfig::cpu() };
+        let loaded = Mapper::load_checkpoint(&path, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+        assert_eq!(loaded.keyframe_count(), 2, "the mapping thread wrote the whole map");
         let status = handle.status();
         assert_eq!(status.keyframes, 2);
         assert!(status.gaussians > 0 && status.last_error.is_none());

@@ -74,6 +74,8 @@ impl Pipeline {
         let mut needed = Vec::new();
         let mut new_keyframes = Vec::new();
         match &self.bundle {
+            // Before the first frame the tracker has nothing to save.
+            Some(_) if self.trajectory.is_empty() => {}
             Some(bundle) => {
                 bundle.encode_state(&mut e);
                 for k in bundle.checkpoint_keyframes() {
@@ -110,6 +112,35 @@ impl Pipeline {
             needed_keyframes: needed,
             last_sequence: self.last_sequence(),
         })
+    }
+
+    /// Appends frames tracked after the checkpoint that survived only as journal records (the
+    /// server stopped before the next checkpoint): they join the trajectory with their poses,
+    /// referenced to the current keyframe, and the constant velocity continues from them. A
+    /// keyframe among them comes back as a plain frame (its images were not saved). Frames not
+    /// after the last sequence are skipped.
+    pub fn append_restored(&mut self, frames: &[FrameResult]) -> Result<usize, EngineError> {
+        let mut added = 0;
+        for frame in frames {
+            if self.last_sequence().is_some_and(|last| frame.sequence <= last) {
+                continue;
+            }
+            let keyframe_index = self
+                .keyframe_count
+                .checked_sub(1)
+                .ok_or_else(|| EngineError::InvalidInput("no keyframe to attach a restored frame to".into()))?;
+            if let Some(bundle) = &mut self.bundle {
+                bundle.append_restored_frame(frame.timestamp_s, &frame.world_from_camera)?;
+            }
+            self.trajectory.push(FrameResult {
+                is_keyframe: false,
+                keyframe_index: keyframe_index as u32,
+                u_track: None,
+                ..frame.clone()
+            });
+            added += 1;
+        }
+        Ok(added)
     }
 
     /// A pipeline that continues from `state` (from [`Self::checkpoint`]), for the same camera
@@ -162,6 +193,7 @@ impl Pipeline {
             trajectory.push(result);
         }
         match &mut pipeline.bundle {
+            Some(_) if trajectory.is_empty() => {}
             Some(bundle) => {
                 bundle.restore_state(&mut d, &mut |k| keyframe(k as u32))?;
                 if bundle.keyframe_count() != keyframe_count || bundle.frame_count() != trajectory.len() {
@@ -241,7 +273,18 @@ mod tests {
 
     /// Tracks `total` frames, checkpointing after `cut` (through `held` blobs, as the server
     /// does), resumes into a new pipeline and tracks the rest; returns (uninterrupted, resumed).
-    fn interrupted_run(config: PipelineConfig, total: usize, cut: usize) -> (f64, f64, Pipeline, usize) {
+    fn interrupted_run(config: PipelineConfig, total: usize, cut: usize) -> (f64, f64, Pipeline, f64, usize) {
+        interrupted_run_with_journal(config, total, cut, 0)
+    }
+
+    /// [`interrupted_run`] where the last `journaled` frames before the cut come back from
+    /// journal records (poses only) instead of the checkpoint.
+    fn interrupted_run_with_journal(
+        config: PipelineConfig,
+        total: usize,
+        cut: usize,
+        journaled: usize,
+    ) -> (f64, f64, Pipeline, f64, usize) {
         let synth = scene(total);
         let camera = synth.camera();
         let mut straight = Pipeline::new(camera, config.clone()).unwrap();
@@ -251,7 +294,9 @@ mod tests {
         let mut first = Pipeline::new(camera, config.clone()).unwrap();
         let mut blobs: BTreeMap<u32, Vec<u8>> = BTreeMap::new();
         let mut bytes = 0;
-        for i in 0..cut {
+        let saved_at = cut - journaled;
+        let mut journal = Vec::new();
+        for i in 0..saved_at {
             let result = first.process(input(&synth, i)).unwrap();
             if result.is_keyframe {
                 // Checkpoint on every keyframe, as `checkpoints.every_keyframes = 1` does.
@@ -265,8 +310,11 @@ mod tests {
         let held: BTreeSet<u32> = blobs.keys().copied().collect();
         let checkpoint = first.checkpoint(&held).unwrap();
         blobs.extend(checkpoint.new_keyframes.clone());
-        assert_eq!(checkpoint.last_sequence, Some(cut as u64 - 1));
+        assert_eq!(checkpoint.last_sequence, Some(saved_at as u64 - 1));
         let before = first.trajectory();
+        for i in saved_at..cut {
+            journal.push(first.process(input(&synth, i)).unwrap());
+        }
         drop(first);
         let mut resumed = Pipeline::resume(
             camera,
@@ -277,17 +325,26 @@ mod tests {
         )
         .unwrap();
         assert_eq!(resumed.trajectory(), before, "the trajectory resumes exactly");
+        assert_eq!(resumed.append_restored(&journal).unwrap(), journaled);
+        assert_eq!(resumed.append_restored(&journal).unwrap(), 0, "replaying twice adds nothing");
         assert_eq!(resumed.last_sequence(), Some(cut as u64 - 1));
         for i in cut..total {
             resumed.process(input(&synth, i)).unwrap();
         }
         assert_eq!(resumed.frames_tracked(), total as u64);
-        (ate_m(&synth, &straight), ate_m(&synth, &resumed), resumed, bytes)
+        let drift = straight
+            .trajectory()
+            .iter()
+            .zip(resumed.trajectory())
+            .map(|(a, b)| (a.world_from_camera.translation.vector - b.world_from_camera.translation.vector).norm())
+            .fold(0.0, f64::max);
+        eprintln!("largest position difference to the uninterrupted run: {drift:.2e} m");
+        (ate_m(&synth, &straight), ate_m(&synth, &resumed), resumed, drift, bytes)
     }
 
     #[test]
     fn an_odometry_session_resumes_close_to_the_uninterrupted_run() {
-        let (straight, resumed, _, bytes) = interrupted_run(PipelineConfig::default(), 20, 9);
+        let (straight, resumed, _, _, bytes) = interrupted_run(PipelineConfig::default(), 20, 9);
         eprintln!("odometry ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B");
         assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
     }
@@ -296,8 +353,22 @@ mod tests {
     fn a_bundle_session_resumes_close_to_the_uninterrupted_run() {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
-        let (straight, resumed, _, bytes) = interrupted_run(config, 20, 9);
+        let (straight, resumed, _, drift, bytes) = interrupted_run(config, 20, 9);
         eprintln!("bundle ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B");
+        assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
+        // The whole window is restored, so the resumed run is the uninterrupted one.
+        assert!(drift < 1e-9, "the resumed run drifted {drift} m from the uninterrupted one");
+    }
+
+    #[test]
+    fn journaled_frames_after_the_checkpoint_rejoin_the_trajectory() {
+        let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
+        config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
+        let (straight, resumed, _, _, _) = interrupted_run_with_journal(config, 20, 10, 3);
+        eprintln!("bundle ATE with 3 journaled frames: uninterrupted {straight:.5} m, resumed {resumed:.5} m");
+        assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
+        let (straight, resumed, _, _, _) = interrupted_run_with_journal(PipelineConfig::default(), 20, 10, 3);
+        eprintln!("odometry ATE with 3 journaled frames: uninterrupted {straight:.5} m, resumed {resumed:.5} m");
         assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
     }
 
@@ -306,7 +377,8 @@ mod tests {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
         config.bundle.uncertainty = Some(Default::default());
-        let (straight, resumed, pipeline, bytes) = interrupted_run(config, 14, 7);
+        let (straight, resumed, pipeline, drift, bytes) = interrupted_run(config, 14, 7);
+        assert!(drift < 1e-9, "the resumed run drifted {drift} m from the uninterrupted one");
         eprintln!(
             "bundle+uncertainty ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B"
         );

@@ -41,6 +41,33 @@ impl BundleTracker {
         self.frames.len()
     }
 
+    /// Appends a frame known only by its pose (a journal record of a frame tracked after the
+    /// checkpoint), referenced to the newest keyframe; it moves the constant-velocity prediction
+    /// and the keyframe policy's frame count as a tracked frame does.
+    pub fn append_restored_frame(
+        &mut self,
+        timestamp_s: f64,
+        world_from_camera: &nalgebra::Isometry3<f64>,
+    ) -> Result<(), EngineError> {
+        let reference = self
+            .graph
+            .len()
+            .checked_sub(1)
+            .ok_or_else(|| EngineError::InvalidInput("no keyframe to attach a restored frame to".into()))?;
+        let reference_pose = self.graph.keyframes[reference].camera_from_world;
+        let camera_from_world = world_from_camera.inverse();
+        self.frames.push(FrameRecord {
+            timestamp_s,
+            reference,
+            reference_from_camera: reference_pose * world_from_camera,
+            reference_at_tracking: reference_pose,
+            keyframe: None,
+        });
+        self.last_poses = [self.last_poses[1], Some(camera_from_world)];
+        self.frames_since_keyframe += 1;
+        Ok(())
+    }
+
     /// Keyframes whose blobs the state needs: the window.
     pub fn checkpoint_keyframes(&self) -> std::ops::Range<usize> {
         self.graph.window_start..self.graph.len()
