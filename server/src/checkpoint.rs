@@ -338,7 +338,10 @@ fn read_manifest(dir: &Path) -> Result<Manifest, EngineError> {
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
     let manifest: Manifest = toml::from_str(&text).map_err(|e| corrupt(&path, e))?;
     if manifest.format_version != FORMAT_VERSION {
-        return Err(corrupt(&path, format!("format version {}, this build reads {FORMAT_VERSION}", manifest.format_version)));
+        return Err(corrupt(
+            &path,
+            format!("format version {}, this build reads {FORMAT_VERSION}", manifest.format_version),
+        ));
     }
     Ok(manifest)
 }
@@ -489,7 +492,11 @@ impl SessionDisk {
 
     /// Writes a checkpoint: new keyframe blobs, the state, then the manifest; then removes what
     /// the previous checkpoint needed and this one does not, and empties the journal.
-    pub fn write(&mut self, checkpoint: &PipelineCheckpoint, mut manifest: Manifest) -> Result<WriteReport, EngineError> {
+    pub fn write(
+        &mut self,
+        checkpoint: &PipelineCheckpoint,
+        mut manifest: Manifest,
+    ) -> Result<WriteReport, EngineError> {
         let started = Instant::now();
         let keyframes = self.dir.join(KEYFRAMES);
         std::fs::create_dir_all(&keyframes).map_err(|e| io(&keyframes, e))?;
@@ -583,7 +590,9 @@ mod tests {
         let back = read_journal(&path, Some(1)).unwrap();
         assert_eq!(back.iter().map(|r| r.sequence).collect::<Vec<_>>(), vec![2, 3]);
         let r = &back[0];
-        assert!((r.world_from_camera.translation.vector - result(2).world_from_camera.translation.vector).norm() < 1e-12);
+        assert!(
+            (r.world_from_camera.translation.vector - result(2).world_from_camera.translation.vector).norm() < 1e-12
+        );
         assert_eq!((r.is_keyframe, r.keyframe_index), (false, 0));
         assert!(back[1].is_keyframe);
     }

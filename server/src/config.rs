@@ -66,6 +66,8 @@ pub struct Config {
     pub auth: AuthConfig,
     /// Shutdown behaviour.
     pub shutdown: ShutdownConfig,
+    /// Session checkpoints on disk (restart recovery).
+    pub checkpoints: CheckpointsConfig,
 }
 
 /// Session limits and stream behaviour.
@@ -194,6 +196,24 @@ pub struct AuthConfig {
     pub tokens: BTreeMap<String, String>,
 }
 
+/// Session checkpoints: a directory per session with its trajectory, tracker state, networks
+/// and map, so a restarted server resumes its sessions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointsConfig {
+    /// Where sessions checkpoint; empty turns checkpoints off (sessions end with the server).
+    pub dir: String,
+    /// A checkpoint every this many keyframes (and at the first frame and at shutdown); frames
+    /// in between are durable through a per-frame journal.
+    pub every_keyframes: usize,
+}
+
+impl Default for CheckpointsConfig {
+    fn default() -> Self {
+        Self { dir: String::new(), every_keyframes: 1 }
+    }
+}
+
 /// Shutdown behaviour.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -215,6 +235,7 @@ impl Default for Config {
             mapping: MappingConfig::default(),
             auth: AuthConfig::default(),
             shutdown: ShutdownConfig::default(),
+            checkpoints: CheckpointsConfig::default(),
         }
     }
 }
@@ -319,6 +340,7 @@ impl Config {
             ("scheduler.max_concurrent", self.scheduler.max_concurrent),
             ("sessions.max_message_bytes", self.sessions.max_message_bytes),
             ("mapping.inbox", self.mapping.inbox),
+            ("checkpoints.every_keyframes", self.checkpoints.every_keyframes),
         ];
         for (key, value) in positive {
             if value == 0 {
@@ -442,6 +464,12 @@ mod tests {
         assert_eq!(config.sessions.frame_queue, 4);
         assert_eq!(config.sessions.backpressure, BackpressurePolicy::Reject);
         assert_eq!(config.sessions.idle_timeout_s, 9);
+        let env = vec![
+            ("SCOUT_CHECKPOINTS_DIR".to_string(), "/var/lib/scout".to_string()),
+            ("SCOUT_CHECKPOINTS_EVERY_KEYFRAMES".to_string(), "5".to_string()),
+        ];
+        let config = Config::load(None, env, &[]).unwrap();
+        assert_eq!((config.checkpoints.dir.as_str(), config.checkpoints.every_keyframes), ("/var/lib/scout", 5));
     }
 
     #[test]

@@ -4,12 +4,14 @@
 //! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides,
 //! - [`auth`]: bearer tokens to tenants,
 //! - [`manager`] and [`session`]: the session manager and one actor per session,
+//! - [`checkpoint`]: session checkpoints on disk, so a restarted server resumes its sessions,
 //! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
 //! - [`service`]: the `scout.v1.ScoutService` handlers, including the Track stream,
 //! - [`error`]: engine and server errors mapped to `tonic::Status` in one place,
 //! - [`metrics`]: Prometheus metrics and their endpoint.
 
 pub mod auth;
+pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod manager;

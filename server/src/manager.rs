@@ -17,6 +17,8 @@ use crate::metrics::Metrics;
 use crate::scheduler::Scheduler;
 use crate::session::{ActorContext, OwnedEvent, SessionHandle, SessionInfo, SessionSpec, unix_ms};
 
+mod restore;
+
 /// Depth units per metre when a request leaves `depth_scale` at 0 (the TUM convention).
 pub const DEFAULT_DEPTH_SCALE: f64 = 5000.0;
 
@@ -58,6 +60,7 @@ impl SessionManager {
             idle_timeout: Duration::from_secs(config.sessions.idle_timeout_s),
             frame_queue: config.sessions.frame_queue,
             on_exit,
+            checkpoints: None,
         };
         Self { sessions, config, context, events }
     }
@@ -194,11 +197,16 @@ impl SessionManager {
         handle.close(reason).await
     }
 
-    /// Closes every session (server shutdown).
+    /// Closes every session (server shutdown); with checkpoints on, checkpoints them instead, so
+    /// the next server resumes them.
     pub async fn close_all(&self, reason: &str) {
         let handles: Vec<SessionHandle> = read(&self.sessions).values().cloned().collect();
         for handle in handles {
-            let _ = handle.close(reason).await;
+            if self.context.checkpoints.is_some() {
+                let _ = handle.suspend().await;
+            } else {
+                let _ = handle.close(reason).await;
+            }
         }
     }
 

@@ -3,7 +3,7 @@
 use std::net::SocketAddr;
 
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
+    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
 };
 
 /// Every metric the server exports, registered in one registry.
@@ -28,6 +28,12 @@ pub struct Metrics {
     pub scheduler_run: HistogramVec,
     /// Compute time per session, microseconds, by class.
     pub session_compute_us: IntCounterVec,
+    /// Session checkpoint time, seconds, by step (`serialise` in the engine job, `write` to disk).
+    pub checkpoint_seconds: HistogramVec,
+    /// Bytes of session checkpoints written.
+    pub checkpoint_bytes: IntCounter,
+    /// Checkpoint or journal writes that failed.
+    pub checkpoint_failures: IntCounter,
 }
 
 impl Metrics {
@@ -59,6 +65,17 @@ impl Metrics {
             Opts::new("session_compute_microseconds_total", "Compute time per session and class"),
             &["session", "class"],
         )?;
+        let checkpoint_seconds = HistogramVec::new(
+            HistogramOpts::new("checkpoint_seconds", "Session checkpoint time, by step")
+                .buckets(vec![0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5]),
+            &["step"],
+        )?;
+        let checkpoint_bytes = IntCounter::new("checkpoint_bytes_total", "Bytes of session checkpoints written")?;
+        let checkpoint_failures =
+            IntCounter::new("checkpoint_failures_total", "Checkpoint or journal writes that failed")?;
+        registry.register(Box::new(checkpoint_seconds.clone()))?;
+        registry.register(Box::new(checkpoint_bytes.clone()))?;
+        registry.register(Box::new(checkpoint_failures.clone()))?;
         registry.register(Box::new(frames.clone()))?;
         registry.register(Box::new(frame_latency.clone()))?;
         registry.register(Box::new(sessions_active.clone()))?;
@@ -79,6 +96,9 @@ impl Metrics {
             scheduler_wait,
             scheduler_run,
             session_compute_us,
+            checkpoint_seconds,
+            checkpoint_bytes,
+            checkpoint_failures,
         })
     }
 

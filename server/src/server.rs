@@ -73,7 +73,8 @@ impl RunningServer {
         &self.metrics
     }
 
-    /// Drains streams (queued frames still get their updates), closes every session, stops the
+    /// Drains streams (queued frames still get their updates), closes every session (with
+    /// checkpoints on: checkpoints it, for the next server to resume), stops the
     /// scheduler and waits for the transport to finish, at most the configured grace period.
     pub async fn shutdown(self) -> Result<(), ServeError> {
         tracing::info!("shutting down: draining streams");
@@ -124,7 +125,17 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
 
     let scheduler = Scheduler::new(config.scheduler.max_concurrent, config.scheduler.quantum_ms, metrics.clone())
         .map_err(|e| ServeError::Setup(format!("cannot start engine threads: {e}")))?;
-    let manager = Arc::new(SessionManager::new(config.clone(), scheduler.clone(), metrics.clone()));
+    let mut manager = SessionManager::new(config.clone(), scheduler.clone(), metrics.clone());
+    if !config.checkpoints.dir.is_empty() {
+        let dir = std::path::Path::new(&config.checkpoints.dir);
+        let store = crate::checkpoint::CheckpointStore::open(dir, config.checkpoints.every_keyframes)
+            .map_err(|e| ServeError::Setup(format!("checkpoints.dir: {e}")))?;
+        manager = manager.with_checkpoints(store);
+        // Before serving: a client reconnecting right after the restart finds its session.
+        let restored = manager.restore_checkpoints().await;
+        tracing::info!(restored, dir = %dir.display(), "checkpoints on");
+    }
+    let manager = Arc::new(manager);
     let api = ScoutApi::new(Arc::clone(&manager), metrics.clone(), shutdown_rx.clone());
     let max_message_bytes = config.sessions.max_message_bytes;
     let scout = ScoutServiceServer::new(api)

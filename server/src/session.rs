@@ -14,10 +14,11 @@ use scout_slam::geom::PinholeCamera;
 use scout_slam::image::{decode_color, decode_depth};
 use scout_slam::map::RenderedView;
 use scout_slam::map::worker::MapHandle;
-use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineConfig};
+use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineCheckpoint, PipelineConfig};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tracing::Instrument;
 
+use crate::checkpoint::{CheckpointStore, Manifest, SessionDisk};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
 use crate::scheduler::{Priority, Scheduler};
@@ -116,9 +117,22 @@ pub struct OwnedEvent {
 
 /// Messages to the actor.
 pub(crate) enum Command {
-    Attach { reply: oneshot::Sender<(u64, SessionInfo)> },
-    Frame { frame: RawFrame, stream_epoch: u64, reply: oneshot::Sender<Result<v1::TrackUpdate, ServerError>> },
-    Close { reason: String, reply: oneshot::Sender<(SessionInfo, Vec<FrameResult>)> },
+    Attach {
+        reply: oneshot::Sender<(u64, SessionInfo)>,
+    },
+    Frame {
+        frame: RawFrame,
+        stream_epoch: u64,
+        reply: oneshot::Sender<Result<v1::TrackUpdate, ServerError>>,
+    },
+    Close {
+        reason: String,
+        reply: oneshot::Sender<(SessionInfo, Vec<FrameResult>)>,
+    },
+    /// Checkpoint and stop, keeping the checkpoint (server shutdown with checkpoints on).
+    Suspend {
+        reply: oneshot::Sender<()>,
+    },
 }
 
 /// Cloneable handle to a running session.
@@ -147,6 +161,8 @@ pub(crate) struct ActorContext {
     pub(crate) frame_queue: usize,
     /// Called with the session id when the actor ends, so the manager forgets it.
     pub(crate) on_exit: Arc<dyn Fn(&str) + Send + Sync>,
+    /// Where sessions checkpoint, when checkpoints are on.
+    pub(crate) checkpoints: Option<CheckpointStore>,
 }
 
 pub(crate) fn unix_ms() -> i64 {
@@ -167,20 +183,32 @@ impl SessionHandle {
         context: ActorContext,
     ) -> Result<Self, ServerError> {
         let pipeline = Pipeline::new(spec.camera, spec.pipeline.clone())?;
-        let now = unix_ms();
+        Ok(Self::start(id, owner, spec, pipeline, unix_ms(), context))
+    }
+
+    /// Starts the actor of a session over `pipeline`, new or resumed from a checkpoint (its
+    /// progress and durable sequence are the pipeline's).
+    pub(crate) fn start(
+        id: String,
+        owner: String,
+        spec: SessionSpec,
+        pipeline: Pipeline,
+        created_unix_ms: i64,
+        context: ActorContext,
+    ) -> Self {
         let info = SessionInfo {
             id: id.clone(),
             owner: owner.clone(),
             spec,
             state: v1::SessionState::Active,
-            frames_tracked: 0,
-            keyframes: 0,
-            last_durable_sequence: None,
-            created_unix_ms: now,
-            last_activity_unix_ms: now,
+            frames_tracked: pipeline.frames_tracked(),
+            keyframes: pipeline.keyframe_count() as u64,
+            last_durable_sequence: pipeline.last_sequence(),
+            created_unix_ms,
+            last_activity_unix_ms: unix_ms(),
             streaming: false,
         };
-        let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: Vec::new() }));
+        let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: pipeline.trajectory() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
         let handle = Self {
             id: id.clone(),
@@ -191,12 +219,19 @@ impl SessionHandle {
             map: pipeline.map_handle(),
             scheduler: context.scheduler.clone(),
         };
-        let actor =
-            Actor { handle: handle.clone(), pipeline: Arc::new(Mutex::new(pipeline)), context, failed_epoch: None };
+        let disk = context.checkpoints.as_ref().map(|store| Arc::new(Mutex::new(store.writer(&id))));
+        let actor = Actor {
+            handle: handle.clone(),
+            pipeline: Arc::new(Mutex::new(pipeline)),
+            context,
+            failed_epoch: None,
+            disk,
+            pending: None,
+        };
         // A root span: the session outlives the CreateSession request that started it.
         let span = tracing::info_span!(parent: None, "session", id = %id, tenant = %owner);
         tokio::spawn(actor.run(commands).instrument(span));
-        Ok(handle)
+        handle
     }
 
     /// The mapping thread's handle, or FAILED_PRECONDITION when the session does not map.
@@ -292,6 +327,14 @@ impl SessionHandle {
         }
     }
 
+    /// Checkpoints the session after the frames already queued and stops its actor, keeping
+    /// the checkpoint so the next server resumes it (shutdown with checkpoints on).
+    pub async fn suspend(&self) -> Result<(), ServerError> {
+        let (reply, result) = oneshot::channel();
+        self.inbox.send(Command::Suspend { reply }).await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))?;
+        result.await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))
+    }
+
     /// Closes the session after the frames already queued and the final optimisation; returns
     /// its final description and trajectory.
     pub async fn close(&self, reason: &str) -> Result<(SessionInfo, Vec<FrameResult>), ServerError> {
@@ -310,11 +353,19 @@ struct Actor {
     context: ActorContext,
     /// A stream whose frame failed: its later queued frames are dropped, not tracked.
     failed_epoch: Option<u64>,
+    /// The session's checkpoint writer and journal, when checkpoints are on.
+    disk: Option<Arc<Mutex<SessionDisk>>>,
+    /// A checkpoint serialised by the last frame's engine job, written after its update is sent.
+    pending: Option<PipelineCheckpoint>,
 }
 
 impl Actor {
     async fn run(mut self, mut commands: mpsc::Receiver<Command>) {
         tracing::info!("session started");
+        if self.disk.is_some() {
+            // A new session is on disk before its first frame; a resumed one folds its journal in.
+            self.checkpoint_now(false).await;
+        }
         let mut close_reason = String::from("server shutdown");
         loop {
             let command = tokio::select! {
@@ -325,6 +376,7 @@ impl Actor {
                     }
                     close_reason = "idle timeout".into();
                     tracing::info!(timeout_s = self.context.idle_timeout.as_secs(), "closing idle session");
+                    self.remove_checkpoint().await;
                     break;
                 }
             };
@@ -344,9 +396,22 @@ impl Actor {
                     let result = self.track(frame, stream_epoch).await;
                     // The stream may be gone; the frame's effect stays durable either way.
                     let _ = reply.send(result);
+                    // Written after the update went out: the frame is durable by its journal
+                    // record already; the next frame waits for this write, other sessions don't.
+                    if let Some(checkpoint) = self.pending.take() {
+                        self.write_checkpoint(checkpoint, false).await;
+                    }
+                }
+                Some(Command::Suspend { reply }) => {
+                    self.checkpoint_now(true).await;
+                    tracing::info!("session suspended; its checkpoint stays for the next server");
+                    let _ = reply.send(());
+                    (self.context.on_exit)(&self.handle.id);
+                    return;
                 }
                 Some(Command::Close { reason, reply }) => {
                     self.final_optimisation().await;
+                    self.remove_checkpoint().await;
                     let info = self.finish(&reason);
                     let _ = reply.send((info, self.handle.trajectory()));
                     (self.context.on_exit)(&self.handle.id);
@@ -374,6 +439,79 @@ impl Actor {
             Ok(Ok(trajectory)) => lock(&self.handle.shared).trajectory = trajectory,
             Ok(Err(error)) => tracing::warn!(%error, "final optimisation failed; keeping the online poses"),
             Err(error) => tracing::warn!(%error, "final optimisation did not run"),
+        }
+    }
+
+    /// Serialises the engine state now (an engine job) and writes it; with `wait_for_map`, also
+    /// waits until the mapping thread has written the map.
+    async fn checkpoint_now(&mut self, wait_for_map: bool) {
+        let Some(disk) = self.disk.clone() else { return };
+        let pipeline = Arc::clone(&self.pipeline);
+        let started = Instant::now();
+        let outcome = self
+            .context
+            .scheduler
+            .run(Priority::Map, &self.handle.id, move || {
+                let held = lock_disk(&disk).held().clone();
+                let pipeline = pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                pipeline.checkpoint(&held)
+            })
+            .await;
+        match outcome {
+            Ok(Ok(checkpoint)) => {
+                self.context
+                    .metrics
+                    .checkpoint_seconds
+                    .with_label_values(&["serialise"])
+                    .observe(started.elapsed().as_secs_f64());
+                self.write_checkpoint(checkpoint, wait_for_map).await;
+            }
+            Ok(Err(error)) => self.checkpoint_failed(&error.to_string()),
+            Err(error) => self.checkpoint_failed(&error.to_string()),
+        }
+    }
+
+    /// Writes a serialised checkpoint on the blocking pool and asks the mapping thread for the map.
+    async fn write_checkpoint(&mut self, checkpoint: PipelineCheckpoint, wait_for_map: bool) {
+        let Some(disk) = self.disk.clone() else { return };
+        let manifest = Manifest::of(&self.handle.info());
+        let map = self.handle.map.clone();
+        let written = tokio::task::spawn_blocking(move || {
+            let mut disk = lock_disk(&disk);
+            let report = disk.write(&checkpoint, manifest)?;
+            let map_path = disk.map_path();
+            drop(disk);
+            if let Some(map) = map {
+                // Without waiting, a busy mapping thread may skip this one; the next one catches up.
+                map.checkpoint(map_path, wait_for_map)?;
+            }
+            Ok::<_, scout_slam::EngineError>(report)
+        })
+        .await;
+        match written {
+            Ok(Ok(report)) => {
+                let metrics = &self.context.metrics;
+                metrics.checkpoint_seconds.with_label_values(&["write"]).observe(report.seconds);
+                metrics.checkpoint_bytes.inc_by(report.bytes as u64);
+                tracing::debug!(bytes = report.bytes, write_ms = report.seconds * 1e3, "checkpoint written");
+            }
+            Ok(Err(error)) => self.checkpoint_failed(&error.to_string()),
+            Err(error) => self.checkpoint_failed(&error.to_string()),
+        }
+    }
+
+    fn checkpoint_failed(&self, error: &str) {
+        self.context.metrics.checkpoint_failures.inc();
+        tracing::error!(%error, "checkpoint failed; the session goes on from its previous checkpoint");
+    }
+
+    /// Removes the session's checkpoint: a closed session must not come back after a restart.
+    async fn remove_checkpoint(&mut self) {
+        let Some(disk) = self.disk.take() else { return };
+        match tokio::task::spawn_blocking(move || lock_disk(&disk).remove()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(error)) => tracing::error!(%error, "cannot remove the closed session's checkpoint"),
+            Err(error) => tracing::error!(%error, "cannot remove the closed session's checkpoint"),
         }
     }
 
@@ -416,6 +554,8 @@ impl Actor {
         let spec = self.handle.info().spec;
         let encoding = spec.uncertainty_encoding;
         let pipeline = Arc::clone(&self.pipeline);
+        let disk = self.disk.clone();
+        let metrics = self.context.metrics.clone();
         let received = raw.received;
         let span = tracing::debug_span!("frame", sequence = raw.frame.sequence);
         let result = self
@@ -428,10 +568,12 @@ impl Actor {
                 let result = pipeline.process(frame).map_err(ServerError::from)?;
                 // A keyframe may move earlier poses (bundle adjustment): refresh them all then.
                 let refreshed = result.is_keyframe.then(|| pipeline.trajectory());
-                Ok::<_, ServerError>((result, refreshed))
+                let checkpoint = disk.and_then(|disk| journal_and_serialise(&disk, &pipeline, &result, &metrics));
+                Ok::<_, ServerError>((result, refreshed, checkpoint))
             })
             .await??;
-        let (result, refreshed) = result;
+        let (result, refreshed, checkpoint) = result;
+        self.pending = checkpoint;
         let latency_ms = received.elapsed().as_secs_f64() * 1e3;
         self.context.metrics.frames.with_label_values(&["tracked"]).inc();
         self.context.metrics.frame_latency.with_label_values(&["rgbd"]).observe(latency_ms / 1e3);
@@ -458,6 +600,42 @@ impl Actor {
             let _ = self.context.events.send(OwnedEvent { owner: self.handle.owner.clone(), event });
         }
         Ok(update)
+    }
+}
+
+fn lock_disk(disk: &Mutex<SessionDisk>) -> MutexGuard<'_, SessionDisk> {
+    // The writer's state is a few counters and file handles; a panic mid-write leaves it usable.
+    disk.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// In the frame's engine job: the frame's journal record, then the checkpoint when one is due
+/// (the first frame, and every `checkpoints.every_keyframes` keyframes). A disk failure is
+/// logged and counted, never fails the frame (it is tracked; the session goes on in memory).
+fn journal_and_serialise(
+    disk: &Mutex<SessionDisk>,
+    pipeline: &Pipeline,
+    result: &FrameResult,
+    metrics: &Metrics,
+) -> Option<PipelineCheckpoint> {
+    let mut disk = lock_disk(disk);
+    if let Err(error) = disk.journal(result) {
+        metrics.checkpoint_failures.inc();
+        tracing::error!(%error, sequence = result.sequence, "journal append failed");
+    }
+    if !(disk.due(result.is_keyframe) || pipeline.frames_tracked() == 1) {
+        return None;
+    }
+    let started = Instant::now();
+    match pipeline.checkpoint(disk.held()) {
+        Ok(checkpoint) => {
+            metrics.checkpoint_seconds.with_label_values(&["serialise"]).observe(started.elapsed().as_secs_f64());
+            Some(checkpoint)
+        }
+        Err(error) => {
+            metrics.checkpoint_failures.inc();
+            tracing::error!(%error, "checkpoint serialisation failed");
+            None
+        }
     }
 }
 
