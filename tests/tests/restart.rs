@@ -1,0 +1,115 @@
+//! Restart recovery: a server with `checkpoints.dir` checkpoints its sessions at shutdown, and
+//! the next server on the same directory resumes them (same id, owner, durable sequence and
+//! trajectory), so a client continues where it was; a damaged checkpoint is skipped, a closed
+//! session does not come back.
+
+#![allow(clippy::unwrap_used)] // test helpers unwrap: a panic is the failure report
+
+use std::sync::Arc;
+
+use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, fetch_trajectory, stream_session};
+use scout_e2e::{client, small_scene, start, test_config};
+use scout_proto::v1;
+use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
+
+fn checkpointed(dir: &std::path::Path) -> scout_server::Config {
+    let mut config = test_config();
+    config.checkpoints.dir = dir.display().to_string();
+    config
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_server_resumes_the_session_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = small_scene("static_xyz", 16, 160, 120);
+    let options = SessionOptions { monocular: false, tracker: Some(v1::TrackerKind::BundleAdjustment) };
+
+    let server = start(checkpointed(dir.path())).await;
+    let mut first = client(&server).await;
+    let session = create_session_with(&mut first, source.as_ref(), "restart", &options).await.unwrap();
+    let cut = StreamOptions { stop_after: Some(8), ..StreamOptions::default() };
+    let report = stream_session(&first, &session, Arc::clone(&source), &cut, &|_| {}).await.unwrap();
+    assert_eq!(report.trajectory.len(), 8);
+    let before = report.trajectory;
+    server.shutdown().await.unwrap();
+    assert!(dir.path().join(&session).join("manifest.toml").is_file(), "the shutdown left a checkpoint");
+
+    let server = start(checkpointed(dir.path())).await;
+    let mut second = client(&server).await;
+    let info = second
+        .get_session(v1::GetSessionRequest { session_id: session.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.state, v1::SessionState::Active as i32);
+    assert_eq!((info.last_durable_sequence, info.frames_tracked), (Some(7), 8));
+    assert_eq!((info.name.as_str(), info.width, info.height), ("restart", 160, 120));
+    let listed = second.list_sessions(v1::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+    assert_eq!(listed.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(), vec![session.as_str()]);
+    let restored = fetch_trajectory(&second, &session).await.unwrap();
+    assert_eq!(restored.len(), 8);
+    for (a, b) in restored.iter().zip(&before) {
+        assert_eq!(a.timestamp_s, b.timestamp_s);
+        let moved = (a.world_from_camera.translation.vector - b.world_from_camera.translation.vector).norm();
+        assert!(moved < 1e-9, "a restored pose moved by {moved} m");
+    }
+
+    // The client's resume sends only the frames after the durable one.
+    let report =
+        stream_session(&second, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+    assert_eq!(report.updates, 8, "frames 8..16 only");
+    let trajectory = fetch_trajectory(&second, &session).await.unwrap();
+    let gt = source.ground_truth().unwrap();
+    let stamps: Vec<f64> = trajectory.iter().map(|e| e.timestamp_s).collect();
+    assert_eq!(stamps, gt.iter().map(|e| e.timestamp_s).collect::<Vec<_>>(), "every frame exactly once, in order");
+    let ate = absolute_trajectory_error(&gt, &trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
+    eprintln!("ATE after a restart: {:.4} m", ate.rmse_m);
+    assert!(ate.rmse_m < 0.02, "ATE {:.4} m after the restart", ate.rmse_m);
+
+    // Closing removes the checkpoint: the session does not come back.
+    second.close_session(v1::CloseSessionRequest { session_id: session.clone() }).await.unwrap();
+    assert!(!dir.path().join(&session).exists(), "a closed session's checkpoint is removed");
+    server.shutdown().await.unwrap();
+    let server = start(checkpointed(dir.path())).await;
+    assert!(server.manager().is_empty());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_checkpoint_is_skipped_and_the_others_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = small_scene("static_xyz", 4, 80, 60);
+    let server = start(checkpointed(dir.path())).await;
+    let mut first = client(&server).await;
+    let mut sessions = Vec::new();
+    for name in ["kept", "damaged", "truncated"] {
+        let session = create_session_with(&mut first, source.as_ref(), name, &SessionOptions::default()).await.unwrap();
+        stream_session(&first, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+        sessions.push(session);
+    }
+    server.shutdown().await.unwrap();
+
+    // Flip a byte in one session's state, cut another's manifest short, and add a stray folder.
+    let state = std::fs::read_dir(dir.path().join(&sessions[1]))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("state-"))
+        .unwrap();
+    let mut bytes = std::fs::read(&state).unwrap();
+    bytes[40] ^= 0xff;
+    std::fs::write(&state, bytes).unwrap();
+    let manifest = dir.path().join(&sessions[2]).join("manifest.toml");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(&manifest, &text[..text.len() / 2]).unwrap();
+    std::fs::create_dir(dir.path().join("not-a-session")).unwrap();
+
+    let server = start(checkpointed(dir.path())).await;
+    let mut second = client(&server).await;
+    let listed = second.list_sessions(v1::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+    assert_eq!(listed.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(), vec![sessions[0].as_str()]);
+    assert_eq!(listed[0].frames_tracked, 4);
+    let missing = second.get_session(v1::GetSessionRequest { session_id: sessions[1].clone() }).await.unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound);
+    assert!(dir.path().join(&sessions[1]).exists(), "a damaged checkpoint stays on disk for inspection");
+    server.shutdown().await.unwrap();
+}
