@@ -31,16 +31,16 @@ async fn a_restarted_server_resumes_the_session_where_it_stopped() {
     let report = stream_session(&first, &session, Arc::clone(&source), &cut, &|_| {}).await.unwrap();
     assert_eq!(report.trajectory.len(), 8);
     let before = report.trajectory;
+    let metrics = server.metrics().render();
+    for line in metrics.lines().filter(|l| l.starts_with("scout_checkpoint_") && !l.contains("_bucket")) {
+        eprintln!("{line}");
+    }
     server.shutdown().await.unwrap();
     assert!(dir.path().join(&session).join("manifest.toml").is_file(), "the shutdown left a checkpoint");
 
     let server = start(checkpointed(dir.path())).await;
     let mut second = client(&server).await;
-    let info = second
-        .get_session(v1::GetSessionRequest { session_id: session.clone() })
-        .await
-        .unwrap()
-        .into_inner();
+    let info = second.get_session(v1::GetSessionRequest { session_id: session.clone() }).await.unwrap().into_inner();
     assert_eq!(info.state, v1::SessionState::Active as i32);
     assert_eq!((info.last_durable_sequence, info.frames_tracked), (Some(7), 8));
     assert_eq!((info.name.as_str(), info.width, info.height), ("restart", 160, 120));
@@ -63,8 +63,15 @@ async fn a_restarted_server_resumes_the_session_where_it_stopped() {
     let stamps: Vec<f64> = trajectory.iter().map(|e| e.timestamp_s).collect();
     assert_eq!(stamps, gt.iter().map(|e| e.timestamp_s).collect::<Vec<_>>(), "every frame exactly once, in order");
     let ate = absolute_trajectory_error(&gt, &trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
-    eprintln!("ATE after a restart: {:.4} m", ate.rmse_m);
+    // The same frames in one go, in a session of the same server, for comparison.
+    let straight = create_session_with(&mut second, source.as_ref(), "straight", &options).await.unwrap();
+    let report =
+        stream_session(&second, &straight, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+    let reference = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
+    eprintln!("ATE: {:.4} m after a restart, {:.4} m uninterrupted", ate.rmse_m, reference.rmse_m);
+    assert!(ate.rmse_m <= 2.0 * reference.rmse_m + 0.005, "ATE {:.4} m after the restart", ate.rmse_m);
     assert!(ate.rmse_m < 0.02, "ATE {:.4} m after the restart", ate.rmse_m);
+    second.close_session(v1::CloseSessionRequest { session_id: straight }).await.unwrap();
 
     // Closing removes the checkpoint: the session does not come back.
     second.close_session(v1::CloseSessionRequest { session_id: session.clone() }).await.unwrap();
@@ -111,5 +118,47 @@ async fn a_damaged_checkpoint_is_skipped_and_the_others_resume() {
     let missing = second.get_session(v1::GetSessionRequest { session_id: sessions[1].clone() }).await.unwrap_err();
     assert_eq!(missing.code(), tonic::Code::NotFound);
     assert!(dir.path().join(&sessions[1]).exists(), "a damaged checkpoint stays on disk for inspection");
+    server.shutdown().await.unwrap();
+}
+
+fn depth_render(session: &str, camera: &scout_slam::geom::PinholeCamera) -> v1::RenderRequest {
+    v1::RenderRequest {
+        session_id: session.to_string(),
+        world_from_camera: Some(v1::Pose::from(&nalgebra::Isometry3::<f64>::identity())),
+        intrinsics: Some(scout_proto::convert::camera_to_proto(camera)),
+        width: camera.width,
+        height: camera.height,
+        outputs: vec![v1::RenderOutput::Depth as i32],
+        encoding: v1::ImageEncoding::Raw as i32,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mapping_session_resumes_with_its_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = checkpointed(dir.path());
+    config.mapping.enabled = true;
+    let source = small_scene("static_xyz", 12, 80, 60);
+    let camera = source.camera();
+    let server = start(config.clone()).await;
+    let mut first = client(&server).await;
+    let session = create_session_with(&mut first, source.as_ref(), "mapped", &SessionOptions::default()).await.unwrap();
+    let cut = StreamOptions { stop_after: Some(6), ..StreamOptions::default() };
+    stream_session(&first, &session, Arc::clone(&source), &cut, &|_| {}).await.unwrap();
+    // Waits behind the keyframes queued for the mapping thread, as the shutdown checkpoint does.
+    let before = first.render(depth_render(&session, &camera)).await.unwrap().into_inner();
+    server.shutdown().await.unwrap();
+    assert!(dir.path().join(&session).join("map.bin").is_file(), "the mapping thread wrote the map at shutdown");
+
+    let server = start(config).await;
+    let mut second = client(&server).await;
+    let after = second.render(depth_render(&session, &camera)).await.unwrap().into_inner();
+    let covered = after.depth.chunks_exact(4).filter(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) > 0.0).count();
+    eprintln!("restored map covers {covered} of {} pixels", camera.width * camera.height);
+    assert!(covered > 0, "the restored map is not empty");
+    assert_eq!(after.depth, before.depth, "the restored map renders as the saved one did");
+    let report =
+        stream_session(&second, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+    assert_eq!((report.updates, report.trajectory.len()), (6, 12));
     server.shutdown().await.unwrap();
 }
