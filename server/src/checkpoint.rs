@@ -565,7 +565,7 @@ mod tests {
                 nalgebra::Vector3::new(0.1 * sequence as f64, 0.0, 0.2),
                 nalgebra::Vector3::new(0.0, 0.01, 0.0),
             ),
-            is_keyframe: sequence % 3 == 0,
+            is_keyframe: sequence.is_multiple_of(3),
             keyframe_index: (sequence / 3) as u32,
             iterations: 0,
             inlier_ratio: 0.0,
