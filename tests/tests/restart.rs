@@ -162,3 +162,43 @@ async fn a_mapping_session_resumes_with_its_map() {
     assert_eq!((report.updates, report.trajectory.len()), (6, 12));
     server.shutdown().await.unwrap();
 }
+
+/// A server that dies without its graceful shutdown (its runtime is dropped mid-session) still
+/// resumes every acknowledged frame: the checkpoint of the last keyframe plus the journal.
+#[test]
+fn a_crashed_server_resumes_from_its_checkpoint_and_journal() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = small_scene("static_xyz", 12, 80, 60);
+    let runtime = || tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let crashed = runtime();
+    let session = crashed.block_on(async {
+        let server = start(checkpointed(dir.path())).await;
+        let mut client = client(&server).await;
+        let session =
+            create_session_with(&mut client, source.as_ref(), "crash", &SessionOptions::default()).await.unwrap();
+        let cut = StreamOptions { stop_after: Some(7), ..StreamOptions::default() };
+        let report = stream_session(&client, &session, Arc::clone(&source), &cut, &|_| {}).await.unwrap();
+        assert_eq!(report.updates, 7);
+        std::mem::forget(server); // no shutdown, no final checkpoint
+        session
+    });
+    crashed.shutdown_background();
+
+    runtime().block_on(async {
+        let server = start(checkpointed(dir.path())).await;
+        let mut client = client(&server).await;
+        let info =
+            client.get_session(v1::GetSessionRequest { session_id: session.clone() }).await.unwrap().into_inner();
+        assert_eq!((info.last_durable_sequence, info.frames_tracked), (Some(6), 7), "every acknowledged frame is back");
+        let report =
+            stream_session(&client, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+        assert_eq!(report.updates, 5);
+        let gt = source.ground_truth().unwrap();
+        let stamps: Vec<f64> = report.trajectory.iter().map(|e| e.timestamp_s).collect();
+        assert_eq!(stamps, gt.iter().map(|e| e.timestamp_s).collect::<Vec<_>>());
+        let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
+        eprintln!("ATE after a crash: {:.4} m", ate.rmse_m);
+        assert!(ate.rmse_m < 0.02, "ATE {:.4} m after the crash", ate.rmse_m);
+        server.shutdown().await.unwrap();
+    });
+}
