@@ -4,6 +4,7 @@
 //! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides,
 //! - [`auth`]: bearer tokens to tenants,
 //! - [`manager`] and [`session`]: the session manager and one actor per session,
+//! - [`checkpoint`]: session checkpoints on disk, so a restarted server resumes its sessions,
 //! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
 //! - [`budget`]: device memory admission (each session reserves its estimate),
 //! - [`service`]: the `scout.v1.ScoutService` handlers, including the Track stream,
@@ -12,6 +13,7 @@
 
 pub mod auth;
 pub mod budget;
+pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod manager;

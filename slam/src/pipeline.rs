@@ -27,6 +27,9 @@ use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
 
+mod checkpoint;
+pub use checkpoint::PipelineCheckpoint;
+
 /// Which tracker a pipeline runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum TrackerKind {
@@ -185,6 +188,17 @@ impl Pipeline {
 
     /// [`Self::new`] whose mapping thread runs each unit of work under a permit of `gate`.
     pub fn with_gate(camera: PinholeCamera, config: PipelineConfig, gate: SharedGate) -> Result<Self, EngineError> {
+        Self::with_map(camera, config, gate, None)
+    }
+
+    /// [`Self::with_gate`], with the mapper restored from `map_checkpoint` when the session
+    /// maps and the file is given (see [`Self::resume`]).
+    fn with_map(
+        camera: PinholeCamera,
+        config: PipelineConfig,
+        gate: SharedGate,
+        map_checkpoint: Option<&std::path::Path>,
+    ) -> Result<Self, EngineError> {
         camera.validate()?;
         let odometry = DirectOdometry::new(config.odometry.clone())?;
         let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
@@ -237,8 +251,25 @@ impl Pipeline {
             wait_for_mapper = settings.wait_for_mapper;
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
-            let mapper_state = Mapper::new(map_camera, map_config, rasterizer)?;
-            mapper = Some(MapWorker::spawn_gated(mapper_state, settings.inbox, gate, DEFAULT_UNIT_ITERATIONS)?);
+            let map = match map_checkpoint {
+                Some(path) => {
+                    let map = Mapper::load_checkpoint(path, map_config, rasterizer)?;
+                    let saved = map.camera();
+                    if (saved.width, saved.height) != (map_camera.width, map_camera.height) {
+                        return Err(EngineError::Dataset(format!(
+                            "{}: the map was made at {}x{}, this session maps at {}x{}",
+                            path.display(),
+                            saved.width,
+                            saved.height,
+                            map_camera.width,
+                            map_camera.height
+                        )));
+                    }
+                    map
+                }
+                None => Mapper::new(map_camera, map_config, rasterizer)?,
+            };
+            mapper = Some(MapWorker::spawn_gated(map, settings.inbox, gate, DEFAULT_UNIT_ITERATIONS)?);
         }
         Ok(Self {
             camera,

@@ -1,6 +1,7 @@
 //! The session's mapper on its own thread: the tracker hands it keyframes and pose updates by
-//! message and never waits for its iterations; the final refinement is a request answered in
-//! order; renders and exports are answered between units of work, never behind a whole keyframe.
+//! message and never waits for its iterations; the final refinement and checkpoints of the map
+//! are requests answered in order; renders and exports are answered between units of work,
+//! never behind a whole keyframe.
 //!
 //! Every unit of work (a keyframe's initialisation, [`DEFAULT_UNIT_ITERATIONS`] mapping
 //! iteration(s), one pose-update deformation) runs only while the thread holds a permit of its
@@ -70,6 +71,11 @@ enum Command {
     Refine {
         iterations: usize,
         reply: Reply<()>,
+    },
+    /// Saves the map (atomically) to the path; the reply, when asked for, says it is on disk.
+    Checkpoint {
+        path: std::path::PathBuf,
+        reply: Option<Reply<()>>,
     },
     /// Ends the thread even while handles are still held elsewhere.
     Stop,
@@ -225,6 +231,24 @@ impl MapHandle {
         self.request(Lane::Ordered, |reply| Command::Refine { iterations, reply })
     }
 
+    /// Saves the map to `path` (temporary file, then rename) after the messages already queued,
+    /// so it is written by the mapping thread between keyframes. With `wait`, waits for room in
+    /// the inbox and for the file (never from inside a job of the gate's host: see the module
+    /// docs); without, returns at once (`Ok(false)` when the full inbox skips this checkpoint; a
+    /// failed write shows in [`MapStatus::last_error`]).
+    pub fn checkpoint(&self, path: std::path::PathBuf, wait: bool) -> Result<bool, EngineError> {
+        if wait {
+            return self
+                .request(Lane::Ordered, |reply| Command::Checkpoint { path, reply: Some(reply) })
+                .map(|()| true);
+        }
+        match self.mailbox.try_send(Command::Checkpoint { path, reply: None }, Lane::Ordered) {
+            Ok(()) => Ok(true),
+            Err(TrySendError::Full(_)) => Ok(false),
+            Err(TrySendError::Closed(_)) => Err(stopped()),
+        }
+    }
+
     /// The latest published status.
     pub fn status(&self) -> MapStatus {
         self.status.lock().unwrap_or_else(PoisonError::into_inner).clone()
@@ -261,6 +285,15 @@ impl Runner {
                 }
                 Command::Poses(poses) => self.gated(|mapper| mapper.update_poses(&poses)).map(|_| ()),
                 Command::Stop => return,
+                Command::Checkpoint { path, reply } => {
+                    // Host-side serialisation and a file write: no compute permit needed.
+                    let result = self.mapper.save_checkpoint(&path);
+                    let failed = result.as_ref().err().map(ToString::to_string);
+                    if let Some(reply) = reply {
+                        send(&reply, result);
+                    }
+                    failed.map_or(Ok(()), |message| Err(EngineError::Numerical(message)))
+                }
                 Command::Refine { iterations, reply } => {
                     let job = self.mapper.begin_refine(iterations);
                     let result = self.run_job(job).map(|_| ());
@@ -367,6 +400,7 @@ fn command_name(command: &Command) -> &'static str {
         Command::RenderKeyframe { .. } => "render_keyframe",
         Command::ExportPly { .. } => "export_ply",
         Command::Refine { .. } => "refine",
+        Command::Checkpoint { .. } => "checkpoint",
         Command::Stop => "stop",
     }
 }
@@ -418,6 +452,13 @@ mod tests {
         let ply = handle.export_ply().unwrap();
         assert!(ply.starts_with(b"ply\n"));
         handle.refine(2).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.ckpt");
+        assert!(handle.checkpoint(path.clone(), true).unwrap());
+        let config =
+            MapperConfig { warmup_keyframes: 1, init_iterations: 5, iterations_per_keyframe: 3, ..MapperConfig::cpu() };
+        let loaded = Mapper::load_checkpoint(&path, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+        assert_eq!(loaded.keyframe_count(), 2, "the mapping thread wrote the whole map");
         let status = handle.status();
         assert_eq!(status.keyframes, 2);
         assert!(status.gaussians > 0 && status.last_error.is_none());

@@ -35,6 +35,7 @@ use crate::uncertainty::tua::TuaInputs;
 /// The smallest mean confidence an edge is rescaled from (see `apply_confidence`): the code
 /// rule's floor is 0.01, so a view whose every pixel is at the floor keeps uniform weights.
 const MIN_MEAN_CONFIDENCE: f32 = 0.01;
+mod checkpoint;
 
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
