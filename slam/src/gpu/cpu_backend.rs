@@ -5,7 +5,9 @@ use nalgebra::Isometry3;
 
 use super::context::RasterError;
 use super::reference::{self, AdamState, AlphaCutoff, Image64, Projected, Splat, TileBins};
-use super::types::{AdamConfig, Gaussian, Gradients, PixelCotangents, RenderOutput, flatten, unflatten};
+use super::types::{
+    AdamConfig, Gaussian, Gradients, PixelCotangents, RenderOutput, check_gradients, flatten, unflatten,
+};
 use crate::geom::PinholeCamera;
 
 /// What backward needs of the last forward.
@@ -99,13 +101,7 @@ impl CpuRasterizer {
         grads: &[Gaussian],
         config: &AdamConfig,
     ) -> Result<(), RasterError> {
-        if grads.len() != gaussians.len() {
-            return Err(RasterError::InvalidInput(format!(
-                "{} gradients for {} Gaussians",
-                grads.len(),
-                gaussians.len()
-            )));
-        }
+        check_gradients(gaussians, grads)?;
         let mut params = flatten(gaussians);
         if self.adam.m.len() != params.len() {
             self.adam = AdamState::new(params.len());

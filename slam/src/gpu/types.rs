@@ -190,3 +190,15 @@ impl AdamConfig {
         lr
     }
 }
+
+/// Checks that an Adam step has one gradient per Gaussian (both backends take the same input).
+pub(crate) fn check_gradients(gaussians: &[Gaussian], grads: &[Gaussian]) -> Result<(), super::context::RasterError> {
+    if grads.len() != gaussians.len() {
+        return Err(super::context::RasterError::InvalidInput(format!(
+            "{} gradients for {} Gaussians",
+            grads.len(),
+            gaussians.len()
+        )));
+    }
+    Ok(())
+}

@@ -17,7 +17,7 @@ use super::kernels::{COTANGENT_STRIDE, PIXEL_STRIDE, PROJ_STRIDE, RASTER_GRAD_ST
 use super::kernels::{GrowBuffer, Kernel, KernelName, Readback, Recorder, as_f32};
 use super::sort::{Sorter, bits_for};
 use super::types::{AdamConfig, GAUSSIAN_PARAMS, Gaussian, Gradients, PixelCotangents, RenderOutput, TILE_SIZE};
-use super::types::{flatten, unflatten};
+use super::types::{check_gradients, flatten, unflatten};
 use crate::geom::PinholeCamera;
 
 #[derive(Debug)]
@@ -377,13 +377,7 @@ impl GpuRasterizer {
         grads: &[Gaussian],
         config: &AdamConfig,
     ) -> Result<(), RasterError> {
-        if grads.len() != gaussians.len() {
-            return Err(RasterError::InvalidInput(format!(
-                "{} gradients for {} Gaussians",
-                grads.len(),
-                gaussians.len()
-            )));
-        }
+        check_gradients(gaussians, grads)?;
         let ctx = self.ctx.clone();
         let len = gaussians.len() * GAUSSIAN_PARAMS;
         let n = count_u32(len, "parameters")?;
