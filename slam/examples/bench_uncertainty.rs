@@ -210,6 +210,12 @@ fn main() {
             if let Some(limit) = env("MAX_INCONSISTENT") {
                 u.max_inconsistent = (limit < 1.0).then_some(limit as f32);
             }
+            if let Some(n) = env("WARMUP_CALLS") {
+                u.warmup_calls = n as u32;
+            }
+            if let Some(n) = env("WARMUP_STEPS") {
+                u.warmup_steps = n as u32;
+            }
             if let Some(n) = env("TRAIN_SOURCES") {
                 u.train_sources = n as usize;
             }

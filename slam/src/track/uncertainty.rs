@@ -41,6 +41,14 @@ pub struct TrackUncertaintyConfig {
     pub bootstrap: Option<AdamWConfig>,
     /// Bootstrap steps per BA call.
     pub bootstrap_steps: u32,
+    /// Bootstrap steps per BA call during the first [`Self::warmup_calls`] calls: a fresh
+    /// MUNet knows nothing, and the first windows are where a static camera watching people
+    /// needs it most. Off by default (`warmup_calls` 0): 20 calls of 8 steps took
+    /// dynamic_static_cam from 20.7 to 18.0 mm but broke dynamic_crowd (8.7 → 137 mm), whose
+    /// near-total occlusion poisons a network that learns faster (BENCHMARKS.md).
+    pub warmup_steps: u32,
+    /// BA calls that take [`Self::warmup_steps`].
+    pub warmup_calls: u32,
     /// The newest keyframes whose outgoing edges train the networks at a BA call (bounds the
     /// cost of a call; older keyframes keep their last confidence).
     pub train_sources: usize,
@@ -63,6 +71,8 @@ impl Default for TrackUncertaintyConfig {
             tua: TuaConfig::default(),
             bootstrap: Some(AdamWConfig { learning_rate: 1e-2, weight_decay: 1e-4, ..AdamWConfig::default() }),
             bootstrap_steps: 2,
+            warmup_steps: 2,
+            warmup_calls: 0,
             train_sources: 4,
             munet_seed: 0x5C07_0000_0000_0001,
             max_inconsistent: None,
@@ -137,7 +147,11 @@ impl TrackUncertainty {
         }
         if let Some(optimizer) = &mut self.bootstrap {
             let edges = self.adapter.edge_errors(inputs)?;
-            for step in 0..self.config.bootstrap_steps {
+            // Counted in optimiser steps, which checkpoints keep, so a resumed session goes on
+            // where it was.
+            let warming = optimizer.steps() < u64::from(self.config.warmup_calls) * u64::from(self.config.warmup_steps);
+            let steps = if warming { self.config.warmup_steps } else { self.config.bootstrap_steps };
+            for step in 0..steps {
                 let (loss, valid, gradient) = munet_nll_gradient(&self.munet, &edges, inputs)?;
                 if valid == 0 {
                     break;
