@@ -5,11 +5,13 @@
 //! - [`stream`]: streaming a source through Track with resume after disconnects,
 //! - [`offline`]: running the engine directly over a source,
 //! - [`demo`]: the self-contained demo (in-process server + generated sequence),
+//! - [`renders`]: keyframe renders for evaluation (`--render-dir`), offline and through a server,
 //! - [`report`]: ATE tables and progress bars.
 
 pub mod connect;
 pub mod demo;
 pub mod offline;
+pub mod renders;
 pub mod report;
 pub mod source;
 pub mod stream;

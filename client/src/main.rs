@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use scout_client::connect::connect;
 use scout_client::demo::{DemoOptions, run_demo};
 use scout_client::offline::run_offline_then;
+use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
 use scout_client::report::{format_ate, frame_progress};
 use scout_client::source::{CameraChoice, FrameSource, TumSource};
 use scout_client::stream::{SessionOptions, StreamOptions, close_session, create_session_with, stream_session};
@@ -178,6 +179,12 @@ struct StreamArgs {
     camera: CameraArgs,
     #[command(flatten)]
     tracker: TrackerArgs,
+    /// After streaming, run the server's final optimisation (FinishSession) and write one render
+    /// per keyframe at its refined pose and the input size into this folder, named exactly like
+    /// the keyframe's colour file (for evaluation against the inputs); then close the session.
+    /// The server must map (mapping.enabled = true). Needs a single session (--sessions 1).
+    #[arg(long)]
+    render_dir: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -337,8 +344,14 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
     if args.sessions == 0 {
         bail!("--sessions must be at least 1");
     }
-    let source: Arc<dyn FrameSource> =
-        Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
+    if args.render_dir.is_some() && args.sessions > 1 {
+        bail!("--render-dir needs a single session: drop --sessions {} (or set it to 1)", args.sessions);
+    }
+    let tum = Arc::new(TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?);
+    if let Some(dir) = &args.render_dir {
+        create_render_dir(dir)?;
+    }
+    let source: Arc<dyn FrameSource> = tum.clone();
     let client = args.server.connect().await?;
     let session_options = args.tracker.session_options();
     let stream_options =
@@ -352,6 +365,9 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
         let source = Arc::clone(&source);
         let bar = bar.clone();
         let stream_options = stream_options.clone();
+        let tum = Arc::clone(&tum);
+        let render_dir = args.render_dir.clone();
+        let quiet = args.quiet;
         tasks.push(tokio::spawn(async move {
             let name = format!("{} #{index}", source.name());
             let session_id = create_session_with(&mut client, source.as_ref(), &name, &session_options).await?;
@@ -361,7 +377,29 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
                 bar.inc(done.saturating_sub(before) as u64);
             };
             let mut report = stream_session(&client, &session_id, source, &stream_options, &progress).await?;
-            // Closing runs the final optimisation; its trajectory is the one to keep.
+            if let Some(dir) = &render_dir {
+                // Finish (the final optimisation, the session stays open), render, then close;
+                // the close skips the optimisation already done.
+                bar.finish_and_clear();
+                let renders = frame_progress(0, "rendering", quiet);
+                let rendered = finish_and_render(&client, &session_id, &tum, dir, &|done, total| {
+                    renders.set_length(total as u64);
+                    renders.set_position(done as u64);
+                })
+                .await;
+                renders.finish_and_clear();
+                let rendered = match rendered {
+                    Ok(rendered) => rendered,
+                    Err(error) => {
+                        // Do not leave the session open on the server.
+                        let _ = close_session(&client, &session_id).await;
+                        return Err(error);
+                    }
+                };
+                println!("{} keyframe renders -> {}", rendered.written, dir.display());
+            }
+            // Closing runs the final optimisation (unless finished above); its trajectory is the
+            // one to keep.
             report.trajectory = close_session(&client, &session_id).await?;
             Ok::<_, anyhow::Error>(report)
         }));
@@ -400,7 +438,7 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
     let bar = frame_progress(source.len(), "tracking", args.quiet);
     let mut config = args.tracker.pipeline_config();
     if let Some(dir) = &args.render_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create --render-dir {}", dir.display()))?;
+        create_render_dir(dir)?;
         // Offline: every keyframe is mapped, the tracker waits for the mapper when it is behind.
         config.mapping = Some(MappingSettings { wait_for_mapper: true, ..MappingSettings::default() });
     }
@@ -410,13 +448,12 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         let render_camera = scout_slam::geom::PinholeCamera { distortion: None, ..camera };
         let mut written = 0;
         for (index, result) in pipeline.trajectory().iter().enumerate().filter(|(_, r)| r.is_keyframe) {
-            let Some(name) = source.color_path(index).and_then(|p| p.file_name().map(ToOwned::to_owned)) else {
+            let Some(name) = render_file_name(&source, index) else {
                 continue;
             };
             let view = map.render(render_camera, result.world_from_camera.inverse())?;
             let png = scout_slam::image::decode::encode_png_rgb(&view.color)?;
-            let path = dir.join(name).with_extension("png");
-            std::fs::write(&path, png).with_context(|| format!("cannot write {}", path.display()))?;
+            write_render(dir, &name, &png)?;
             written += 1;
         }
         println!("{written} keyframe renders -> {}", dir.display());

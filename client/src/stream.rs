@@ -245,7 +245,8 @@ pub async fn close_session(client: &ScoutClient, session_id: &str) -> anyhow::Re
     trajectory_entries(&closed.trajectory.unwrap_or_default())
 }
 
-fn trajectory_entries(trajectory: &v1::Trajectory) -> anyhow::Result<Vec<TrajectoryEntry>> {
+/// The poses of a proto trajectory.
+pub fn trajectory_entries(trajectory: &v1::Trajectory) -> anyhow::Result<Vec<TrajectoryEntry>> {
     trajectory
         .points
         .iter()

@@ -216,6 +216,16 @@ impl SessionManager {
         handle.close(reason).await
     }
 
+    /// Runs a session's final optimisation after its queued frames and keeps it open; returns
+    /// its description and refined trajectory.
+    pub async fn finish(
+        &self,
+        owner: &str,
+        id: &str,
+    ) -> Result<(SessionInfo, Vec<scout_slam::pipeline::FrameResult>), ServerError> {
+        self.get(owner, id)?.finish().await
+    }
+
     /// Closes every session (server shutdown); with checkpoints on, checkpoints them instead, so
     /// the next server resumes them.
     pub async fn close_all(&self, reason: &str) {

@@ -95,6 +95,23 @@ impl ScoutService for ScoutApi {
         }))
     }
 
+    async fn finish_session(
+        &self,
+        request: Request<v1::FinishSessionRequest>,
+    ) -> Result<Response<v1::FinishSessionResponse>, Status> {
+        let owner = tenant(&request)?;
+        let session_id = &request.get_ref().session_id;
+        let (info, trajectory) = self
+            .manager
+            .finish(&owner, session_id)
+            .instrument(tracing::info_span!("finish_session", session = %session_id))
+            .await?;
+        Ok(Response::new(v1::FinishSessionResponse {
+            session: Some(info.to_proto()),
+            trajectory: Some(trajectory_proto(&info.id, &trajectory, false)),
+        }))
+    }
+
     type TrackStream = ResponseStream<v1::TrackResponse>;
 
     async fn track(

@@ -133,6 +133,10 @@ pub(crate) enum Command {
         reason: String,
         reply: oneshot::Sender<(SessionInfo, Vec<FrameResult>)>,
     },
+    /// The final optimisation without closing (FinishSession).
+    Finish {
+        reply: oneshot::Sender<Result<(SessionInfo, Vec<FrameResult>), ServerError>>,
+    },
     /// Checkpoint and stop, keeping the checkpoint (server shutdown with checkpoints on).
     Suspend {
         reply: oneshot::Sender<()>,
@@ -237,6 +241,7 @@ impl SessionHandle {
             failed_epoch: None,
             disk,
             pending: None,
+            finished: false,
         };
         // A root span: the session outlives the CreateSession request that started it.
         let span = tracing::info_span!(parent: None, "session", id = %id, tenant = %owner);
@@ -345,6 +350,14 @@ impl SessionHandle {
         result.await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))
     }
 
+    /// Runs the final optimisation after the frames already queued and keeps the session open
+    /// (FinishSession); returns its description and refined trajectory.
+    pub async fn finish(&self) -> Result<(SessionInfo, Vec<FrameResult>), ServerError> {
+        let (reply, result) = oneshot::channel();
+        self.inbox.send(Command::Finish { reply }).await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))?;
+        result.await.map_err(|_| ServerError::SessionNotFound(self.id.clone()))?
+    }
+
     /// Closes the session after the frames already queued and the final optimisation; returns
     /// its final description and trajectory.
     pub async fn close(&self, reason: &str) -> Result<(SessionInfo, Vec<FrameResult>), ServerError> {
@@ -367,6 +380,9 @@ struct Actor {
     disk: Option<Arc<Mutex<SessionDisk>>>,
     /// A checkpoint serialised by the last frame's engine job, written after its update is sent.
     pending: Option<PipelineCheckpoint>,
+    /// The final optimisation ran (FinishSession) and no frame was tracked since: closing
+    /// skips it.
+    finished: bool,
 }
 
 impl Actor {
@@ -404,6 +420,9 @@ impl Actor {
                 }
                 Some(Command::Frame { frame, stream_epoch, reply }) => {
                     let result = self.track(frame, stream_epoch).await;
+                    if result.is_ok() {
+                        self.finished = false;
+                    }
                     // The stream may be gone; the frame's effect stays durable either way.
                     let _ = reply.send(result);
                     // Written after the update went out: the frame is durable by its journal
@@ -419,8 +438,17 @@ impl Actor {
                     (self.context.on_exit)(&self.handle.id);
                     return;
                 }
+                Some(Command::Finish { reply }) => {
+                    let outcome = self.final_optimisation().await;
+                    self.finished = outcome.is_ok();
+                    let _ = reply.send(outcome.map(|()| (self.handle.info(), self.handle.trajectory())));
+                }
                 Some(Command::Close { reason, reply }) => {
-                    self.final_optimisation().await;
+                    if !self.finished
+                        && let Err(error) = self.final_optimisation().await
+                    {
+                        tracing::warn!(%error, "final optimisation failed; closing with the poses it had");
+                    }
                     self.remove_checkpoint().await;
                     let info = self.finish(&reason);
                     // Forgotten (and its memory reservation released) before the reply, so a
@@ -436,9 +464,8 @@ impl Actor {
     }
 
     /// Runs the engine's final optimisation (global BA) and publishes the refined trajectory,
-    /// then the map's final refinement. A failure is logged and the session still closes with
-    /// the poses it had.
-    async fn final_optimisation(&mut self) {
+    /// then the map's final refinement. On a failure the session keeps the poses it had.
+    async fn final_optimisation(&mut self) -> Result<(), ServerError> {
         let pipeline = Arc::clone(&self.pipeline);
         let outcome = self
             .context
@@ -448,29 +475,16 @@ impl Actor {
                 pipeline.finish_tracking().map(|()| (pipeline.trajectory(), pipeline.final_refine_iterations()))
             })
             .await;
-        let iterations = match outcome {
-            Ok(Ok((trajectory, iterations))) => {
-                lock(&self.handle.shared).trajectory = trajectory;
-                iterations
-            }
-            Ok(Err(error)) => {
-                tracing::warn!(%error, "final optimisation failed; keeping the online poses");
-                return;
-            }
-            Err(error) => {
-                tracing::warn!(%error, "final optimisation did not run");
-                return;
-            }
-        };
+        let (trajectory, iterations) = outcome??;
+        lock(&self.handle.shared).trajectory = trajectory;
         // The refinement's units are scheduler slots of their own, so it is awaited here, not
         // from inside a job (which would hold a slot while they wait for one).
         if let Some(map) = self.handle.map.clone() {
-            match tokio::task::spawn_blocking(move || map.refine(iterations)).await {
-                Ok(Ok(())) => {}
-                Ok(Err(error)) => tracing::warn!(%error, "final map refinement failed"),
-                Err(error) => tracing::warn!(%error, "final map refinement did not run"),
-            }
+            tokio::task::spawn_blocking(move || map.refine(iterations))
+                .await
+                .map_err(|error| ServerError::Internal(format!("final map refinement did not run: {error}")))??;
         }
+        Ok(())
     }
 
     /// Serialises the engine state now (an engine job) and writes it; with `wait_for_map`, also
