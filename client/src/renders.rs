@@ -86,8 +86,8 @@ pub async fn finish_and_render(
         Isometry3::<f64>::try_from(pose).with_context(|| format!("keyframe {} has an invalid pose", point.sequence))?;
         let request = v1::RenderRequest {
             session_id: session_id.to_string(),
-            world_from_camera: Some(pose.clone()),
-            intrinsics: Some(intrinsics.clone()),
+            world_from_camera: Some(*pose),
+            intrinsics: Some(intrinsics),
             width: camera.width,
             height: camera.height,
             outputs: vec![v1::RenderOutput::Rgb as i32],

@@ -31,7 +31,7 @@ fn render_request(
 ) -> v1::RenderRequest {
     v1::RenderRequest {
         session_id: session_id.to_string(),
-        world_from_camera: point.world_from_camera.clone(),
+        world_from_camera: point.world_from_camera,
         intrinsics: Some(scout_proto::convert::camera_to_proto(camera)),
         width: camera.width,
         height: camera.height,
