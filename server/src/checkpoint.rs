@@ -429,6 +429,7 @@ fn decode_record(record: &[u8]) -> Option<FrameResult> {
         mean_flow_px: 0.0,
         compute_ms: 0.0,
         u_track: None,
+        u_map: None,
     })
 }
 
@@ -572,6 +573,7 @@ mod tests {
             mean_flow_px: 0.0,
             compute_ms: 0.0,
             u_track: None,
+            u_map: None,
         }
     }
 

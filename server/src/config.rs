@@ -134,15 +134,18 @@ pub struct MappingConfig {
     /// default: on a CPU the `cpu` preset needs a few seconds per keyframe.
     pub enabled: bool,
     /// Keyframes and pose updates queued per session for its mapper; a keyframe that finds the
-    /// queue full is left out of the map (the tracker never waits for the mapper).
+    /// queue full is left out of the map (unless `wait_for_mapper`).
     pub inbox: usize,
+    /// Block a session's tracker while its mapper's queue is full, so every keyframe is mapped
+    /// (offline runs and tests; off by default: live sessions never stall on their mapper).
+    pub wait_for_mapper: bool,
     /// Largest Render request, pixels (width × height).
     pub max_render_pixels: u64,
 }
 
 impl Default for MappingConfig {
     fn default() -> Self {
-        Self { enabled: false, inbox: 16, max_render_pixels: 4096 * 4096 }
+        Self { enabled: false, inbox: 16, wait_for_mapper: false, max_render_pixels: 4096 * 4096 }
     }
 }
 

@@ -151,7 +151,12 @@ impl SessionManager {
             }
         };
         if self.config.mapping.enabled {
-            pipeline.mapping = Some(MappingSettings { inbox: self.config.mapping.inbox, ..MappingSettings::default() });
+            let mapping = &self.config.mapping;
+            pipeline.mapping = Some(MappingSettings {
+                inbox: mapping.inbox,
+                wait_for_mapper: mapping.wait_for_mapper,
+                ..MappingSettings::default()
+            });
         }
         let tracker = &self.config.tracker;
         let odometry = &mut pipeline.odometry;

@@ -694,15 +694,20 @@ fn decode_frame(frame: v1::Frame, spec: &SessionSpec) -> Result<InputFrame, Serv
     Ok(InputFrame { sequence: frame.sequence, timestamp_s: frame.timestamp_s, color, depth })
 }
 
-/// The proto update of a tracked frame; a keyframe's `u_track` in the session's encoding.
+/// The proto update of a tracked frame; a keyframe's `u_track` and `u_map` in the session's
+/// encoding.
 pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: v1::MapEncoding) -> v1::TrackUpdate {
-    let u_track = result.u_track.as_ref().and_then(|u| match scout_proto::convert::pixel_map(u, encoding) {
-        Ok(map) => Some(map),
-        Err(error) => {
-            tracing::warn!(%error, "u_track could not be encoded; sending the update without it");
-            None
-        }
-    });
+    let encode = |map: Option<&scout_slam::image::ImageF32>, name: &str| {
+        map.and_then(|u| match scout_proto::convert::pixel_map(u, encoding) {
+            Ok(map) => Some(map),
+            Err(error) => {
+                tracing::warn!(%error, map = name, "an uncertainty map could not be encoded; sending the update without it");
+                None
+            }
+        })
+    };
+    let u_track = encode(result.u_track.as_ref(), "u_track");
+    let u_map = encode(result.u_map.as_ref(), "u_map");
     v1::TrackUpdate {
         sequence: result.sequence,
         timestamp_s: result.timestamp_s,
@@ -718,6 +723,6 @@ pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: v1::MapEnco
             mean_flow_px: result.mean_flow_px,
         }),
         u_track,
-        u_map: None,
+        u_map,
     }
 }

@@ -155,6 +155,14 @@ pub struct FrameResult {
     /// `u_track` of the keyframe this frame became (patch resolution), when the tracker computes
     /// uncertainty; not kept in [`Pipeline::trajectory`].
     pub u_track: Option<ImageF32>,
+    /// `u_map` of the keyframe this frame became (patch resolution): the mapper's current MUNet
+    /// (trained online from render residuals) on the keyframe's patch features. The mapper runs
+    /// on its own thread and has not mapped this keyframe yet, so this is the network as it last
+    /// published it. Present only when the session maps with the BA tracker's uncertainty on
+    /// (the features the mapper trains MUNet on are extracted only then) and once MUNet has
+    /// passed its warm-up (`munet.warmup_steps` training steps, at least one; `None` before);
+    /// not kept in [`Pipeline::trajectory`].
+    pub u_map: Option<ImageF32>,
 }
 
 /// One session's tracking state.
@@ -176,6 +184,8 @@ pub struct Pipeline {
     wait_for_mapper: bool,
     /// The mapper's MUNet version last handed to the tracker.
     munet_version: u64,
+    /// MUNet training steps the mapper takes before its network gives keyframes a `u_map`.
+    munet_warmup_steps: u64,
 }
 
 impl Pipeline {
@@ -243,11 +253,13 @@ impl Pipeline {
             }
             None
         };
-        let (mut mapper, mut final_refine_iterations, mut wait_for_mapper) = (None, 0, false);
+        let (mut mapper, mut final_refine_iterations, mut wait_for_mapper, mut munet_warmup_steps) =
+            (None, 0, false, 0);
         if let Some(settings) = &config.mapping {
             let rasterizer = mapping_rasterizer();
             let map_config = settings.config.clone().unwrap_or_else(|| MapperConfig::for_backend(&rasterizer));
             final_refine_iterations = map_config.final_refine_iterations;
+            munet_warmup_steps = map_config.munet.warmup_steps;
             wait_for_mapper = settings.wait_for_mapper;
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
@@ -284,6 +296,7 @@ impl Pipeline {
             final_refine_iterations,
             wait_for_mapper,
             munet_version: 0,
+            munet_warmup_steps,
         })
     }
 
@@ -325,6 +338,7 @@ impl Pipeline {
                 mean_flow_px: 0.0,
                 compute_ms: 0.0,
                 u_track: None,
+                u_map: None,
             }
         } else {
             let world_from_predicted = self.predict();
@@ -349,6 +363,7 @@ impl Pipeline {
                 mean_flow_px: tracked.mean_flow_px,
                 compute_ms: 0.0,
                 u_track: None,
+                u_map: None,
             }
         };
         if result.is_keyframe {
@@ -410,7 +425,7 @@ impl Pipeline {
             });
         }
         let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
-        let result = FrameResult {
+        let mut result = FrameResult {
             sequence: frame.sequence,
             timestamp_s: frame.timestamp_s,
             world_from_camera: tracked.world_from_camera,
@@ -421,8 +436,10 @@ impl Pipeline {
             mean_flow_px: tracked.mean_flow_px,
             compute_ms: started.elapsed().as_secs_f64() * 1e3,
             u_track,
+            u_map: None,
         };
         if let Some(data) = keyframe_data {
+            result.u_map = self.u_map(&data);
             // BA moved the window: the mapper deforms their Gaussians first, then maps the new one.
             if let (Some(handle), Some(poses)) = (self.map_handle(), window_poses) {
                 handle.update_poses(poses.into_iter().filter(|(k, _)| *k != data.index).collect());
@@ -430,8 +447,27 @@ impl Pipeline {
             self.submit_keyframe(data)?;
             self.share_munet()?;
         }
-        self.trajectory.push(FrameResult { u_track: None, ..result.clone() });
+        self.trajectory.push(FrameResult { u_track: None, u_map: None, ..result.clone() });
         Ok(result)
+    }
+
+    /// A new keyframe's `u_map`: the mapper's current MUNet on its patch features, once MUNet
+    /// has passed its warm-up; `None` without features or before. A network that cannot run on
+    /// the features (never, as the mapper validates their channels) is logged and skipped.
+    fn u_map(&self, data: &KeyframeData) -> Option<ImageF32> {
+        let features = data.patch_features.as_ref()?;
+        let status = self.map_handle()?.status();
+        let munet = status.munet?;
+        if status.stats.munet_steps < self.munet_warmup_steps.max(1) {
+            return None;
+        }
+        match munet.predict(features) {
+            Ok(u) => Some(u),
+            Err(error) => {
+                tracing::warn!(%error, keyframe = data.index, "u_map could not be computed");
+                None
+            }
+        }
     }
 
     /// Runs the final optimisation: the BA tracker's final global BA, then (when mapping) the
@@ -716,6 +752,83 @@ mod tests {
         }
         assert!(keyframe_maps >= 1, "no keyframe carried u_track");
         assert!(pipeline.trajectory().iter().all(|r| r.u_track.is_none()), "the trajectory keeps no maps");
+        Ok(())
+    }
+
+    /// A BA session that maps with uncertainty on, over a tiny synthetic sequence; the mapper
+    /// warms MUNet up after 2 training steps and the tracker waits for it.
+    fn mapped_session() -> Result<(crate::synth::Synthesizer, Pipeline), EngineError> {
+        let mut synth_config = crate::synth::SynthConfig::preset("static_xyz")
+            .ok_or_else(|| EngineError::InvalidInput("no static_xyz preset".into()))?;
+        (synth_config.width, synth_config.height, synth_config.frames) = (80, 60, 30);
+        let synth = crate::synth::Synthesizer::new(synth_config)?;
+        let cpu = MapperConfig::cpu();
+        let map_config = MapperConfig {
+            warmup_keyframes: 1,
+            init_iterations: 4,
+            iterations_per_keyframe: 2,
+            munet: crate::map::config::MunetTrainingConfig { warmup_steps: 2, ..cpu.munet.clone() },
+            ..cpu
+        };
+        let mut config = bundle_config();
+        config.mapping = Some(MappingSettings { config: Some(map_config), inbox: 4, wait_for_mapper: true });
+        let pipeline = Pipeline::new(synth.camera(), config)?;
+        Ok((synth, pipeline))
+    }
+
+    fn synth_frame(synth: &crate::synth::Synthesizer, index: usize) -> InputFrame {
+        let frame = synth.frame(index);
+        InputFrame {
+            sequence: index as u64,
+            timestamp_s: frame.timestamp_s,
+            color: frame.color,
+            depth: Some(frame.depth),
+        }
+    }
+
+    #[test]
+    fn keyframes_after_the_mapper_warm_up_carry_u_map_from_its_munet() -> Result<(), EngineError> {
+        let (synth, mut pipeline) = mapped_session()?;
+        let handle = pipeline.map_handle().ok_or_else(|| EngineError::InvalidInput("no mapper".into()))?;
+        let first = pipeline.process(synth_frame(&synth, 0))?;
+        assert!(first.is_keyframe);
+        assert!(first.u_map.is_none(), "MUNet is untrained before the mapper saw a keyframe");
+        // An ordered request: the mapper has mapped keyframe 0 (and trained MUNet) and is idle,
+        // so the MUNet it publishes stays the same until the next keyframe is submitted.
+        handle.refine(0)?;
+        let status = handle.status();
+        assert!(status.stats.munet_steps >= 2, "{} MUNet steps", status.stats.munet_steps);
+        let munet = status.munet.ok_or_else(|| EngineError::InvalidInput("no MUNet published".into()))?;
+        let mut keyframe = None;
+        for index in 1..synth.len() {
+            let result = pipeline.process(synth_frame(&synth, index))?;
+            assert!(result.is_keyframe || result.u_map.is_none(), "only keyframes carry u_map");
+            if result.is_keyframe {
+                keyframe = Some(result);
+                break;
+            }
+        }
+        let keyframe = keyframe.ok_or_else(|| EngineError::InvalidInput("no second keyframe".into()))?;
+        let u_map = keyframe.u_map.as_ref().ok_or_else(|| EngineError::InvalidInput("no u_map".into()))?;
+        let bundle = pipeline.bundle.as_ref().ok_or_else(|| EngineError::InvalidInput("no tracker".into()))?;
+        let (features, _) = bundle.keyframe_uncertainty_inputs(keyframe.keyframe_index as usize);
+        let features = features.ok_or_else(|| EngineError::InvalidInput("no features".into()))?;
+        assert_eq!((u_map.width as usize, u_map.height as usize), (features.width, features.height), "patch size");
+        if let Some(u_track) = &keyframe.u_track {
+            assert_eq!((u_map.width, u_map.height), (u_track.width, u_track.height));
+        }
+        assert!(u_map.data.iter().all(|v| v.is_finite() && *v > 0.0));
+        assert_eq!(u_map, &munet.predict(&features)?, "the mapper's MUNet on the keyframe's features");
+        assert!(pipeline.trajectory().iter().all(|r| r.u_map.is_none()), "the trajectory keeps no maps");
+        Ok(())
+    }
+
+    #[test]
+    fn a_session_without_mapping_has_no_u_map() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, bundle_config())?;
+        for i in 0..6u64 {
+            assert!(pipeline.process(frame(i, &moved(i))?)?.u_map.is_none());
+        }
         Ok(())
     }
 

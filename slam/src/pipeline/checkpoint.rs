@@ -136,6 +136,7 @@ impl Pipeline {
                 is_keyframe: false,
                 keyframe_index: keyframe_index as u32,
                 u_track: None,
+                u_map: None,
                 ..frame.clone()
             });
             added += 1;
@@ -194,6 +195,7 @@ impl Pipeline {
                 mean_flow_px: d.f64()?,
                 compute_ms: d.f64()?,
                 u_track: None,
+                u_map: None,
             };
             let result = FrameResult {
                 mean_flow_px: if result.mean_flow_px < 0.0 { f64::INFINITY } else { result.mean_flow_px },
