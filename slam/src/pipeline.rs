@@ -767,7 +767,8 @@ mod tests {
             warmup_keyframes: 1,
             init_iterations: 4,
             iterations_per_keyframe: 2,
-            munet: crate::map::config::MunetTrainingConfig { warmup_steps: 2, ..cpu.munet.clone() },
+            // Every cell trains MUNet, however thin the young map still is.
+            munet: crate::map::config::MunetTrainingConfig { warmup_steps: 2, min_opacity: 0.0, ..cpu.munet.clone() },
             ..cpu
         };
         let mut config = bundle_config();
