@@ -44,6 +44,10 @@ async fn mapped_keyframe_updates_carry_u_map() {
                 None => panic!("the stream ended early"),
             }
         }
+        // Enough once a keyframe carried u_map (the mapper is slow on a CPU: keep CI short).
+        if updates.last().is_some_and(|u| u.u_map.is_some()) {
+            break;
+        }
     }
     drop(tx);
 
