@@ -768,7 +768,7 @@ mod tests {
             init_iterations: 4,
             iterations_per_keyframe: 2,
             // Every cell trains MUNet, however thin the young map still is.
-            munet: crate::map::config::MunetTrainingConfig { warmup_steps: 2, min_opacity: 0.0, ..cpu.munet.clone() },
+            munet: crate::map::config::MunetTrainingConfig { warmup_steps: 2, min_opacity: 0.0, ..cpu.munet },
             ..cpu
         };
         let mut config = bundle_config();
