@@ -418,16 +418,26 @@ mod tests {
     use crate::map::MapperConfig;
     use crate::synth::{SynthConfig, Synthesizer};
 
+    fn static_scene(width: u32, height: u32) -> Synthesizer {
+        let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
+        synth_config.width = width;
+        synth_config.height = height;
+        Synthesizer::new(synth_config).unwrap()
+    }
+
+    fn tiny_config() -> MapperConfig {
+        MapperConfig { warmup_keyframes: 1, init_iterations: 5, iterations_per_keyframe: 3, ..MapperConfig::cpu() }
+    }
+
+    fn cpu() -> Rasterizer {
+        Rasterizer::Cpu(Box::new(CpuRasterizer::new()))
+    }
+
     #[test]
     fn keyframes_poses_renders_and_exports_go_through_the_thread() {
-        let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
-        synth_config.width = 64;
-        synth_config.height = 48;
-        let synth = Synthesizer::new(synth_config).unwrap();
+        let synth = static_scene(64, 48);
         let camera = synth.camera();
-        let config =
-            MapperConfig { warmup_keyframes: 1, init_iterations: 5, iterations_per_keyframe: 3, ..MapperConfig::cpu() };
-        let mapper = Mapper::new(camera, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+        let mapper = Mapper::new(camera, tiny_config(), cpu()).unwrap();
         let worker = MapWorker::spawn(mapper, 4).unwrap();
         let handle = worker.handle().unwrap();
         for (index, frame) in [0usize, 6].iter().map(|&i| synth.frame(i)).enumerate() {
@@ -455,9 +465,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("map.ckpt");
         assert!(handle.checkpoint(path.clone(), true).unwrap());
-        let config =
-            MapperConfig { warmup_keyframes: 1, init_iterations: 5, iterations_per_keyframe: 3, ..MapperConfig::cpu() };
-        let loaded = Mapper::load_checkpoint(&path, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+        let loaded = Mapper::load_checkpoint(&path, tiny_config(), cpu()).unwrap();
         assert_eq!(loaded.keyframe_count(), 2, "the mapping thread wrote the whole map");
         let status = handle.status();
         assert_eq!(status.keyframes, 2);
@@ -473,14 +481,11 @@ mod tests {
     #[test]
     #[ignore = "a measurement, not a check"]
     fn render_wait_while_mapping() {
-        let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
-        synth_config.width = 320;
-        synth_config.height = 240;
-        let synth = Synthesizer::new(synth_config).unwrap();
+        let synth = static_scene(320, 240);
         let camera = synth.camera();
         for unit in [usize::MAX, DEFAULT_UNIT_ITERATIONS] {
             let config = MapperConfig { warmup_keyframes: 1, init_iterations: 200, ..MapperConfig::cpu() };
-            let mapper = Mapper::new(camera, config, Rasterizer::Cpu(Box::new(CpuRasterizer::new()))).unwrap();
+            let mapper = Mapper::new(camera, config, cpu()).unwrap();
             let worker = MapWorker::spawn_gated(mapper, 4, inline_gate(), unit).unwrap();
             let handle = worker.handle().unwrap();
             let frame = synth.frame(0);
