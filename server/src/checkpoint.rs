@@ -418,19 +418,8 @@ fn decode_record(record: &[u8]) -> Option<FrameResult> {
     }
     let rotation = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(v[4], v[5], v[6], v[7]));
     let world_from_camera = Isometry3::from_parts(nalgebra::Translation3::new(v[1], v[2], v[3]), rotation);
-    Some(FrameResult {
-        sequence,
-        timestamp_s: v[0],
-        world_from_camera,
-        is_keyframe: body[72] != 0,
-        keyframe_index: u32::from_le_bytes(body[73..77].try_into().ok()?),
-        iterations: 0,
-        inlier_ratio: 0.0,
-        mean_flow_px: 0.0,
-        compute_ms: 0.0,
-        u_track: None,
-        u_map: None,
-    })
+    let keyframe_index = u32::from_le_bytes(body[73..77].try_into().ok()?);
+    Some(FrameResult::pose_only(sequence, v[0], world_from_camera, body[72] != 0, keyframe_index))
 }
 
 /// What one checkpoint write did.
@@ -559,22 +548,17 @@ mod tests {
     use super::*;
 
     fn result(sequence: u64) -> FrameResult {
-        FrameResult {
+        let world_from_camera = Isometry3::new(
+            nalgebra::Vector3::new(0.1 * sequence as f64, 0.0, 0.2),
+            nalgebra::Vector3::new(0.0, 0.01, 0.0),
+        );
+        FrameResult::pose_only(
             sequence,
-            timestamp_s: sequence as f64 * 0.1,
-            world_from_camera: Isometry3::new(
-                nalgebra::Vector3::new(0.1 * sequence as f64, 0.0, 0.2),
-                nalgebra::Vector3::new(0.0, 0.01, 0.0),
-            ),
-            is_keyframe: sequence.is_multiple_of(3),
-            keyframe_index: (sequence / 3) as u32,
-            iterations: 0,
-            inlier_ratio: 0.0,
-            mean_flow_px: 0.0,
-            compute_ms: 0.0,
-            u_track: None,
-            u_map: None,
-        }
+            sequence as f64 * 0.1,
+            world_from_camera,
+            sequence.is_multiple_of(3),
+            (sequence / 3) as u32,
+        )
     }
 
     #[test]

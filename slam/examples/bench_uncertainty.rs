@@ -8,7 +8,10 @@
 //!
 //! Diagnostics: `ERR_TRACE=1` prints every keyframe's mean `u_track` on static and dynamic cells
 //! and the aligned position error every `ERR_STEP` (10) frames beside the people's coverage;
-//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES` override the uncertainty settings.
+//! `ONLINE_TRACE=1` prints the live estimate's position error (against the truth, both relative
+//! to the first frame, no alignment) with the inlier ratio and mean flow; `SEEDS=n` repeats each
+//! uncertainty case over n MUNet initialisations; `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`,
+//! `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS` override the uncertainty settings.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -51,6 +54,7 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
     let mut truth = Vec::new();
     let mut latest_u: HashMap<usize, (usize, ImageF32)> = HashMap::new();
     let (mut key_ms, mut key_n) = (0.0, 0usize);
+    let mut online_first = None;
     for (i, frame) in frames.iter().enumerate() {
         let t = Instant::now();
         let result = tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).expect("frame tracks");
@@ -59,6 +63,22 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
             key_n += 1;
         }
         truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+        if std::env::var("ONLINE_TRACE").is_ok() {
+            // The live estimate against the truth, both relative to the first frame (no alignment).
+            let first_estimate = *online_first.get_or_insert(result.world_from_camera);
+            let estimate = first_estimate.inverse() * result.world_from_camera;
+            let actual = frames[0].world_from_camera.inverse() * frame.world_from_camera;
+            let error_mm = (estimate.translation.vector - actual.translation.vector).norm() * 1e3;
+            if i % 3 == 0 || result.keyframe.is_some() {
+                eprintln!(
+                    "online frame {i}: {error_mm:.1} mm inl {:.2} flow {:.1} it {}{}",
+                    result.inlier_ratio,
+                    result.mean_flow_px,
+                    result.iterations,
+                    if result.keyframe.is_some() { " (kf)" } else { "" }
+                );
+            }
+        }
         // Keep each keyframe's newest u_track (it is refreshed while the keyframe trains).
         let newest = tracker.keyframe_count();
         for k in newest.saturating_sub(8)..newest {
@@ -120,6 +140,8 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
         tracker.trajectory().iter().enumerate().filter_map(|(i, (_, _, k))| k.map(|k| (k, i))).collect();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let (mut static_u, mut dynamic_u) = (Vec::new(), Vec::new());
+    let mut ring = [(0usize, 0usize); 2];
+    let mut far_flagged_by_border = [0usize; 4];
     for (k, (_, u)) in &latest_u {
         let Some(&frame_index) = keyframe_frames.get(k) else { continue };
         let config = synth.config();
@@ -128,6 +150,31 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
         for (&u, &f) in u.data.iter().zip(&fraction) {
             if f > 0.5 { dynamic_u.push(u) } else { static_u.push(u) }
         }
+        // Where the false positives sit: static cells within two cells of a dynamic one
+        // (the descriptor's support reaches that far) against the rest.
+        let (w, h) = (u.width as usize, u.height as usize);
+        for (i, (&u, &f)) in u.data.iter().zip(&fraction).enumerate() {
+            if f > 0.5 {
+                continue;
+            }
+            let (x, y) = (i % w, i / w);
+            let near = (y.saturating_sub(2)..(y + 3).min(h))
+                .any(|yy| (x.saturating_sub(2)..(x + 3).min(w)).any(|xx| fraction[yy * w + xx] > 0.5));
+            let slot = &mut ring[usize::from(near)];
+            slot.0 += usize::from(u > DYNAMIC_U);
+            slot.1 += 1;
+            if !near && u > DYNAMIC_U {
+                let border = x.min(y).min(w - 1 - x).min(h - 1 - y);
+                far_flagged_by_border[border.min(3)] += 1;
+            }
+        }
+    }
+    if std::env::var("U_DEBUG").is_ok() {
+        eprintln!(
+            "static cells flagged: {} of {} far from people, {} of {} within two cells of them",
+            ring[0].0, ring[0].1, ring[1].0, ring[1].1
+        );
+        eprintln!("far flagged cells by distance to the border (0, 1, 2, 3+ cells): {far_flagged_by_border:?}");
     }
     if std::env::var("U_DEBUG").is_ok() {
         for v in [&mut static_u, &mut dynamic_u] {
@@ -196,11 +243,12 @@ fn main() {
         let synth = Synthesizer::new(synth_config).expect("valid scene");
         let frames: Vec<SynthFrame> = (0..count).map(|i| synth.frame(i)).collect();
         let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
-        let with_rule = |rule| {
+        let with_rule = |rule, seed_offset: u64| {
             let mut u = TrackUncertaintyConfig {
                 confidence: ConfidenceConfig { rule, ..ConfidenceConfig::default() },
                 ..TrackUncertaintyConfig::default()
             };
+            u.munet_seed = u.munet_seed.wrapping_add(seed_offset);
             if let (Some(lr), Some(b)) = (env("BOOT_LR"), u.bootstrap.as_mut()) {
                 b.learning_rate = lr;
             }
@@ -219,9 +267,9 @@ fn main() {
             if let Some(n) = env("TRAIN_SOURCES") {
                 u.train_sources = n as usize;
             }
-            BundleConfig { uncertainty: Some(u), ..BundleConfig::default() }
+            BundleConfig { uncertainty: Some(u), ..bundle_config() }
         };
-        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..BundleConfig::default() });
+        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..bundle_config() });
         let cases = [
             ("uniform (off)", None),
             ("u_track, paper rule", Some(ConfidenceRule::Paper)),
@@ -232,23 +280,40 @@ fn main() {
             if rule.is_some() && !name.contains(only.as_str()) {
                 continue;
             }
-            let outcome = match rule {
-                None => Outcome { mask: None, ..baseline_copy(&baseline) },
-                Some(rule) => run(&frames, &synth, with_rule(rule)),
-            };
-            let mask = outcome.mask.map_or("–".to_string(), |(iou, p, r)| format!("{iou:.2} | {p:.2} | {r:.2}"));
-            let mask = if outcome.mask.is_none() { "– | – | –".to_string() } else { mask };
-            println!(
-                "| {preset} | {name} | {:.4} | {:.2} | {:.0} | {} | {mask} |",
-                outcome.ate_m,
-                outcome.ate_m / baseline.ate_m,
-                outcome.keyframe_ms,
-                outcome.keyframes
-            );
+            // `SEEDS=n` repeats each uncertainty case with n MUNet initialisations: how far the
+            // outcome depends on the networks' starting point.
+            let seeds = if rule.is_some() { env("SEEDS").map_or(1, |n| n.max(1.0) as u64) } else { 1 };
+            for seed in 0..seeds {
+                let outcome = match rule {
+                    None => Outcome { mask: None, ..baseline_copy(&baseline) },
+                    Some(rule) => run(&frames, &synth, with_rule(rule, seed)),
+                };
+                let mask = outcome
+                    .mask
+                    .map_or("– | – | –".to_string(), |(iou, p, r)| format!("{iou:.2} | {p:.2} | {r:.2}"));
+                let label = if seeds > 1 { format!("{name}, seed +{seed}") } else { name.to_string() };
+                println!(
+                    "| {preset} | {label} | {:.4} | {:.2} | {:.0} | {} | {mask} |",
+                    outcome.ate_m,
+                    outcome.ate_m / baseline.ate_m,
+                    outcome.keyframe_ms,
+                    outcome.keyframes
+                );
+            }
         }
     }
 }
 
 fn baseline_copy(o: &Outcome) -> Outcome {
     Outcome { ate_m: o.ate_m, keyframe_ms: o.keyframe_ms, keyframes: o.keyframes, mask: o.mask }
+}
+
+/// The tracker's settings; `KEYFRAME_FLOW_PX` moves the keyframe threshold (3 px), a small
+/// perturbation that shows how sensitive a sequence is to where its keyframes fall.
+fn bundle_config() -> BundleConfig {
+    let mut config = BundleConfig::default();
+    if let Some(px) = std::env::var("KEYFRAME_FLOW_PX").ok().and_then(|v| v.parse::<f64>().ok()) {
+        config.keyframe_flow_px = px;
+    }
+    config
 }

@@ -165,6 +165,32 @@ pub struct FrameResult {
     pub u_map: Option<ImageF32>,
 }
 
+impl FrameResult {
+    /// A frame known only by its pose and keyframe link (a journal record, a restored frame):
+    /// no tracking statistics, no uncertainty maps.
+    pub fn pose_only(
+        sequence: u64,
+        timestamp_s: f64,
+        world_from_camera: Isometry3<f64>,
+        is_keyframe: bool,
+        keyframe_index: u32,
+    ) -> Self {
+        Self {
+            sequence,
+            timestamp_s,
+            world_from_camera,
+            is_keyframe,
+            keyframe_index,
+            iterations: 0,
+            inlier_ratio: 0.0,
+            mean_flow_px: 0.0,
+            compute_ms: 0.0,
+            u_track: None,
+            u_map: None,
+        }
+    }
+}
+
 /// One session's tracking state.
 pub struct Pipeline {
     camera: PinholeCamera,

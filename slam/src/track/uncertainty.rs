@@ -45,7 +45,8 @@ pub struct TrackUncertaintyConfig {
     /// MUNet knows nothing, and the first windows are where a static camera watching people
     /// needs it most. Off by default (`warmup_calls` 0): 20 calls of 8 steps took
     /// dynamic_static_cam from 20.7 to 18.0 mm but broke dynamic_crowd (8.7 → 137 mm), whose
-    /// near-total occlusion poisons a network that learns faster (BENCHMARKS.md).
+    /// near-total occlusion the uncertainty-weighted tracker does not reliably survive (the
+    /// default itself gives 8.7, 49.7 or 271 mm with three MUNet seeds; BENCHMARKS.md).
     pub warmup_steps: u32,
     /// BA calls that take [`Self::warmup_steps`].
     pub warmup_calls: u32,
@@ -59,8 +60,8 @@ pub struct TrackUncertaintyConfig {
     /// and a window where most of the view disagrees is one where that estimate is unreliable
     /// (a person filling the view); training on it teaches the networks to trust the mover.
     /// Off by default: at 0.4 it turned dynamic_crowd's 300 mm failure into 38 mm, but it also
-    /// froze training on dynamic_walk (10.1 → 22.7 mm), and the rescaling floor
-    /// (`MIN_MEAN_CONFIDENCE` in the bundle tracker) alone fixes dynamic_crowd (8.7 mm).
+    /// froze training on dynamic_walk (10.1 → 22.7 mm), and with the rescaling floor
+    /// (`MIN_MEAN_CONFIDENCE` in the bundle tracker) the default seed gives 8.7 mm there.
     pub max_inconsistent: Option<f32>,
 }
 
