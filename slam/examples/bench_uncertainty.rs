@@ -10,8 +10,10 @@
 //! and the aligned position error every `ERR_STEP` (10) frames beside the people's coverage;
 //! `ONLINE_TRACE=1` prints the live estimate's position error (against the truth, both relative
 //! to the first frame, no alignment) with the inlier ratio and mean flow; `SEEDS=n` repeats each
-//! uncertainty case over n MUNet initialisations; `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`,
-//! `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS` override the uncertainty settings.
+//! uncertainty case over n MUNet initialisations; `MAPPED=1` runs the uncertainty cases through
+//! the whole pipeline with the mapper on (`cpu` preset), MUNet coming from the mapper;
+//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`
+//! override the uncertainty settings.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -19,6 +21,8 @@ use std::time::Instant;
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::image::ImageF32;
 use scout_slam::io::TrajectoryEntry;
+use scout_slam::map::MapperConfig;
+use scout_slam::pipeline::{InputFrame, MappingSettings, Pipeline, PipelineConfig, TrackerKind};
 use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
 use scout_slam::track::bundle::{BundleConfig, BundleTracker};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
@@ -222,6 +226,63 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
     Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
 }
 
+/// The whole pipeline with mapping on: the mapper trains MUNet from render residuals and hands
+/// it to the tracker, whose TUA adapts it (the design's path; the tracker-only runs bootstrap
+/// MUNet from feature consistency instead). The mask is scored on the `u_track` each keyframe's
+/// result carries, as a client receives it.
+fn run_mapped(frames: &[SynthFrame], synth: &Synthesizer, bundle: BundleConfig) -> Outcome {
+    let mut config = PipelineConfig { tracker: TrackerKind::Bundle, bundle, ..PipelineConfig::default() };
+    config.mapping = Some(MappingSettings { config: Some(MapperConfig::cpu()), inbox: 16, wait_for_mapper: true });
+    let mut pipeline = Pipeline::new(synth.camera(), config).expect("valid pipeline");
+    let mut truth = Vec::new();
+    let mut maps: Vec<(usize, ImageF32)> = Vec::new();
+    let (mut key_ms, mut key_n) = (0.0, 0usize);
+    for (i, frame) in frames.iter().enumerate() {
+        let t = Instant::now();
+        let input = InputFrame {
+            sequence: i as u64,
+            timestamp_s: frame.timestamp_s,
+            color: frame.color.clone(),
+            depth: Some(frame.depth.clone()),
+        };
+        let result = pipeline.process(input).expect("frame tracks");
+        if result.is_keyframe {
+            key_ms += t.elapsed().as_secs_f64() * 1e3;
+            key_n += 1;
+        }
+        if let Some(u) = result.u_track {
+            maps.push((i, u));
+        }
+        truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+    }
+    pipeline.finish_tracking().expect("final BA");
+    let estimate: Vec<TrajectoryEntry> = pipeline
+        .trajectory()
+        .iter()
+        .map(|r| TrajectoryEntry { timestamp_s: r.timestamp_s, world_from_camera: r.world_from_camera })
+        .collect();
+    let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
+    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    let config = synth.config();
+    for (frame_index, u) in &maps {
+        let fraction =
+            dynamic_fraction(&frames[*frame_index], config.width, config.height, u.width as usize, u.height as usize);
+        for (&u, &f) in u.data.iter().zip(&fraction) {
+            match (u > DYNAMIC_U, f > 0.5) {
+                (true, true) => tp += 1,
+                (true, false) => fp += 1,
+                (false, true) => fn_ += 1,
+                (false, false) => {}
+            }
+        }
+    }
+    let mask = (!maps.is_empty()).then(|| {
+        let iou = tp as f64 / (tp + fp + fn_).max(1) as f64;
+        (iou, tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64)
+    });
+    Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: maps.len(), mask }
+}
+
 fn main() {
     let mut args = std::env::args().skip(1);
     let count: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(300);
@@ -276,6 +337,7 @@ fn main() {
             ("u_track, code rule", Some(ConfidenceRule::Code)),
         ];
         let only = std::env::var("RULES").unwrap_or_default();
+        let mapped = std::env::var("MAPPED").is_ok();
         for (name, rule) in cases {
             if rule.is_some() && !name.contains(only.as_str()) {
                 continue;
@@ -286,6 +348,7 @@ fn main() {
             for seed in 0..seeds {
                 let outcome = match rule {
                     None => Outcome { mask: None, ..baseline_copy(&baseline) },
+                    Some(rule) if mapped => run_mapped(&frames, &synth, with_rule(rule, seed)),
                     Some(rule) => run(&frames, &synth, with_rule(rule, seed)),
                 };
                 let mask = outcome
