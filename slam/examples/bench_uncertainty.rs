@@ -142,7 +142,6 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
     }
     let keyframe_frames: HashMap<usize, usize> =
         tracker.trajectory().iter().enumerate().filter_map(|(i, (_, _, k))| k.map(|k| (k, i))).collect();
-    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let (mut static_u, mut dynamic_u) = (Vec::new(), Vec::new());
     let mut ring = [(0usize, 0usize); 2];
     let mut far_flagged_by_border = [0usize; 4];
@@ -205,11 +204,24 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
             .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
         eprintln!("best IoU {:.2} at u > {:.2}", best.0, best.1);
     }
-    for (k, (_, u)) in &latest_u {
-        let Some(&frame_index) = keyframe_frames.get(k) else { continue };
-        let frame = &frames[frame_index];
-        let config = synth.config();
-        let fraction = dynamic_fraction(frame, config.width, config.height, u.width as usize, u.height as usize);
+    let scored = latest_u.iter().filter_map(|(k, (_, u))| Some((*keyframe_frames.get(k)?, u)));
+    let mask = score_mask(frames, synth, scored);
+    Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
+}
+
+/// IoU, precision and recall of `u > DYNAMIC_U` against the cells more than half covered by
+/// people, over `(frame index, u_track)` pairs; `None` without any map.
+fn score_mask<'a>(
+    frames: &[SynthFrame],
+    synth: &Synthesizer,
+    maps: impl Iterator<Item = (usize, &'a ImageF32)>,
+) -> Option<(f64, f64, f64)> {
+    let config = synth.config();
+    let (mut tp, mut fp, mut fn_, mut any) = (0usize, 0usize, 0usize, false);
+    for (frame_index, u) in maps {
+        any = true;
+        let fraction =
+            dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
         for (&u, &f) in u.data.iter().zip(&fraction) {
             match (u > DYNAMIC_U, f > 0.5) {
                 (true, true) => tp += 1,
@@ -219,11 +231,10 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outc
             }
         }
     }
-    let mask = (!latest_u.is_empty()).then(|| {
+    any.then(|| {
         let iou = tp as f64 / (tp + fp + fn_).max(1) as f64;
         (iou, tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64)
-    });
-    Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
+    })
 }
 
 /// The whole pipeline with mapping on: the mapper trains MUNet from render residuals and hands
@@ -256,30 +267,9 @@ fn run_mapped(frames: &[SynthFrame], synth: &Synthesizer, bundle: BundleConfig) 
         truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
     }
     pipeline.finish_tracking().expect("final BA");
-    let estimate: Vec<TrajectoryEntry> = pipeline
-        .trajectory()
-        .iter()
-        .map(|r| TrajectoryEntry { timestamp_s: r.timestamp_s, world_from_camera: r.world_from_camera })
-        .collect();
+    let estimate: Vec<TrajectoryEntry> = pipeline.trajectory().iter().map(TrajectoryEntry::from).collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
-    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
-    let config = synth.config();
-    for (frame_index, u) in &maps {
-        let fraction =
-            dynamic_fraction(&frames[*frame_index], config.width, config.height, u.width as usize, u.height as usize);
-        for (&u, &f) in u.data.iter().zip(&fraction) {
-            match (u > DYNAMIC_U, f > 0.5) {
-                (true, true) => tp += 1,
-                (true, false) => fp += 1,
-                (false, true) => fn_ += 1,
-                (false, false) => {}
-            }
-        }
-    }
-    let mask = (!maps.is_empty()).then(|| {
-        let iou = tp as f64 / (tp + fp + fn_).max(1) as f64;
-        (iou, tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64)
-    });
+    let mask = score_mask(frames, synth, maps.iter().map(|(frame_index, u)| (*frame_index, u)));
     Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: maps.len(), mask }
 }
 

@@ -56,11 +56,7 @@ fn main() {
         }
     }
     pipeline.finish().expect("final optimisation");
-    let estimate: Vec<TrajectoryEntry> = pipeline
-        .trajectory()
-        .iter()
-        .map(|r| TrajectoryEntry { timestamp_s: r.timestamp_s, world_from_camera: r.world_from_camera })
-        .collect();
+    let estimate: Vec<TrajectoryEntry> = pipeline.trajectory().iter().map(TrajectoryEntry::from).collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
     println!("final: ATE {:.4} m over {} frames, peak RSS {:.0} MB", ate.rmse_m, ate.matched, rss_mb("VmHWM:"));
 }

@@ -191,6 +191,12 @@ impl FrameResult {
     }
 }
 
+impl From<&FrameResult> for crate::io::TrajectoryEntry {
+    fn from(result: &FrameResult) -> Self {
+        Self { timestamp_s: result.timestamp_s, world_from_camera: result.world_from_camera }
+    }
+}
+
 /// One session's tracking state.
 pub struct Pipeline {
     camera: PinholeCamera,

@@ -47,7 +47,7 @@ fn run(config: SynthConfig, range: std::ops::Range<usize>) -> Result<Run, Engine
             depth: Some(frame.depth),
         })?;
         tracking_s += started.elapsed().as_secs_f64();
-        est.push(TrajectoryEntry { timestamp_s: result.timestamp_s, world_from_camera: result.world_from_camera });
+        est.push(TrajectoryEntry::from(&result));
     }
     let ate = absolute_trajectory_error(&gt, &est, Alignment::Se3, DEFAULT_MAX_DT_S)?;
     Ok(Run {
