@@ -227,7 +227,10 @@ async fn shutdown_ends_streams_with_unavailable_and_keeps_acknowledged_frames() 
     server.shutdown().await.unwrap();
     let error = stream.await.unwrap().expect_err("the stream cannot finish 200 frames");
     let text = format!("{error:#}");
-    assert!(text.contains("shutting down") || text.contains("Unavailable") || text.contains("transport"), "{text}");
+    // Usually UNAVAILABLE from the session; when the connection closes before the status
+    // reaches the client, tonic reports the torn HTTP/2 body instead (seen once in CI).
+    let ended = ["shutting down", "Unavailable", "transport", "h2 protocol error"];
+    assert!(ended.iter().any(|e| text.contains(e)), "{text}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
