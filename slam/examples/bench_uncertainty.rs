@@ -12,8 +12,11 @@
 //! to the first frame, no alignment) with the inlier ratio and mean flow; `SEEDS=n` repeats each
 //! uncertainty case over n MUNet initialisations; `MAPPED=1` runs the uncertainty cases through
 //! the whole pipeline with the mapper on (`cpu` preset), MUNet coming from the mapper;
-//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`
-//! override the uncertainty settings.
+//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`,
+//! `TARGET_CONF` (0, 1: weight both ends of an edge in motion-only tracking, 2: in BA too), `OCCLUSION` (the occlusion threshold; 0 off)
+//! override the uncertainty settings. `ORACLE=1` adds a case whose BA confidences come from the
+//! generator's exact masks instead of the networks (the same tracker settings otherwise): what
+//! a perfect uncertainty would give.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -31,6 +34,9 @@ use scout_slam::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule};
 /// `u_track` above this marks a cell dynamic: where the paper rule's confidence `1/u²` drops
 /// below 1 (the code rule's is below 0.01 there).
 const DYNAMIC_U: f32 = 1.0;
+
+/// The oracle case (`ORACLE=1`) weights a grid cell as dynamic above this dynamic fraction.
+const ORACLE_DYNAMIC_FRACTION: f32 = 0.3;
 
 struct Outcome {
     ate_m: f64,
@@ -53,8 +59,33 @@ fn dynamic_fraction(frame: &SynthFrame, width: u32, height: u32, cw: usize, ch: 
     count.iter().zip(&dynamic).map(|(&n, &d)| d as f32 / n.max(1) as f32).collect()
 }
 
-fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig) -> Outcome {
+/// BA confidences from the generator's exact masks: a grid cell more than
+/// [`ORACLE_DYNAMIC_FRACTION`] dynamic gets the code rule's floor, every other cell 1.
+fn oracle_confidences(
+    frames: &[SynthFrame],
+    synth: &Synthesizer,
+    grid_width: usize,
+    grid_height: usize,
+) -> Vec<Vec<f32>> {
+    let config = synth.config();
+    frames
+        .iter()
+        .map(|frame| {
+            dynamic_fraction(frame, config.width, config.height, grid_width, grid_height)
+                .iter()
+                .map(|&f| if f > ORACLE_DYNAMIC_FRACTION { 0.01 } else { 1.0 })
+                .collect()
+        })
+        .collect()
+}
+
+fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle: bool) -> Outcome {
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).expect("valid camera");
+    if oracle {
+        let grid = tracker.grid_camera();
+        let masks = oracle_confidences(frames, synth, grid.width as usize, grid.height as usize);
+        tracker.set_confidence_override(Some(Box::new(move |frame| masks.get(frame).cloned())));
+    }
     let mut truth = Vec::new();
     let mut latest_u: HashMap<usize, (usize, ImageF32)> = HashMap::new();
     let (mut key_ms, mut key_n) = (0.0, 0usize);
@@ -318,28 +349,40 @@ fn main() {
             if let Some(n) = env("TRAIN_SOURCES") {
                 u.train_sources = n as usize;
             }
+            if let Some(on) = env("TARGET_CONF") {
+                u.target_confidence = on != 0.0;
+                u.target_confidence_in_ba = on >= 2.0;
+            }
+            if let Some(ratio) = env("OCCLUSION") {
+                u.occluded_below = (ratio > 0.0).then_some(ratio as f32);
+            }
             BundleConfig { uncertainty: Some(u), ..bundle_config() }
         };
-        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..bundle_config() });
-        let cases = [
+        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..bundle_config() }, false);
+        let oracle = std::env::var("ORACLE").is_ok();
+        let mut cases = vec![
             ("uniform (off)", None),
             ("u_track, paper rule", Some(ConfidenceRule::Paper)),
             ("u_track, code rule", Some(ConfidenceRule::Code)),
         ];
+        if oracle {
+            cases.push(("ground-truth mask (oracle)", Some(ConfidenceRule::Code)));
+        }
         let only = std::env::var("RULES").unwrap_or_default();
         let mapped = std::env::var("MAPPED").is_ok();
         for (name, rule) in cases {
-            if rule.is_some() && !name.contains(only.as_str()) {
+            let is_oracle = name.contains("oracle");
+            if rule.is_some() && !is_oracle && !name.contains(only.as_str()) {
                 continue;
             }
             // `SEEDS=n` repeats each uncertainty case with n MUNet initialisations: how far the
             // outcome depends on the networks' starting point.
-            let seeds = if rule.is_some() { env("SEEDS").map_or(1, |n| n.max(1.0) as u64) } else { 1 };
+            let seeds = if rule.is_some() && !is_oracle { env("SEEDS").map_or(1, |n| n.max(1.0) as u64) } else { 1 };
             for seed in 0..seeds {
                 let outcome = match rule {
                     None => Outcome { mask: None, ..baseline_copy(&baseline) },
-                    Some(rule) if mapped => run_mapped(&frames, &synth, with_rule(rule, seed)),
-                    Some(rule) => run(&frames, &synth, with_rule(rule, seed)),
+                    Some(rule) if mapped && !is_oracle => run_mapped(&frames, &synth, with_rule(rule, seed)),
+                    Some(rule) => run(&frames, &synth, with_rule(rule, seed), is_oracle),
                 };
                 let mask = outcome
                     .mask

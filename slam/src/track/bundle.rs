@@ -14,6 +14,8 @@
 //! SE(3) by timestamp and applied to it, so every frame's pose follows the refined graph
 //! without keeping its image.
 
+use std::borrow::Cow;
+
 use nalgebra::Isometry3;
 
 use super::consistency::{ConsistencyConfig, PriorView, consistency_mask};
@@ -36,6 +38,17 @@ use crate::uncertainty::tua::TuaInputs;
 /// rule's floor is 0.01, so a view whose every pixel is at the floor keeps uniform weights.
 const MIN_MEAN_CONFIDENCE: f32 = 0.01;
 mod checkpoint;
+
+/// Consecutive frames an occluded view may coast on the constant-velocity prediction
+/// ([`TrackUncertaintyConfig::occluded_below`]) before tracking solves again whatever the
+/// confidence says: a person who stays in front of the lens must not leave the camera
+/// extrapolating for ever (a third of a second at 30 Hz).
+const MAX_OCCLUDED_FRAMES: usize = 10;
+
+/// BA confidences from outside the networks, by frame index (grid resolution, one per grid
+/// pixel; `None` for a frame it does not know): ground-truth masks in a benchmark, which bound
+/// what any uncertainty estimate can give, or a segmentation model's masks.
+pub type ConfidenceOverride = Box<dyn Fn(usize) -> Option<Vec<f32>> + Send>;
 
 /// Motion-only tracking measures flow a second time when its pose correction moves pixels by
 /// more than this (grid pixels).
@@ -171,6 +184,39 @@ impl Default for BundleConfig {
     }
 }
 
+/// The mean confidence of the correspondences motion-only tracking measured, taken at both
+/// ends (the source pixel's own times the current frame's where it lands): the occlusion test.
+#[derive(Debug, Default)]
+struct VisibleConfidence {
+    sum: f32,
+    count: usize,
+}
+
+impl VisibleConfidence {
+    /// Adds one edge's measured pixels (those with a flow weight).
+    fn add(&mut self, own: Option<&[f32]>, current: &[f32], targets: &super::flow::FlowTargets, grid: &PinholeCamera) {
+        let (width, height) = (grid.width as usize, grid.height as usize);
+        for (index, (w, p)) in targets.weight.iter().zip(&targets.target_px).enumerate() {
+            if w[0] > 0.0 || w[1] > 0.0 {
+                self.sum += own.map_or(1.0, |c| c[index]) * sample_grid(current, width, height, p[0], p[1]);
+                self.count += 1;
+            }
+        }
+    }
+
+    /// The mean; `None` before any measured pixel.
+    fn mean(&self) -> Option<f32> {
+        (self.count > 0).then(|| self.sum / self.count as f32)
+    }
+}
+
+/// The current frame's features and BA confidence (both ends weighted).
+struct CurrentFrame {
+    features: Option<FeatureMap>,
+    patch_features: Option<FeatureMap>,
+    confidence: Option<Vec<f32>>,
+}
+
 /// One tracked frame as the tracker remembers it (small: no image).
 #[derive(Debug, Clone)]
 struct FrameRecord {
@@ -221,6 +267,10 @@ pub struct BundleTracker {
     extractor: Option<Box<dyn FeatureExtractor>>,
     /// MUNet and the TUA, when uncertainty weighting is on.
     uncertainty: Option<TrackUncertainty>,
+    /// Confidences that replace the networks' ([`BundleTracker::set_confidence_override`]).
+    confidence_override: Option<ConfidenceOverride>,
+    /// Frames in a row whose view was occluded (coasting stops after [`MAX_OCCLUDED_FRAMES`]).
+    occluded_frames: usize,
 }
 
 impl BundleTracker {
@@ -244,6 +294,8 @@ impl BundleTracker {
             refiner,
             extractor,
             uncertainty,
+            confidence_override: None,
+            occluded_frames: 0,
             config,
             prep,
             grid,
@@ -286,6 +338,13 @@ impl BundleTracker {
             Some(uncertainty) => uncertainty.set_munet(munet),
             None => Ok(()),
         }
+    }
+
+    /// Takes BA confidences from `source` instead of the networks' `u_track` (the networks
+    /// still train and `u_track` is still reported); `None` returns to the networks. Only an
+    /// uncertainty-weighted tracker applies confidences at all.
+    pub fn set_confidence_override(&mut self, source: Option<ConfidenceOverride>) {
+        self.confidence_override = source;
     }
 
     /// The MUNet the tracker's adapter currently adapts, when uncertainty is on.
@@ -367,7 +426,10 @@ impl BundleTracker {
             return self.first_keyframe(timestamp_s, color, &prepared, image);
         }
         let predicted = self.predict();
-        let (camera_from_world, inlier_ratio, motion_iterations) = self.track_motion(&image, predicted)?;
+        let current = self.current_frame_uncertainty(color)?;
+        let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
+        let (camera_from_world, inlier_ratio, motion_iterations, occluded) =
+            self.track_motion(&image, predicted, target_confidence)?;
         let (camera_from_world, camera_from_reference) = self.refine(dense.as_ref(), camera_from_world);
         let last = self.graph.len() - 1;
         let last_keyframe = &self.graph.keyframes[last];
@@ -383,9 +445,11 @@ impl BundleTracker {
         let mut iterations = motion_iterations;
         let mut keyframe = None;
         let mut pose = camera_from_world;
-        if mean_flow_px > self.config.keyframe_flow_px || forced {
+        // An occluded frame's pose is a prediction, not a measurement: no keyframe from it.
+        if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
+            let features = current.map(|c| (c.features, c.patch_features));
             let (kept, refined, local_iterations) =
-                self.add_keyframe(timestamp_s, color, &prepared, image, camera_from_world, forced)?;
+                self.add_keyframe(timestamp_s, color, &prepared, image, camera_from_world, forced, features)?;
             iterations += local_iterations;
             pose = refined;
             if kept.is_some() {
@@ -471,6 +535,31 @@ impl BundleTracker {
         Ok((Some(grid), Some(patch)))
     }
 
+    /// The current frame's features and BA confidence, when edges are weighted at both ends
+    /// ([`TrackUncertaintyConfig::target_confidence`]) or occlusions are detected
+    /// ([`TrackUncertaintyConfig::occluded_below`]); the features are kept for the keyframe
+    /// the frame may become. A confidence that fails to compute leaves the frame unweighted.
+    fn current_frame_uncertainty(&mut self, color: &RgbImage) -> Result<Option<CurrentFrame>, EngineError> {
+        match &self.uncertainty {
+            Some(u) if u.config().target_confidence || u.config().occluded_below.is_some() => {}
+            _ => return Ok(None),
+        }
+        let (features, patch_features) = self.extract_features(color)?;
+        let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
+        let confidence = match (&self.uncertainty, &patch_features) {
+            _ if external.is_some() => external,
+            (Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((_, w)) => Some(w),
+                Err(error) => {
+                    tracing::warn!(%error, "u_track of the current frame failed; its pixels stay unweighted");
+                    None
+                }
+            },
+            _ => None,
+        };
+        Ok(Some(CurrentFrame { features, patch_features, confidence }))
+    }
+
     /// The frame as the dense aligner needs it, when the photometric refinement is on and the
     /// frame has depth.
     fn dense_pyramid(&self, prepared: &PreparedFrame) -> Result<Option<RgbdPyramid>, EngineError> {
@@ -551,13 +640,18 @@ impl BundleTracker {
         &mut self,
         image: &FlowImage,
         predicted: Isometry3<f64>,
-    ) -> Result<(Isometry3<f64>, f64, u32), EngineError> {
+        current_confidence: Option<&[f32]>,
+    ) -> Result<(Isometry3<f64>, f64, u32, bool), EngineError> {
         let newest = self.graph.len();
         let first = newest.saturating_sub(self.config.motion_sources).max(self.graph.window_start);
         let sources: Vec<usize> = (first..newest).filter(|&k| self.graph.keyframes[k].image.is_some()).collect();
         let mut pose = predicted;
         let mut inlier_ratio = 0.0;
         let mut iterations = 0;
+        let (both_ends, occluded_below) = match &self.uncertainty {
+            Some(u) => (u.config().target_confidence, u.config().occluded_below),
+            None => (false, None),
+        };
         // Two rounds: the second measures flow from the refined pose, which matters when the
         // prediction was poor (sudden motion).
         for _round in 0..2 {
@@ -566,6 +660,7 @@ impl BundleTracker {
             let mut depths = Vec::with_capacity(sources.len() + 1);
             let mut confident = 0usize;
             let mut total = 0usize;
+            let mut visible = VisibleConfidence::default();
             for (local, &k) in sources.iter().enumerate() {
                 let keyframe = &self.graph.keyframes[k];
                 let Some(source_image) = &keyframe.image else { continue };
@@ -575,13 +670,30 @@ impl BundleTracker {
                 total += targets.weight.len();
                 let scale = self.config.flow_weight_scale;
                 let mut weight: Vec<[f32; 2]> = targets.weight.iter().map(|w| [w[0] * scale, w[1] * scale]).collect();
-                self.apply_confidence(k, &mut weight);
+                let own = self.own_confidence(k);
+                if let (Some(current), true) = (current_confidence, occluded_below.is_some()) {
+                    visible.add(own.as_deref(), current, &targets, &self.grid);
+                }
+                let target = if both_ends { current_confidence } else { None };
+                self.apply_confidence(own.as_deref(), target, &targets.target_px, &mut weight);
                 edges.push(dba::BaEdge { source: local, target: sources.len(), target_px: targets.target_px, weight });
                 poses.push(keyframe.camera_from_world);
                 depths.push(keyframe.inverse_depth.clone());
             }
             if edges.is_empty() {
-                return Ok((pose, 0.0, iterations));
+                return Ok((pose, 0.0, iterations, false));
+            }
+            // The first round's measurement decides: the view is occluded when few of the
+            // correspondences the window measures are confident at both ends.
+            if let (Some(limit), Some(mean), 0) = (occluded_below, visible.mean(), iterations) {
+                if mean >= limit {
+                    self.occluded_frames = 0;
+                } else if self.occluded_frames < MAX_OCCLUDED_FRAMES {
+                    self.occluded_frames += 1;
+                    tracing::debug!(mean, frames = self.occluded_frames, "view occluded; keeping the predicted pose");
+                    return Ok((pose, 0.0, iterations, true));
+                }
+                // Occluded for longer than coasting may last: measure what is visible.
             }
             poses.push(pose);
             depths.push(vec![1.0; self.grid.width as usize * self.grid.height as usize]);
@@ -605,7 +717,7 @@ impl BundleTracker {
                 Ok(report) => report,
                 Err(error) => {
                     tracing::warn!(%error, "motion-only BA failed; keeping the predicted pose");
-                    return Ok((pose, 0.0, iterations));
+                    return Ok((pose, 0.0, iterations, false));
                 }
             };
             iterations += report.iterations;
@@ -622,7 +734,7 @@ impl BundleTracker {
                 Ok(report) => iterations += report.iterations,
                 Err(error) => {
                     tracing::warn!(%error, "robust motion-only BA failed; keeping the predicted pose");
-                    return Ok((pose, 0.0, iterations));
+                    return Ok((pose, 0.0, iterations, false));
                 }
             }
             let refined = renormalized(poses[fixed]);
@@ -637,7 +749,7 @@ impl BundleTracker {
                 break;
             }
         }
-        Ok((pose, inlier_ratio, iterations))
+        Ok((pose, inlier_ratio, iterations, false))
     }
 
     /// Adds a keyframe, connects it, runs local BA; returns the keyframe index (None when it
@@ -650,9 +762,13 @@ impl BundleTracker {
         image: FlowImage,
         camera_from_world: Isometry3<f64>,
         forced: bool,
+        features: Option<(Option<FeatureMap>, Option<FeatureMap>)>,
     ) -> Result<(Option<usize>, Isometry3<f64>, u32), EngineError> {
         let previous = self.graph.len() - 1;
-        let (features, patch_features) = self.extract_features(color)?;
+        let (features, patch_features) = match features {
+            Some(features) => features,
+            None => self.extract_features(color)?,
+        };
         let (inverse_depth, depth_prior) =
             self.initial_depth(prepared, self.graph.keyframes.last(), &camera_from_world);
         let index = self.graph.len();
@@ -703,23 +819,49 @@ impl BundleTracker {
     /// the whole system until the solver's fixed damping freezes the pose; a cap of ×10 did
     /// exactly that when a person filled 96 % of the view (dynamic_crowd: 300 mm → 7.9 mm ATE
     /// with ×100).
-    fn apply_confidence(&self, source: usize, weight: &mut [[f32; 2]]) {
-        let Some(confidence) = self.graph.keyframes.get(source).and_then(|k| k.confidence.as_ref()) else {
-            return;
+    ///
+    /// With a `target` confidence (both ends weighted) each pixel's confidence is the product
+    /// of its own and the target's, sampled bilinearly where the pixel's flow target lies.
+    fn apply_confidence(
+        &self,
+        own: Option<&[f32]>,
+        target: Option<&[f32]>,
+        target_px: &[[f32; 2]],
+        weight: &mut [[f32; 2]],
+    ) {
+        let (width, height) = (self.grid.width as usize, self.grid.height as usize);
+        let confidence: Cow<'_, [f32]> = match (own, target) {
+            (None, None) => return,
+            (Some(own), None) => Cow::Borrowed(own),
+            (own, Some(target)) => target_px
+                .iter()
+                .enumerate()
+                .map(|(i, p)| own.map_or(1.0, |c| c[i]) * sample_grid(target, width, height, p[0], p[1]))
+                .collect(),
         };
         let (sum, count) = weight
             .iter()
-            .zip(confidence)
+            .zip(confidence.iter())
             .filter(|(w, _)| w[0] > 0.0 || w[1] > 0.0)
             .fold((0.0f32, 0usize), |(s, n), (_, c)| (s + c, n + 1));
         if count == 0 {
             return;
         }
         let scale = 1.0 / (sum / count as f32).max(MIN_MEAN_CONFIDENCE);
-        for (w, c) in weight.iter_mut().zip(confidence) {
+        for (w, c) in weight.iter_mut().zip(confidence.iter()) {
             let c = c * scale;
             *w = [w[0] * c, w[1] * c];
         }
+    }
+
+    /// Keyframe `index`'s BA confidence: the override's for its frame, else the networks'.
+    fn own_confidence(&self, index: usize) -> Option<Cow<'_, [f32]>> {
+        self.uncertainty.as_ref()?;
+        let keyframe = self.graph.keyframes.get(index)?;
+        if let Some(external) = self.confidence_override.as_ref().and_then(|source| source(keyframe.frame_index)) {
+            return Some(Cow::Owned(external));
+        }
+        keyframe.confidence.as_deref().map(Cow::Borrowed)
     }
 
     /// One training call of the uncertainty networks on the window's edges from its newest
@@ -999,8 +1141,11 @@ impl BundleTracker {
             })
             .collect();
         let mut edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+        let both_ends = self.uncertainty.as_ref().is_some_and(|u| u.config().target_confidence_in_ba);
         for edge in &mut edges {
-            self.apply_confidence(start + edge.source, &mut edge.weight);
+            let own = self.own_confidence(start + edge.source);
+            let target = if both_ends { self.own_confidence(start + edge.target) } else { None };
+            self.apply_confidence(own.as_deref(), target.as_deref(), &edge.target_px, &mut edge.weight);
         }
         if edges.is_empty() {
             return Ok(0);
@@ -1115,6 +1260,21 @@ fn huber_reweighted(edge: &dba::BaEdge, predicted: &[[f32; 2]], threshold_px: f3
     dba::BaEdge { source: edge.source, target: edge.target, target_px: edge.target_px.clone(), weight }
 }
 
+/// Bilinear sample of a `width × height` grid of values at grid pixel `(u, v)` (cell centres at
+/// integer coordinates), clamped to the border; 0 for a non-finite position.
+fn sample_grid(values: &[f32], width: usize, height: usize, u: f32, v: f32) -> f32 {
+    if !u.is_finite() || !v.is_finite() || width == 0 || height == 0 {
+        return 0.0;
+    }
+    let u = u.clamp(0.0, (width - 1) as f32);
+    let v = v.clamp(0.0, (height - 1) as f32);
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (tx, ty) = (u - x0 as f32, v - y0 as f32);
+    let at = |x: usize, y: usize| values[y * width + x];
+    (1.0 - ty) * ((1.0 - tx) * at(x0, y0) + tx * at(x1, y0)) + ty * ((1.0 - tx) * at(x0, y1) + tx * at(x1, y1))
+}
+
 /// Reweights every edge of a problem against the reprojection under the given estimate.
 fn reweight_edges(
     camera: &PinholeCamera,
@@ -1197,4 +1357,38 @@ fn grid_inverse_depth(depth: &DepthImage, grid_width: usize, grid_height: usize,
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_samples_are_bilinear_and_clamped() {
+        // 3 × 2 grid: value = 10·y + x.
+        let values = [0.0, 1.0, 2.0, 10.0, 11.0, 12.0];
+        assert_eq!(sample_grid(&values, 3, 2, 1.0, 1.0), 11.0);
+        assert!((sample_grid(&values, 3, 2, 0.5, 0.5) - 5.5).abs() < 1e-6);
+        assert!((sample_grid(&values, 3, 2, 1.25, 0.0) - 1.25).abs() < 1e-6);
+        // Outside the grid: the border value.
+        assert_eq!(sample_grid(&values, 3, 2, 7.0, -3.0), 2.0);
+        assert_eq!(sample_grid(&values, 3, 2, f32::NAN, 0.0), 0.0);
+    }
+
+    #[test]
+    fn visible_confidence_is_the_mean_over_both_ends_of_measured_pixels() {
+        let grid = PinholeCamera::new(100.0, 100.0, 1.0, 0.5, 2, 1).expect("camera");
+        // Both pixels measured, landing on cells 1 and 0 of the current frame.
+        let targets =
+            super::super::flow::FlowTargets { target_px: vec![[1.0, 0.0], [0.0, 0.0]], weight: vec![[1.0; 2]; 2] };
+        let mut visible = VisibleConfidence::default();
+        assert_eq!(visible.mean(), None);
+        visible.add(Some(&[1.0, 0.5]), &[0.3, 0.1], &targets, &grid);
+        // (1.0 · 0.1 + 0.5 · 0.3) / 2
+        assert!((visible.mean().expect("measured") - 0.125).abs() < 1e-6);
+        // A pixel without a flow weight does not count.
+        let unmeasured = super::super::flow::FlowTargets { target_px: vec![[0.0, 0.0]; 2], weight: vec![[0.0; 2]; 2] };
+        visible.add(None, &[0.0, 0.0], &unmeasured, &grid);
+        assert!((visible.mean().expect("measured") - 0.125).abs() < 1e-6);
+    }
 }

@@ -3,6 +3,7 @@
 
 use super::bundle::{BundleConfig, BundleTracker};
 use super::input::InputConfig;
+use super::uncertainty::TrackUncertaintyConfig;
 use crate::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use crate::io::TrajectoryEntry;
 use crate::synth::{SynthConfig, Synthesizer};
@@ -125,4 +126,47 @@ fn old_keyframes_keep_only_their_poses() {
     let (online, final_ate, keyframes) = run_with("static_xyz", 60, false, config);
     assert!(keyframes > 6, "{keyframes} keyframes: some were forgotten");
     assert!(online < 0.015 && final_ate < 0.015, "ATE online {online:.4} m, final {final_ate:.4} m");
+}
+
+#[test]
+fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
+    // Frames 10–24 are confident nowhere, as when a person fills the view: the tracker keeps
+    // the constant-velocity prediction for ten of them, makes no keyframe from them, and then
+    // tracks what stays visible until the view clears.
+    let frames = 40;
+    let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
+    synth_config.frames = frames;
+    let synth = Synthesizer::new(synth_config).unwrap();
+    let uncertainty = TrackUncertaintyConfig { occluded_below: Some(0.2), ..Default::default() };
+    let config = BundleConfig { uncertainty: Some(uncertainty), ..config(true) };
+    let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
+    let grid = tracker.grid_camera();
+    let cells = (grid.width * grid.height) as usize;
+    let occluded = 10..25;
+    let blocked = occluded.clone();
+    tracker.set_confidence_override(Some(Box::new(move |frame| {
+        Some(vec![if blocked.contains(&frame) { 0.01 } else { 1.0 }; cells])
+    })));
+    let mut truth = Vec::new();
+    let mut coasted = Vec::new();
+    for i in 0..frames {
+        let frame = synth.frame(i);
+        let result = tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).unwrap();
+        if i > 0 && result.iterations == 0 {
+            assert!(result.keyframe.is_none(), "frame {i} coasted into a keyframe");
+            coasted.push(i);
+        }
+        truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+    }
+    assert_eq!(coasted, (10..20).collect::<Vec<_>>(), "the first ten occluded frames coast, no other");
+    tracker.finish().unwrap();
+    let estimate: Vec<TrajectoryEntry> = tracker
+        .trajectory()
+        .into_iter()
+        .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
+        .collect();
+    let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap().rmse_m;
+    // The coasted frames keep their extrapolated poses (15 mm of constant-velocity drift over a
+    // third of a second of this camera's acceleration); tracking itself recovers.
+    assert!(ate < 0.04, "ATE {ate:.4} m");
 }

@@ -63,6 +63,23 @@ pub struct TrackUncertaintyConfig {
     /// froze training on dynamic_walk (10.1 → 22.7 mm), and with the rescaling floor
     /// (`MIN_MEAN_CONFIDENCE` in the bundle tracker) the default seed gives 8.7 mm there.
     pub max_inconsistent: Option<f32>,
+    /// Motion-only tracking weights a correspondence by the confidence at both of its ends,
+    /// `c_i(p) · c_t(p_it)`, the current frame's sampled where the pixel lands (DROID-W's data
+    /// term divides by `u_i u_j`, `u_j` warped): a static pixel of a keyframe that a person has
+    /// since walked in front of lands on the person, and only the current frame's confidence
+    /// can say so. Needs the current frame's features (one extraction per frame, reused when
+    /// it becomes a keyframe).
+    pub target_confidence: bool,
+    /// Bundle adjustment weights its edges at both ends too, the target keyframe's confidence
+    /// sampled where the source pixel's flow lands.
+    pub target_confidence_in_ba: bool,
+    /// Occlusion test of motion-only tracking: when the mean confidence, taken at both ends, of
+    /// the correspondences measured into the current frame falls below this (a person
+    /// stepping in front of the lens), the frame keeps the constant-velocity prediction and
+    /// cannot become a keyframe, for at most ten frames in a row; a longer occlusion is
+    /// tracked on what stays visible. `None` (default) never coasts. Needs the current
+    /// frame's features, like [`Self::target_confidence`].
+    pub occluded_below: Option<f32>,
 }
 
 impl Default for TrackUncertaintyConfig {
@@ -77,6 +94,9 @@ impl Default for TrackUncertaintyConfig {
             train_sources: 4,
             munet_seed: 0x5C07_0000_0000_0001,
             max_inconsistent: None,
+            target_confidence: false,
+            target_confidence_in_ba: false,
+            occluded_below: None,
         }
     }
 }
