@@ -45,6 +45,10 @@ mod checkpoint;
 /// extrapolating for ever (a third of a second at 30 Hz).
 const MAX_OCCLUDED_FRAMES: usize = 10;
 
+/// An occlusion ends when the occlusion test's confidence is back above this multiple of
+/// [`TrackUncertaintyConfig::occluded_below`].
+const OCCLUSION_CLEARS: f32 = 2.5;
+
 /// BA confidences from outside the networks, by frame index (grid resolution, one per grid
 /// pixel; `None` for a frame it does not know): ground-truth masks in a benchmark, which bound
 /// what any uncertainty estimate can give, or a segmentation model's masks.
@@ -184,29 +188,35 @@ impl Default for BundleConfig {
     }
 }
 
-/// The mean confidence of the correspondences motion-only tracking measured, taken at both
-/// ends (the source pixel's own times the current frame's where it lands): the occlusion test.
+/// The occlusion test of motion-only tracking: per edge, the mean confidence of its measured
+/// correspondences taken at both ends (the source pixel's own times the current frame's where
+/// it lands); the least of them over the edges. One source whose view is mostly hidden is
+/// enough: the window's sources are the newest keyframes, which see about the same scene.
 #[derive(Debug, Default)]
 struct VisibleConfidence {
-    sum: f32,
-    count: usize,
+    least: Option<f32>,
 }
 
 impl VisibleConfidence {
     /// Adds one edge's measured pixels (those with a flow weight).
     fn add(&mut self, own: Option<&[f32]>, current: &[f32], targets: &super::flow::FlowTargets, grid: &PinholeCamera) {
         let (width, height) = (grid.width as usize, grid.height as usize);
+        let (mut sum, mut count) = (0.0f32, 0usize);
         for (index, (w, p)) in targets.weight.iter().zip(&targets.target_px).enumerate() {
             if w[0] > 0.0 || w[1] > 0.0 {
-                self.sum += own.map_or(1.0, |c| c[index]) * sample_grid(current, width, height, p[0], p[1]);
-                self.count += 1;
+                sum += own.map_or(1.0, |c| c[index]) * sample_grid(current, width, height, p[0], p[1]);
+                count += 1;
             }
+        }
+        if count > 0 {
+            let mean = sum / count as f32;
+            self.least = Some(self.least.map_or(mean, |least| least.min(mean)));
         }
     }
 
-    /// The mean; `None` before any measured pixel.
+    /// The least edge mean; `None` before any measured pixel.
     fn mean(&self) -> Option<f32> {
-        (self.count > 0).then(|| self.sum / self.count as f32)
+        self.least
     }
 }
 
@@ -686,7 +696,10 @@ impl BundleTracker {
             // The first round's measurement decides: the view is occluded when few of the
             // correspondences the window measures are confident at both ends.
             if let (Some(limit), Some(mean), 0) = (occluded_below, visible.mean(), iterations) {
-                if mean >= limit {
+                // Hysteresis: an occlusion ends only once the view is clearly visible again; a
+                // half-hidden frame in the middle of one is measured on the person.
+                let threshold = if self.occluded_frames > 0 { (OCCLUSION_CLEARS * limit).min(1.0) } else { limit };
+                if mean >= threshold {
                     self.occluded_frames = 0;
                 } else if self.occluded_frames < MAX_OCCLUDED_FRAMES {
                     self.occluded_frames += 1;
@@ -1376,7 +1389,7 @@ mod tests {
     }
 
     #[test]
-    fn visible_confidence_is_the_mean_over_both_ends_of_measured_pixels() {
+    fn visible_confidence_is_the_least_edge_mean_over_both_ends_of_measured_pixels() {
         let grid = PinholeCamera::new(100.0, 100.0, 1.0, 0.5, 2, 1).expect("camera");
         // Both pixels measured, landing on cells 1 and 0 of the current frame.
         let targets =
@@ -1389,6 +1402,9 @@ mod tests {
         // A pixel without a flow weight does not count.
         let unmeasured = super::super::flow::FlowTargets { target_px: vec![[0.0, 0.0]; 2], weight: vec![[0.0; 2]; 2] };
         visible.add(None, &[0.0, 0.0], &unmeasured, &grid);
+        assert!((visible.mean().expect("measured") - 0.125).abs() < 1e-6);
+        // A better-seen source does not hide the occluded one.
+        visible.add(None, &[0.9, 0.9], &targets, &grid);
         assert!((visible.mean().expect("measured") - 0.125).abs() < 1e-6);
     }
 }

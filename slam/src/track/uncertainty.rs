@@ -68,7 +68,9 @@ pub struct TrackUncertaintyConfig {
     /// term divides by `u_i u_j`, `u_j` warped): a static pixel of a keyframe that a person has
     /// since walked in front of lands on the person, and only the current frame's confidence
     /// can say so. Needs the current frame's features (one extraction per frame, reused when
-    /// it becomes a keyframe).
+    /// it becomes a keyframe). Off by default: with the occlusion test and both ends in BA too
+    /// it brought dynamic_crowd's worst MUNet seed from 271 to 140 mm, and cost
+    /// dynamic_static_cam 12–15 mm on two seeds in three (BENCHMARKS.md, session 5).
     pub target_confidence: bool,
     /// Bundle adjustment weights its edges at both ends too, the target keyframe's confidence
     /// sampled where the source pixel's flow lands.
@@ -77,8 +79,12 @@ pub struct TrackUncertaintyConfig {
     /// the correspondences measured into the current frame falls below this (a person
     /// stepping in front of the lens), the frame keeps the constant-velocity prediction and
     /// cannot become a keyframe, for at most ten frames in a row; a longer occlusion is
-    /// tracked on what stays visible. `None` (default) never coasts. Needs the current
-    /// frame's features, like [`Self::target_confidence`].
+    /// tracked on what stays visible. The test takes the least confident source edge, and an
+    /// occlusion ends only when that edge is back above 2.5 times the threshold. `None`
+    /// (default) never coasts. At 0.2 it took dynamic_crowd from 31 to 6.4 mm with ground-truth
+    /// masks. With `u_track` it left dynamic_crowd failing on one MUNet seed in three and cost
+    /// dynamic_static_cam 9 mm on two (BENCHMARKS.md). Needs the current frame's features,
+    /// like [`Self::target_confidence`].
     pub occluded_below: Option<f32>,
 }
 
