@@ -13,10 +13,10 @@
 //! uncertainty case over n MUNet initialisations; `MAPPED=1` runs the uncertainty cases through
 //! the whole pipeline with the mapper on (`cpu` preset), MUNet coming from the mapper;
 //! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`,
-//! `TARGET_CONF` (0, 1: weight both ends of an edge in motion-only tracking, 2: in BA too), `OCCLUSION` (the occlusion threshold; 0 off)
-//! override the uncertainty settings. `ORACLE=1` adds a case whose BA confidences come from the
-//! generator's exact masks instead of the networks (the same tracker settings otherwise): what
-//! a perfect uncertainty would give.
+//! `TARGET_CONF` (0; 1: weight both ends of an edge in motion-only tracking; 2: in BA too) and
+//! `OCCLUSION` (the occlusion test's threshold; 0 off) override the uncertainty settings.
+//! `ORACLE=1` adds a case whose BA confidences come from the generator's exact masks instead of
+//! the networks (the same tracker settings otherwise): what a perfect uncertainty would give.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -353,8 +353,8 @@ fn main() {
                 u.target_confidence = on != 0.0;
                 u.target_confidence_in_ba = on >= 2.0;
             }
-            if let Some(ratio) = env("OCCLUSION") {
-                u.occluded_below = (ratio > 0.0).then_some(ratio as f32);
+            if let Some(threshold) = env("OCCLUSION") {
+                u.occluded_below = (threshold > 0.0).then_some(threshold as f32);
             }
             BundleConfig { uncertainty: Some(u), ..bundle_config() }
         };
