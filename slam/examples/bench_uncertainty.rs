@@ -27,7 +27,7 @@ use scout_slam::io::TrajectoryEntry;
 use scout_slam::map::MapperConfig;
 use scout_slam::pipeline::{InputFrame, MappingSettings, Pipeline, PipelineConfig, TrackerKind};
 use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
-use scout_slam::track::bundle::{BundleConfig, BundleTracker};
+use scout_slam::track::bundle::{BundleConfig, BundleTracker, PhotometricRefinement};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
 use scout_slam::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule};
 
@@ -405,11 +405,19 @@ fn baseline_copy(o: &Outcome) -> Outcome {
 }
 
 /// The tracker's settings; `KEYFRAME_FLOW_PX` moves the keyframe threshold (3 px), a small
-/// perturbation that shows how sensitive a sequence is to where its keyframes fall.
+/// perturbation that shows how sensitive a sequence is to where its keyframes fall;
+/// `MAX_KEYFRAME_GAP` the forced keyframe interval (9 frames); `REFINE=1` turns on the
+/// photometric refinement of frame poses.
 fn bundle_config() -> BundleConfig {
     let mut config = BundleConfig::default();
     if let Some(px) = std::env::var("KEYFRAME_FLOW_PX").ok().and_then(|v| v.parse::<f64>().ok()) {
         config.keyframe_flow_px = px;
+    }
+    if let Some(frames) = std::env::var("MAX_KEYFRAME_GAP").ok().and_then(|v| v.parse::<usize>().ok()) {
+        config.max_frames_between_keyframes = frames.max(1);
+    }
+    if std::env::var("REFINE").is_ok() {
+        config.photometric_refinement = Some(PhotometricRefinement::default());
     }
     config
 }
