@@ -2,7 +2,8 @@
 //! with uniform BA weights (uncertainty off, the baseline) against uncertainty-weighted BA with
 //! each confidence rule, in the same process on the same frames; ATE, ms per keyframe, and the
 //! dynamic-mask quality of thresholded `u_track` (IoU, precision, recall against the generator's
-//! exact masks, at patch resolution).
+//! exact masks, at patch resolution, over every keyframe's newest map and the maps of the
+//! keyframe candidates that BA removed as redundant).
 //!
 //! `cargo run --release -p scout-slam --example bench_uncertainty -- [FRAMES] [PRESET...]`
 //!
@@ -88,6 +89,8 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
     }
     let mut truth = Vec::new();
     let mut latest_u: HashMap<usize, (usize, ImageF32)> = HashMap::new();
+    // The maps of removed keyframe candidates, with their frame index.
+    let mut candidate_u: Vec<(usize, ImageF32)> = Vec::new();
     let (mut key_ms, mut key_n) = (0.0, 0usize);
     let mut online_first = None;
     for (i, frame) in frames.iter().enumerate() {
@@ -98,6 +101,9 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
             key_n += 1;
         }
         truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+        if let (None, Some(u)) = (result.keyframe, &result.u_track) {
+            candidate_u.push((i, u.clone()));
+        }
         if std::env::var("ONLINE_TRACE").is_ok() {
             // The live estimate against the truth, both relative to the first frame (no alignment).
             let first_estimate = *online_first.get_or_insert(result.world_from_camera);
@@ -235,7 +241,10 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
             .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
         eprintln!("best IoU {:.2} at u > {:.2}", best.0, best.1);
     }
-    let scored = latest_u.iter().filter_map(|(k, (_, u))| Some((*keyframe_frames.get(k)?, u)));
+    let scored = latest_u
+        .iter()
+        .filter_map(|(k, (_, u))| Some((*keyframe_frames.get(k)?, u)))
+        .chain(candidate_u.iter().map(|(i, u)| (*i, u)));
     let mask = score_mask(frames, synth, scored);
     Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
 }
@@ -406,7 +415,8 @@ fn baseline_copy(o: &Outcome) -> Outcome {
 
 /// The tracker's settings; `KEYFRAME_FLOW_PX` moves the keyframe threshold (3 px), a small
 /// perturbation that shows how sensitive a sequence is to where its keyframes fall;
-/// `MAX_KEYFRAME_GAP` the forced keyframe interval (9 frames); `REFINE=1` turns on the
+/// `MAX_KEYFRAME_GAP` the forced keyframe interval (9 frames); `KEEP_FORCED=1` keeps forced
+/// keyframes that BA finds redundant (the behaviour before session 6); `REFINE=1` turns on the
 /// photometric refinement of frame poses.
 fn bundle_config() -> BundleConfig {
     let mut config = BundleConfig::default();
@@ -415,6 +425,9 @@ fn bundle_config() -> BundleConfig {
     }
     if let Some(frames) = std::env::var("MAX_KEYFRAME_GAP").ok().and_then(|v| v.parse::<usize>().ok()) {
         config.max_frames_between_keyframes = frames.max(1);
+    }
+    if std::env::var("KEEP_FORCED").is_ok() {
+        config.redundant_forced = false;
     }
     if std::env::var("REFINE").is_ok() {
         config.photometric_refinement = Some(PhotometricRefinement::default());

@@ -152,8 +152,9 @@ pub struct FrameResult {
     pub mean_flow_px: f64,
     /// Wall time spent in [`Pipeline::process`] for this frame, milliseconds.
     pub compute_ms: f64,
-    /// `u_track` of the keyframe this frame became (patch resolution), when the tracker computes
-    /// uncertainty; not kept in [`Pipeline::trajectory`].
+    /// `u_track` (patch resolution) of the frame when it was a keyframe candidate and the
+    /// tracker computes uncertainty: every keyframe's, and a removed candidate's; not kept in
+    /// [`Pipeline::trajectory`].
     pub u_track: Option<ImageF32>,
     /// `u_map` of the keyframe this frame became (patch resolution): the mapper's current MUNet
     /// (trained online from render residuals) on the keyframe's patch features. The mapper runs
@@ -441,7 +442,7 @@ impl Pipeline {
         };
         let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
         self.keyframe_count = bundle.keyframe_count();
-        let u_track = tracked.keyframe.and_then(|k| bundle.u_track(k).cloned());
+        let u_track = tracked.u_track;
         let mut keyframe_data = None;
         if let (Some(k), Some(_)) = (tracked.keyframe, &self.mapper) {
             let (color, depth_m) = bundle.prepare_for_map(&frame.color, depth)?;
@@ -763,6 +764,8 @@ mod tests {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
         config.bundle.uncertainty = Some(Default::default());
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
+        // These slow test cameras make keyframes only by forcing them; keep those.
+        config.bundle.redundant_forced = false;
         config
     }
 
@@ -777,7 +780,6 @@ mod tests {
         for i in 0..12u64 {
             let result = pipeline.process(frame(i, &moved(i))?)?;
             if let Some(u) = &result.u_track {
-                assert!(result.is_keyframe);
                 assert!(u.data.iter().all(|v| v.is_finite() && *v > 0.0));
                 keyframe_maps += 1;
             }

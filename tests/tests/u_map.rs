@@ -4,10 +4,14 @@
 
 #![allow(clippy::unwrap_used)] // test helpers unwrap: a panic is the failure report
 
+use std::sync::Arc;
+
+use scout_client::source::{FrameSource, SynthSource};
 use scout_client::stream::{SessionOptions, create_session_with};
-use scout_e2e::{client, small_scene, start, test_config};
+use scout_e2e::{client, start, test_config};
 use scout_proto::v1;
 use scout_server::config::TrackerChoice;
+use scout_slam::synth::SynthConfig;
 use tokio_stream::wrappers::ReceiverStream;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -22,7 +26,11 @@ async fn mapped_keyframe_updates_carry_u_map() {
     config.tracker.kind = TrackerChoice::Bundle;
     let server = start(config).await;
     let mut client = client(&server).await;
-    let source = small_scene("static_xyz", 40, 80, 60);
+    // The room filmed at 10 Hz, so the camera moves three times as far per frame: at 30 Hz this
+    // slow camera's forced keyframes are redundant and removed, and it makes too few keyframes.
+    let mut scene = SynthConfig::preset("static_xyz").unwrap();
+    (scene.frames, scene.width, scene.height, scene.fps) = (40, 80, 60, 10.0);
+    let source: Arc<dyn FrameSource> = Arc::new(SynthSource::new("static_xyz", scene).unwrap());
     let session = create_session_with(&mut client, source.as_ref(), "u_map", &SessionOptions::default()).await.unwrap();
 
     let (tx, rx) = tokio::sync::mpsc::channel::<v1::TrackRequest>(64);

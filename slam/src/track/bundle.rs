@@ -6,8 +6,9 @@
 //! Flow targets come from an [`UpdateOperator`] (the classical patch aligner by default);
 //! keyframes are made when the mean flow to the last keyframe exceeds `keyframe_flow_px`
 //! (pixels of the 1/8 grid, as DROID's motion filter measures it) or every
-//! `max_frames_between_keyframes` frames, and a motion-made candidate that BA finds within
-//! `redundant_flow_px` of the previous keyframe is removed again.
+//! `max_frames_between_keyframes` frames, and a candidate that BA finds within
+//! `redundant_flow_px` of the previous keyframe is removed again (a forced one too, unless
+//! `redundant_forced` is off).
 //!
 //! Non-keyframe poses are kept relative to the keyframe they were tracked against; when BA
 //! moves keyframes, the correction of the keyframes before and after a frame is interpolated on
@@ -67,8 +68,17 @@ pub struct BundleConfig {
     pub keyframe_flow_px: f64,
     /// A keyframe is forced after this many frames without one.
     pub max_frames_between_keyframes: usize,
-    /// A motion-made keyframe closer than this (grid pixels, after BA) to the previous one is removed.
+    /// A keyframe candidate closer than this (grid pixels, after BA) to the previous one is removed.
     pub redundant_flow_px: f64,
+    /// Forced keyframes face the redundancy test too: one that BA finds within
+    /// `redundant_flow_px` of the previous keyframe has still run its local BA (and trained the
+    /// uncertainty), but is removed again, and the next is forced `max_frames_between_keyframes`
+    /// frames later. A camera standing still then keeps the keyframe it has instead of chaining
+    /// keyframes with no baseline between them (DESIGN §4.4: any candidate within 3 px is
+    /// removed). On (default): the still synthetic camera's ATE went from 12.8 to 7.5 mm,
+    /// dynamic_static_cam's from 17.3 to 9.0, dynamic_walk's from 30.4 to 12.8 (BENCHMARKS.md,
+    /// session 6). Off keeps every forced keyframe, as before.
+    pub redundant_forced: bool,
     /// Keyframes in the local BA window.
     pub window: usize,
     /// Edges in the window at most.
@@ -161,6 +171,7 @@ impl Default for BundleConfig {
             keyframe_flow_px: 3.0,
             max_frames_between_keyframes: 9,
             redundant_flow_px: 3.0,
+            redundant_forced: true,
             window: 25,
             max_edges: 75,
             edge_radius: 2,
@@ -256,6 +267,22 @@ pub struct BundleResult {
     pub inlier_ratio: f64,
     /// BA iterations run for this frame (motion-only plus local BA).
     pub iterations: u32,
+    /// The frame's `u_track` (patch resolution) when it was a keyframe candidate that trained
+    /// the uncertainty: a new keyframe's, or a removed candidate's (a still camera's map of
+    /// people keeps updating though its keyframe does not change). `None` otherwise.
+    pub u_track: Option<ImageF32>,
+}
+
+/// What adding a keyframe candidate did.
+struct CandidateOutcome {
+    /// The keyframe's index, or `None` when it was removed as redundant.
+    kept: Option<usize>,
+    /// The frame's pose after local BA.
+    camera_from_world: Isometry3<f64>,
+    /// Local BA iterations run.
+    iterations: u32,
+    /// The candidate's newest `u_track`, when the uncertainty trained on it.
+    u_track: Option<ImageF32>,
 }
 
 /// The tracker's state for one session.
@@ -454,14 +481,21 @@ impl BundleTracker {
         let forced = self.frames_since_keyframe >= self.config.max_frames_between_keyframes;
         let mut iterations = motion_iterations;
         let mut keyframe = None;
+        let mut u_track = None;
         let mut pose = camera_from_world;
         // An occluded frame's pose is a prediction, not a measurement: no keyframe from it.
         if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
             let features = current.map(|c| (c.features, c.patch_features));
-            let (kept, refined, local_iterations) =
+            let CandidateOutcome { kept, camera_from_world: refined, iterations: local_iterations, u_track: map } =
                 self.add_keyframe(timestamp_s, color, &prepared, image, camera_from_world, forced, features)?;
             iterations += local_iterations;
             pose = refined;
+            u_track = map;
+            if forced {
+                // A forced candidate removed as redundant has done its work (BA, training);
+                // the next one waits a whole interval.
+                self.frames_since_keyframe = 0;
+            }
             if kept.is_some() {
                 keyframe = kept;
                 self.frames_since_keyframe = 0;
@@ -490,6 +524,7 @@ impl BundleTracker {
             mean_flow_px,
             inlier_ratio,
             iterations,
+            u_track,
         })
     }
 
@@ -530,6 +565,7 @@ impl BundleTracker {
             mean_flow_px: 0.0,
             inlier_ratio: 1.0,
             iterations: 0,
+            u_track: None,
         })
     }
 
@@ -765,8 +801,8 @@ impl BundleTracker {
         Ok((pose, inlier_ratio, iterations, false))
     }
 
-    /// Adds a keyframe, connects it, runs local BA; returns the keyframe index (None when it
-    /// was removed as redundant), the frame's refined pose and the BA iterations run.
+    /// Adds a keyframe candidate, connects it, runs local BA and removes it again if it is
+    /// redundant.
     fn add_keyframe(
         &mut self,
         timestamp_s: f64,
@@ -776,7 +812,7 @@ impl BundleTracker {
         camera_from_world: Isometry3<f64>,
         forced: bool,
         features: Option<(Option<FeatureMap>, Option<FeatureMap>)>,
-    ) -> Result<(Option<usize>, Isometry3<f64>, u32), EngineError> {
+    ) -> Result<CandidateOutcome, EngineError> {
         let previous = self.graph.len() - 1;
         let (features, patch_features) = match features {
             Some(features) => features,
@@ -801,14 +837,16 @@ impl BundleTracker {
         self.mask_prior(index);
         self.connect(index);
         let mut iterations = self.local_ba(self.config.local_iterations.0)?;
-        if !forced {
+        if !forced || self.config.redundant_forced {
             let prev = &self.graph.keyframes[previous];
             let new = &self.graph.keyframes[index];
             let flow = dba::mean_flow(&self.grid, &prev.camera_from_world, &new.camera_from_world, &prev.inverse_depth)
                 .unwrap_or(f64::INFINITY);
             if flow < self.config.redundant_flow_px {
-                let refined = self.graph.pop_keyframe().map_or(camera_from_world, |k| k.camera_from_world);
-                return Ok((None, refined, iterations));
+                let removed = self.graph.pop_keyframe();
+                let u_track = removed.as_ref().and_then(|k| k.u_track.clone());
+                let refined = removed.map_or(camera_from_world, |k| k.camera_from_world);
+                return Ok(CandidateOutcome { kept: None, camera_from_world: refined, iterations, u_track });
             }
         }
         iterations += self.local_ba(self.config.local_iterations.1)?;
@@ -821,8 +859,13 @@ impl BundleTracker {
             self.keyframes_since_global = 0;
             iterations += self.global_ba(self.config.global_iterations, true)?;
         }
-        let refined = self.graph.keyframes[index].camera_from_world;
-        Ok((Some(index), refined, iterations))
+        let keyframe = &self.graph.keyframes[index];
+        Ok(CandidateOutcome {
+            kept: Some(index),
+            camera_from_world: keyframe.camera_from_world,
+            iterations,
+            u_track: keyframe.u_track.clone(),
+        })
     }
 
     /// Multiplies an outgoing edge's weights of keyframe `source` by its BA confidence,

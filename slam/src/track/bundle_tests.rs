@@ -50,7 +50,8 @@ fn run_with(preset: &str, frames: usize, monocular: bool, config: BundleConfig) 
 #[test]
 fn rgbd_static_sequence_is_tracked_to_a_centimetre() {
     let (online, final_ate, keyframes) = run("static_xyz", 40, false, false);
-    assert!(keyframes >= 4, "{keyframes} keyframes");
+    // The camera moves about 1.5 grid pixels in 40 frames: the forced candidates are redundant.
+    assert!(keyframes >= 2, "{keyframes} keyframes");
     assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
 }
 
@@ -64,7 +65,14 @@ fn monocular_static_sequence_is_tracked_up_to_scale() {
 fn a_bounded_global_window_sweeps_the_whole_graph() {
     // Spans of 3 keyframes: the periodic global BA covers only the newest three, and the final
     // one sweeps the graph in overlapping spans; accuracy must not suffer on a static scene.
-    let config = BundleConfig { global_window: 3, global_every: 2, history_keyframes: 0, ..config(true) };
+    // Forced keyframes are kept, so that this slow camera makes enough of them.
+    let config = BundleConfig {
+        global_window: 3,
+        global_every: 2,
+        history_keyframes: 0,
+        redundant_forced: false,
+        ..config(true)
+    };
     let (online, final_ate, keyframes) = run_with("static_xyz", 40, false, config);
     assert!(keyframes > 3, "{keyframes} keyframes: more than one span");
     assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
@@ -90,7 +98,8 @@ fn u_track_is_higher_on_moving_people_than_on_the_room() {
     let mut synth_config = SynthConfig::preset("dynamic_walk").unwrap();
     synth_config.frames = 40;
     let synth = Synthesizer::new(synth_config).unwrap();
-    let config = BundleConfig { uncertainty: Some(Default::default()), ..config(true) };
+    // Forced keyframes are kept: the networks train at every keyframe, and the test needs a few.
+    let config = BundleConfig { uncertainty: Some(Default::default()), redundant_forced: false, ..config(true) };
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
     let (mut dynamic, mut fixed) = (Vec::new(), Vec::new());
     let mut keyframe_frames = Vec::new();
@@ -122,7 +131,14 @@ fn u_track_is_higher_on_moving_people_than_on_the_room() {
 fn old_keyframes_keep_only_their_poses() {
     // A short history: keyframes beyond it drop their depths and edges, and tracking (and every
     // frame's pose) goes on.
-    let config = BundleConfig { window: 3, global_window: 3, global_every: 2, history_keyframes: 4, ..config(true) };
+    let config = BundleConfig {
+        window: 3,
+        global_window: 3,
+        global_every: 2,
+        history_keyframes: 4,
+        redundant_forced: false,
+        ..config(true)
+    };
     let (online, final_ate, keyframes) = run_with("static_xyz", 60, false, config);
     assert!(keyframes > 6, "{keyframes} keyframes: some were forgotten");
     assert!(online < 0.015 && final_ate < 0.015, "ATE online {online:.4} m, final {final_ate:.4} m");
@@ -169,4 +185,43 @@ fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
     // The coasted frames keep their extrapolated poses (15 mm of constant-velocity drift over a
     // third of a second of this camera's acceleration); tracking itself recovers.
     assert!(ate < 0.04, "ATE {ate:.4} m");
+}
+
+#[test]
+fn a_still_camera_keeps_its_keyframe_and_forced_candidates_are_removed() {
+    // The empty room seen by a camera that only jitters by millimetres: every ninth frame is a
+    // forced candidate, BA finds it within the redundancy threshold, and it is removed again;
+    // kept instead, it would chain keyframes with no baseline between them.
+    let frames = 40;
+    let (online, final_ate, keyframes) = run("static_static", frames, false, true);
+    assert_eq!(keyframes, 1, "the first keyframe is the only one");
+    assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
+    let kept = BundleConfig { redundant_forced: false, ..config(true) };
+    let (_, _, chained) = run_with("static_static", frames, false, kept);
+    assert_eq!(chained, 1 + (frames - 1) / 9, "one forced keyframe every nine frames");
+}
+
+#[test]
+fn removed_candidates_report_their_u_track() {
+    // A still camera watching people: its forced candidates are removed, but each trained the
+    // networks, and its result carries the candidate's map.
+    let frames = 20;
+    let mut synth_config = SynthConfig::preset("dynamic_static_cam").unwrap();
+    synth_config.frames = frames;
+    let synth = Synthesizer::new(synth_config).unwrap();
+    let config = BundleConfig { uncertainty: Some(Default::default()), ..config(true) };
+    let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
+    let mut removed_with_map = 0;
+    for i in 0..frames {
+        let frame = synth.frame(i);
+        let result = tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).unwrap();
+        if let Some(u) = &result.u_track {
+            assert!(u.data.iter().all(|v| v.is_finite() && *v > 0.0), "frame {i}");
+            if result.keyframe.is_none() {
+                removed_with_map += 1;
+            }
+        }
+    }
+    assert_eq!(tracker.keyframe_count(), 1, "the still camera keeps its first keyframe");
+    assert_eq!(removed_with_map, 2, "the candidates at frames 9 and 18");
 }
