@@ -16,6 +16,7 @@
 //! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`,
 //! `TARGET_CONF` (0; 1: weight both ends of an edge in motion-only tracking; 2: in BA too) and
 //! `OCCLUSION` (the occlusion test's threshold; 0 off) override the uncertainty settings.
+//! `U_DUMP=1` prints every scored map as text (`#` found, `+` false alarm, `-` missed).
 //! `ORACLE=1` adds a case whose BA confidences come from the generator's exact masks instead of
 //! the networks (the same tracker settings otherwise): what a perfect uncertainty would give.
 
@@ -262,6 +263,24 @@ fn score_mask<'a>(
         any = true;
         let fraction =
             dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
+        if std::env::var("U_DUMP").is_ok() {
+            // The map as text: '#' found, '+' false alarm, '-' missed, '.' static.
+            eprintln!("frame {frame_index}:");
+            for row in u.data.chunks(u.width as usize).zip(fraction.chunks(u.width as usize)) {
+                let line: String = row
+                    .0
+                    .iter()
+                    .zip(row.1)
+                    .map(|(&u, &f)| match (u > DYNAMIC_U, f > 0.5) {
+                        (true, true) => '#',
+                        (true, false) => '+',
+                        (false, true) => '-',
+                        (false, false) => '.',
+                    })
+                    .collect();
+                eprintln!("  {line}");
+            }
+        }
         for (&u, &f) in u.data.iter().zip(&fraction) {
             match (u > DYNAMIC_U, f > 0.5) {
                 (true, true) => tp += 1,
@@ -425,6 +444,9 @@ fn bundle_config() -> BundleConfig {
     }
     if let Some(frames) = std::env::var("MAX_KEYFRAME_GAP").ok().and_then(|v| v.parse::<usize>().ok()) {
         config.max_frames_between_keyframes = frames.max(1);
+    }
+    if let Some(frames) = std::env::var("MAX_KEYFRAME_AGE").ok().and_then(|v| v.parse::<usize>().ok()) {
+        config.max_keyframe_age = frames;
     }
     if std::env::var("KEEP_FORCED").is_ok() {
         config.redundant_forced = false;

@@ -21,7 +21,8 @@ use crate::image::pyramid::RgbdPyramid;
 use crate::io::codec::{Decoder, Encoder, invalid};
 
 const STATE_MAGIC: [u8; 8] = *b"SCOUTPIP";
-const STATE_VERSION: u32 = 1;
+/// Version 2 added the bundle tracker's occlusion counter.
+const STATE_VERSION: u32 = 2;
 const ODOMETRY_KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTOKF";
 const ODOMETRY_KEYFRAME_VERSION: u32 = 1;
 

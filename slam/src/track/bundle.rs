@@ -8,7 +8,7 @@
 //! (pixels of the 1/8 grid, as DROID's motion filter measures it) or every
 //! `max_frames_between_keyframes` frames, and a candidate that BA finds within
 //! `redundant_flow_px` of the previous keyframe is removed again (a forced one too, unless
-//! `redundant_forced` is off).
+//! `redundant_forced` is off, or the previous keyframe is `max_keyframe_age` frames old).
 //!
 //! Non-keyframe poses are kept relative to the keyframe they were tracked against; when BA
 //! moves keyframes, the correction of the keyframes before and after a frame is interpolated on
@@ -75,10 +75,17 @@ pub struct BundleConfig {
     /// uncertainty), but is removed again, and the next is forced `max_frames_between_keyframes`
     /// frames later. A camera standing still then keeps the keyframe it has instead of chaining
     /// keyframes with no baseline between them (DESIGN §4.4: any candidate within 3 px is
-    /// removed). On (default): the still synthetic camera's ATE went from 12.8 to 7.5 mm,
-    /// dynamic_static_cam's from 17.3 to 9.0, dynamic_walk's from 30.4 to 12.8 (BENCHMARKS.md,
-    /// session 6). Off keeps every forced keyframe, as before.
+    /// removed). On (default), with [`Self::max_keyframe_age`] 30, uniform weights: the still
+    /// synthetic camera's ATE went from 12.8 to 6.3 mm, dynamic_static_cam's from 17.3 to 8.2,
+    /// dynamic_walk's from 30.4 to 13.9 (BENCHMARKS.md, session 6). Off keeps every forced
+    /// keyframe, as before.
     pub redundant_forced: bool,
+    /// A forced candidate is kept, redundant or not, once the previous keyframe is this many
+    /// frames old (0: never): a still camera's reference is renewed as people move in front of
+    /// it, and its last two keyframes are tracked against together. Default 30: a still camera
+    /// keeping only its first keyframe gave 7.5 mm on the empty room and 9.0 on
+    /// dynamic_static_cam, against 6.3 and 8.2 with a keyframe at least every 30 frames.
+    pub max_keyframe_age: usize,
     /// Keyframes in the local BA window.
     pub window: usize,
     /// Edges in the window at most.
@@ -172,6 +179,7 @@ impl Default for BundleConfig {
             max_frames_between_keyframes: 9,
             redundant_flow_px: 3.0,
             redundant_forced: true,
+            max_keyframe_age: 30,
             window: 25,
             max_edges: 75,
             edge_radius: 2,
@@ -837,7 +845,9 @@ impl BundleTracker {
         self.mask_prior(index);
         self.connect(index);
         let mut iterations = self.local_ba(self.config.local_iterations.0)?;
-        if !forced || self.config.redundant_forced {
+        let age = self.frames.len() - self.graph.keyframes[previous].frame_index;
+        let old = self.config.max_keyframe_age > 0 && age >= self.config.max_keyframe_age;
+        if !forced || (self.config.redundant_forced && !old) {
             let prev = &self.graph.keyframes[previous];
             let new = &self.graph.keyframes[index];
             let flow = dba::mean_flow(&self.grid, &prev.camera_from_world, &new.camera_from_world, &prev.inverse_depth)

@@ -190,12 +190,16 @@ fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
 #[test]
 fn a_still_camera_keeps_its_keyframe_and_forced_candidates_are_removed() {
     // The empty room seen by a camera that only jitters by millimetres: every ninth frame is a
-    // forced candidate, BA finds it within the redundancy threshold, and it is removed again;
-    // kept instead, it would chain keyframes with no baseline between them.
+    // forced candidate, BA finds it within the redundancy threshold, and it is removed again
+    // until the keyframe is 30 frames old (the candidate at frame 36 is kept); kept every time,
+    // they would chain keyframes with no baseline between them.
     let frames = 40;
     let (online, final_ate, keyframes) = run("static_static", frames, false, true);
-    assert_eq!(keyframes, 1, "the first keyframe is the only one");
+    assert_eq!(keyframes, 2, "the first keyframe and the one at frame 36");
     assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
+    let never_renewed = BundleConfig { max_keyframe_age: 0, ..config(true) };
+    let (_, _, alone) = run_with("static_static", frames, false, never_renewed);
+    assert_eq!(alone, 1, "without an age limit the first keyframe is the only one");
     let kept = BundleConfig { redundant_forced: false, ..config(true) };
     let (_, _, chained) = run_with("static_static", frames, false, kept);
     assert_eq!(chained, 1 + (frames - 1) / 9, "one forced keyframe every nine frames");

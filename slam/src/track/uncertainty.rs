@@ -39,7 +39,9 @@ pub struct TrackUncertaintyConfig {
     pub tua: TuaConfig,
     /// MUNet's own optimiser while no mapper provides MUNet; `None` keeps the initial MUNet.
     pub bootstrap: Option<AdamWConfig>,
-    /// Bootstrap steps per BA call.
+    /// Bootstrap steps per BA call. 12: with forced keyframe candidates removed when redundant
+    /// the networks see fewer keyframes, and 2 steps left MUNet undertrained (dynamic_walk 11.3
+    /// → 7.6 mm, IoU 0.44 → 0.51; BENCHMARKS.md, session 6). Each step costs about 2 ms per source.
     pub bootstrap_steps: u32,
     /// Bootstrap steps per BA call during the first [`Self::warmup_calls`] calls: a fresh
     /// MUNet knows nothing, and the first windows are where a static camera watching people
@@ -80,11 +82,12 @@ pub struct TrackUncertaintyConfig {
     /// stepping in front of the lens), the frame keeps the constant-velocity prediction and
     /// cannot become a keyframe, for at most ten frames in a row; a longer occlusion is
     /// tracked on what stays visible. The test takes the least confident source edge, and an
-    /// occlusion ends only when that edge is back above 2.5 times the threshold. `None`
-    /// (default) never coasts. At 0.2 it took dynamic_crowd from 31 to 6.4 mm with ground-truth
-    /// masks. With `u_track` it left dynamic_crowd failing on one MUNet seed in three and cost
-    /// dynamic_static_cam 9 mm on two (BENCHMARKS.md). Needs the current frame's features,
-    /// like [`Self::target_confidence`].
+    /// occlusion ends only when that edge is back above 2.5 times the threshold. `None` never
+    /// coasts. Default 0.15: with 12 bootstrap steps it keeps dynamic_crowd's tracker through the
+    /// frames where a person fills 96 % of the view (21 / 98 / 260 mm over three MUNet seeds
+    /// without it, 5–7 mm with it); at 0.2 it also coasted through frames of dynamic_walk on one
+    /// seed (7.6 → 15.3 mm; BENCHMARKS.md, session 6). Needs the current frame's features (about
+    /// 9 ms per frame), like [`Self::target_confidence`].
     pub occluded_below: Option<f32>,
 }
 
@@ -94,7 +97,7 @@ impl Default for TrackUncertaintyConfig {
             confidence: ConfidenceConfig { rule: ConfidenceRule::Code, ..ConfidenceConfig::default() },
             tua: TuaConfig::default(),
             bootstrap: Some(AdamWConfig { learning_rate: 1e-2, weight_decay: 1e-4, ..AdamWConfig::default() }),
-            bootstrap_steps: 2,
+            bootstrap_steps: 12,
             warmup_steps: 2,
             warmup_calls: 0,
             train_sources: 4,
@@ -102,7 +105,7 @@ impl Default for TrackUncertaintyConfig {
             max_inconsistent: None,
             target_confidence: false,
             target_confidence_in_ba: false,
-            occluded_below: None,
+            occluded_below: Some(0.15),
         }
     }
 }

@@ -7,8 +7,8 @@
 //!   features are resized again);
 //! - **the state**: every frame record and keyframe pose (the trajectory follows the graph as
 //!   before), the window's inverse depths, confidences and `u_track`, the window's edges with
-//!   their flow targets at full precision, the counters of the keyframe policy and the constant
-//!   velocity, and the uncertainty networks with their optimisers.
+//!   their flow targets at full precision, the counters of the keyframe policy and of the
+//!   occlusion test, the constant velocity, and the uncertainty networks with their optimisers.
 //!
 //! Restored, the window is exactly as saved, so the next frames are tracked and bundle-adjusted
 //! as they would have been. Not kept: keyframes older than the window keep only their poses (a
@@ -144,6 +144,7 @@ impl BundleTracker {
         e.opt_pose(self.last_poses[1].as_ref());
         e.size(self.frames_since_keyframe);
         e.size(self.keyframes_since_global);
+        e.size(self.occluded_frames);
         let graph = &self.graph;
         e.size(graph.len());
         e.size(graph.window_start);
@@ -210,6 +211,7 @@ impl BundleTracker {
         let last_poses = [d.opt_pose()?, d.opt_pose()?];
         let frames_since_keyframe = d.size()?;
         let keyframes_since_global = d.size()?;
+        let occluded_frames = d.size()?;
         let keyframe_count = d.size()?;
         let window_start = d.size()?;
         if window_start > keyframe_count || keyframe_count == 0 {
@@ -290,6 +292,7 @@ impl BundleTracker {
         self.last_poses = last_poses;
         self.frames_since_keyframe = frames_since_keyframe;
         self.keyframes_since_global = keyframes_since_global;
+        self.occluded_frames = occluded_frames;
         self.graph.keyframes = keyframes;
         self.graph.active = active;
         self.graph.retired = Vec::new();
