@@ -141,8 +141,11 @@ pub struct BundleConfig {
     /// The multi-view depth-consistency mask `M_i` of the depth prior; `None` uses every prior pixel.
     pub consistency: Option<ConsistencyConfig>,
     /// Uncertainty-weighted BA (MUNet + TUA on keyframe features); `None`: uniform weights 1.
-    /// Off by default: on the project's dynamic sequences it lowers the ATE on two of four and
-    /// raises it on the others (BENCHMARKS.md, the ablation), so it is opt-in until it wins on all.
+    /// Off by default. With the session-6 settings it lowers the ATE on all four of the
+    /// project's dynamic sequences with the default MUNet seed (11 of 12 runs over three seeds;
+    /// BENCHMARKS.md, the ablation), but it costs about 9 ms per frame and 400 ms per keyframe
+    /// on a CPU, and the dynamic mask it learns from classical features is still coarse (IoU
+    /// 0.38–0.52), so it stays opt-in.
     pub uncertainty: Option<TrackUncertaintyConfig>,
 }
 

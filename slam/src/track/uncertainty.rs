@@ -83,10 +83,10 @@ pub struct TrackUncertaintyConfig {
     /// cannot become a keyframe, for at most ten frames in a row; a longer occlusion is
     /// tracked on what stays visible. The test takes the least confident source edge, and an
     /// occlusion ends only when that edge is back above 2.5 times the threshold. `None` never
-    /// coasts. Default 0.15: with 12 bootstrap steps it keeps dynamic_crowd's tracker through the
-    /// frames where a person fills 96 % of the view (21 / 98 / 260 mm over three MUNet seeds
-    /// without it, 5–7 mm with it); at 0.2 it also coasted through frames of dynamic_walk on one
-    /// seed (7.6 → 15.3 mm; BENCHMARKS.md, session 6). Needs the current frame's features (about
+    /// coasts. Default 0.15: it keeps dynamic_crowd's tracker through the frames where a person
+    /// fills 96 % of the view (without it 20.6 mm at 12 bootstrap steps, and 21 / 98 / 260 mm
+    /// over three MUNet seeds at 2; with it 5.7 / 6.7 / 3.8 mm); at 0.2 it also coasted through
+    /// frames of dynamic_walk on one seed (15.3 mm against 7.1; BENCHMARKS.md, session 6). Needs the current frame's features (about
     /// 9 ms per frame), like [`Self::target_confidence`].
     pub occluded_below: Option<f32>,
 }
