@@ -603,9 +603,9 @@ impl BundleTracker {
         }
         let (features, patch_features) = self.extract_features(color)?;
         let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
-        let confidence = match (&self.uncertainty, &patch_features) {
-            _ if external.is_some() => external,
-            (Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {
+        let confidence = match (external, &self.uncertainty, &patch_features) {
+            (Some(external), _, _) => Some(external),
+            (None, Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {
                 Ok((_, w)) => Some(w),
                 Err(error) => {
                     tracing::warn!(%error, "u_track of the current frame failed; its pixels stay unweighted");
