@@ -502,14 +502,13 @@ impl BundleTracker {
             iterations += local_iterations;
             pose = refined;
             u_track = map;
-            if forced {
-                // A forced candidate removed as redundant has done its work (BA, training);
-                // the next one waits a whole interval.
+            // A forced candidate removed as redundant has done its work (BA, training): the
+            // next one waits a whole interval, as after a kept keyframe.
+            if forced || kept.is_some() {
                 self.frames_since_keyframe = 0;
             }
             if kept.is_some() {
                 keyframe = kept;
-                self.frames_since_keyframe = 0;
                 if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                     match camera_from_reference {
                         Some(tracked) => refiner.set_keyframe_tracked(pyramid, &tracked),

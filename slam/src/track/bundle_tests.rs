@@ -17,14 +17,19 @@ fn config(reduced: bool) -> BundleConfig {
     }
 }
 
+/// The first `frames` frames of a generated sequence.
+fn scene(preset: &str, frames: usize) -> Synthesizer {
+    let mut synth_config = SynthConfig::preset(preset).unwrap();
+    synth_config.frames = frames;
+    Synthesizer::new(synth_config).unwrap()
+}
+
 fn run(preset: &str, frames: usize, monocular: bool, reduced: bool) -> (f64, f64, usize) {
     run_with(preset, frames, monocular, config(reduced))
 }
 
 fn run_with(preset: &str, frames: usize, monocular: bool, config: BundleConfig) -> (f64, f64, usize) {
-    let mut synth_config = SynthConfig::preset(preset).unwrap();
-    synth_config.frames = frames;
-    let synth = Synthesizer::new(synth_config).unwrap();
+    let synth = scene(preset, frames);
     let mut tracker = BundleTracker::new(&synth.camera(), config, monocular).unwrap();
     let mut truth = Vec::new();
     for i in 0..frames {
@@ -95,9 +100,7 @@ fn monocular_halfsphere_keeps_its_scale_from_warped_depth() {
 
 #[test]
 fn u_track_is_higher_on_moving_people_than_on_the_room() {
-    let mut synth_config = SynthConfig::preset("dynamic_walk").unwrap();
-    synth_config.frames = 40;
-    let synth = Synthesizer::new(synth_config).unwrap();
+    let synth = scene("dynamic_walk", 40);
     // Forced keyframes are kept: the networks train at every keyframe, and the test needs a few.
     let config = BundleConfig { uncertainty: Some(Default::default()), redundant_forced: false, ..config(true) };
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
@@ -150,9 +153,7 @@ fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
     // the constant-velocity prediction for ten of them, makes no keyframe from them, and then
     // tracks what stays visible until the view clears.
     let frames = 40;
-    let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
-    synth_config.frames = frames;
-    let synth = Synthesizer::new(synth_config).unwrap();
+    let synth = scene("static_xyz", frames);
     let uncertainty = TrackUncertaintyConfig { occluded_below: Some(0.2), ..Default::default() };
     let config = BundleConfig { uncertainty: Some(uncertainty), ..config(true) };
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
@@ -210,9 +211,7 @@ fn removed_candidates_report_their_u_track() {
     // A still camera watching people: its forced candidates are removed, but each trained the
     // networks, and its result carries the candidate's map.
     let frames = 20;
-    let mut synth_config = SynthConfig::preset("dynamic_static_cam").unwrap();
-    synth_config.frames = frames;
-    let synth = Synthesizer::new(synth_config).unwrap();
+    let synth = scene("dynamic_static_cam", frames);
     let config = BundleConfig { uncertainty: Some(Default::default()), ..config(true) };
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
     let mut removed_with_map = 0;

@@ -86,8 +86,9 @@ pub struct TrackUncertaintyConfig {
     /// coasts. Default 0.15: it keeps dynamic_crowd's tracker through the frames where a person
     /// fills 96 % of the view (without it 20.6 mm at 12 bootstrap steps, and 21 / 98 / 260 mm
     /// over three MUNet seeds at 2; with it 5.7 / 6.7 / 3.8 mm); at 0.2 it also coasted through
-    /// frames of dynamic_walk on one seed (15.3 mm against 7.1; BENCHMARKS.md, session 6). Needs the current frame's features (about
-    /// 9 ms per frame), like [`Self::target_confidence`].
+    /// frames of dynamic_walk on one seed (15.3 mm against 7.1; BENCHMARKS.md, session 6).
+    /// Needs the current frame's features (about 9 ms per frame), like
+    /// [`Self::target_confidence`].
     pub occluded_below: Option<f32>,
 }
 
