@@ -15,7 +15,9 @@
 //! the whole pipeline with the mapper on (`cpu` preset), MUNet coming from the mapper;
 //! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`,
 //! `TARGET_CONF` (0; 1: weight both ends of an edge in motion-only tracking; 2: in BA too) and
-//! `OCCLUSION` (the occlusion test's threshold; 0 off) override the uncertainty settings.
+//! `OCCLUSION` (the occlusion test's threshold; 0 off), `SMOOTH` (passes of the `u_track`
+//! smoothing), `OCC_MARGIN` and `FREE_MARGIN` (MFC's depth tests; 0 off) override the
+//! uncertainty settings.
 //! `U_DUMP=1` prints every scored map as text (`#` found, `+` false alarm, `-` missed).
 //! `ORACLE=1` adds a case whose BA confidences come from the generator's exact masks instead of
 //! the networks (the same tracker settings otherwise): what a perfect uncertainty would give.
@@ -380,6 +382,15 @@ fn main() {
             if let Some(on) = env("TARGET_CONF") {
                 u.target_confidence = on != 0.0;
                 u.target_confidence_in_ba = on >= 2.0;
+            }
+            if let Some(m) = env("OCC_MARGIN") {
+                u.tua.mfc.occlusion_margin = (m > 0.0).then_some(m as f32);
+            }
+            if let Some(passes) = env("SMOOTH") {
+                u.smoothing_passes = passes as u32;
+            }
+            if let Some(m) = env("FREE_MARGIN") {
+                u.tua.mfc.free_space_margin = (m > 0.0).then_some(m as f32);
             }
             if let Some(threshold) = env("OCCLUSION") {
                 u.occluded_below = (threshold > 0.0).then_some(threshold as f32);

@@ -20,6 +20,7 @@ use crate::uncertainty::adamw::{AdamW, AdamWConfig};
 use crate::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule, confidence};
 use crate::uncertainty::mfc::{MfcEdge, source_nll};
 use crate::uncertainty::mlp::Mlp;
+use crate::uncertainty::spatial::smooth;
 use crate::uncertainty::tua::{TrackingAdapter, TuaConfig, TuaInputs, TuaReport};
 use crate::uncertainty::upsample::Resample;
 
@@ -90,6 +91,13 @@ pub struct TrackUncertaintyConfig {
     /// Needs the current frame's features (about 9 ms per frame), like
     /// [`Self::target_confidence`].
     pub occluded_below: Option<f32>,
+    /// Passes of the normalised `[1, 2, 1]` smoothing applied to the networks' `u` before it
+    /// is reported and turned into BA confidence ([`crate::uncertainty::spatial`]); 0 keeps the
+    /// raw per-cell output. Training sees the raw output. Default 2 (the 5×5 binomial): with
+    /// the classical extractor, 300 frames, it lifts the dynamic-mask IoU from 0.58 / 0.54 /
+    /// 0.57 to 0.71 / 0.71 / 0.68 on dynamic_walk / dynamic_crowd / dynamic_static_cam, and
+    /// ATE from 6.2 / 4.1 / 7.4 to 5.9 / 3.9 / 7.3 mm (BENCHMARKS.md, session 7).
+    pub smoothing_passes: u32,
 }
 
 impl Default for TrackUncertaintyConfig {
@@ -107,6 +115,7 @@ impl Default for TrackUncertaintyConfig {
             target_confidence: false,
             target_confidence_in_ba: false,
             occluded_below: Some(0.15),
+            smoothing_passes: 2,
         }
     }
 }
@@ -246,9 +255,10 @@ impl TrackUncertainty {
         Ok(())
     }
 
-    /// `u_track` of a keyframe at patch resolution.
+    /// `u_track` of a keyframe at patch resolution: the adapted network's output, smoothed
+    /// ([`TrackUncertaintyConfig::smoothing_passes`]).
     pub fn u_track(&self, patch_features: &FeatureMap) -> Result<ImageF32, EngineError> {
-        self.adapter.u_track(patch_features)
+        Ok(smooth(&self.adapter.u_track(patch_features)?, self.config.smoothing_passes))
     }
 
     /// `u_track` at patch resolution and the BA confidence of every grid cell from it,
@@ -258,7 +268,7 @@ impl TrackUncertainty {
         patch_features: &FeatureMap,
         grid: &PinholeCamera,
     ) -> Result<(ImageF32, Vec<f32>), EngineError> {
-        let u = self.adapter.u_track(patch_features)?;
+        let u = self.u_track(patch_features)?;
         let resample =
             Resample::new(patch_features.width, patch_features.height, grid.width as usize, grid.height as usize)?;
         let w = resample.apply(&u.data)?.iter().map(|&u| confidence(u, &self.config.confidence)).collect();

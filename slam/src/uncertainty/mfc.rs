@@ -17,6 +17,13 @@
 //! (where bilinear sampling has all four neighbours), or its own feature is the zero vector.
 //! The sampled target feature is not re-normalised (neither is the code's `grid_sample`).
 //!
+//! Two depth tests, on by default, go beyond the SCOUT code (they need the target keyframe's
+//! inverse depth too): a cell is *invalid* where the target's surface around `p_ij` is in front
+//! of the warped point (occluded: without the test, every static cell a person later walks in
+//! front of is taught to be uncertain), and *fully inconsistent* where the target's surface is
+//! behind it (the target sees through where the point was: it moved). See
+//! [`MfcConfig::occlusion_margin`] and [`MfcConfig::free_space_margin`].
+//!
 //! The loss of one source keyframe over all its edges `E_i` is
 //!
 //! ```text
@@ -38,6 +45,10 @@ use crate::geom::PinholeCamera;
 pub const DEFAULT_MIN_DEPTH_M: f64 = 0.25;
 /// Cosines below this count as no match at all (SCOUT code).
 pub const DEFAULT_COSINE_THRESHOLD: f32 = 0.5;
+/// Default [`MfcConfig::occlusion_margin`].
+pub const DEFAULT_OCCLUSION_MARGIN: f32 = 0.03;
+/// Default [`MfcConfig::free_space_margin`].
+pub const DEFAULT_FREE_SPACE_MARGIN: f32 = 0.1;
 /// The ε in `u² + ε` and `ln(u + ε)` of the NLL (SCOUT code).
 pub const NLL_EPSILON: f64 = 1e-6;
 
@@ -48,11 +59,27 @@ pub struct MfcConfig {
     pub min_depth_m: f64,
     /// Default [`DEFAULT_COSINE_THRESHOLD`].
     pub cosine_threshold: f32,
+    /// Occlusion test: a warped cell is invalid where even the farthest of the target's four
+    /// cells around `p_ij` is in front of the warped point, its inverse depth larger by more
+    /// than this fraction: something else stands there (a person in front of the wall), and
+    /// its features say nothing about the source cell. `None` off. Default
+    /// [`DEFAULT_OCCLUSION_MARGIN`].
+    pub occlusion_margin: Option<f32>,
+    /// Free-space test: a warped cell is fully inconsistent (`MFC = 1`) where even the nearest
+    /// of the four target cells is behind the warped point by more than this fraction: the
+    /// target sees through where the source's surface was, so that surface has moved. `None`
+    /// off. Default [`DEFAULT_FREE_SPACE_MARGIN`].
+    pub free_space_margin: Option<f32>,
 }
 
 impl Default for MfcConfig {
     fn default() -> Self {
-        Self { min_depth_m: DEFAULT_MIN_DEPTH_M, cosine_threshold: DEFAULT_COSINE_THRESHOLD }
+        Self {
+            min_depth_m: DEFAULT_MIN_DEPTH_M,
+            cosine_threshold: DEFAULT_COSINE_THRESHOLD,
+            occlusion_margin: Some(DEFAULT_OCCLUSION_MARGIN),
+            free_space_margin: Some(DEFAULT_FREE_SPACE_MARGIN),
+        }
     }
 }
 
@@ -64,7 +91,8 @@ pub struct MfcFrame<'a> {
     pub grid_features: &'a FeatureMap,
     /// The keyframe's pose, camera from world.
     pub camera_from_world: &'a Isometry3<f64>,
-    /// Inverse depth (1/m) per grid cell, row-major; only the source frame's is used.
+    /// Inverse depth (1/m) per grid cell, row-major; the target's is read by the depth tests
+    /// only.
     pub inverse_depth: &'a [f32],
 }
 
@@ -132,6 +160,14 @@ pub fn edge_mfc(
     if source_frame.grid_features.channels != target_frame.grid_features.channels {
         return Err(EngineError::InvalidInput("source and target features differ in channels".into()));
     }
+    let depth_tests = config.occlusion_margin.is_some() || config.free_space_margin.is_some();
+    if depth_tests && target_frame.inverse_depth.len() != w * h {
+        return Err(EngineError::InvalidInput(format!(
+            "target inverse depth has {} cells, the grid has {} (the depth tests need it)",
+            target_frame.inverse_depth.len(),
+            w * h
+        )));
+    }
     let target_from_source = target_frame.camera_from_world * source_frame.camera_from_world.inverse();
     let min_depth = config.min_depth_m.max(1e-9);
     let (max_u, max_v) = ((w - 1) as f64, (h - 1) as f64);
@@ -157,7 +193,21 @@ pub fn edge_mfc(
             if !(u >= 0.0 && u <= max_u && v >= 0.0 && v <= max_v) {
                 continue;
             }
-            let cosine = bilinear_dot(target_frame.grid_features, u as f32, v as f32, own).clamp(0.0, 1.0);
+            let mut free_space = false;
+            if depth_tests
+                && let Some((farthest, nearest)) = surfaces(target_frame.inverse_depth, w, h, u as f32, v as f32)
+            {
+                let warped = (1.0 / point.z) as f32;
+                if config.occlusion_margin.is_some_and(|m| farthest > warped * (1.0 + m)) {
+                    continue;
+                }
+                free_space = config.free_space_margin.is_some_and(|m| nearest * (1.0 + m) < warped);
+            }
+            let cosine = if free_space {
+                0.0
+            } else {
+                bilinear_dot(target_frame.grid_features, u as f32, v as f32, own).clamp(0.0, 1.0)
+            };
             let cosine = if cosine < config.cosine_threshold { 0.0 } else { cosine };
             error[index] = 1.0 - cosine;
             valid[index] = true;
@@ -166,19 +216,37 @@ pub fn edge_mfc(
     Ok(MfcEdge { source, target, error, valid })
 }
 
+/// The four grid cells around `(u, v)` inside `[0, W−1] × [0, H−1]` and their bilinear weights.
+/// The same corner choice as `FeatureMap::sample`: the last column/row interpolates from the
+/// one before it with weight 1.
+fn corners(w: usize, h: usize, u: f32, v: f32) -> [((usize, usize), f32); 4] {
+    let x0 = (u.floor() as usize).min(w.saturating_sub(2));
+    let y0 = (v.floor() as usize).min(h.saturating_sub(2));
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (tx, ty) = (u - x0 as f32, v - y0 as f32);
+    [((x0, y0), (1.0 - tx) * (1.0 - ty)), ((x1, y0), tx * (1.0 - ty)), ((x0, y1), (1.0 - tx) * ty), ((x1, y1), tx * ty)]
+}
+
+/// The smallest and largest positive inverse depth (the farthest and the nearest surface) of
+/// the four cells around `(u, v)`; `None` where none has a depth.
+fn surfaces(inverse_depth: &[f32], w: usize, h: usize, u: f32, v: f32) -> Option<(f32, f32)> {
+    corners(w, h, u, v).iter().map(|&((x, y), _)| inverse_depth[y * w + x]).filter(|d| *d > 0.0 && d.is_finite()).fold(
+        None,
+        |range, d| match range {
+            None => Some((d, d)),
+            Some((lo, hi)) => Some((d.min(lo), d.max(hi))),
+        },
+    )
+}
+
 /// `⟨own, bilinear(map, u, v)⟩` for `(u, v)` inside `[0, W−1] × [0, H−1]`, as four dot products
 /// with the corner cells (the same value as sampling first, without the temporary vector).
 fn bilinear_dot(map: &FeatureMap, u: f32, v: f32, own: &[f32]) -> f32 {
-    // The same corner choice as `FeatureMap::sample`: the last column/row interpolates from the
-    // one before it with weight 1.
-    let x0 = (u.floor() as usize).min(map.width.saturating_sub(2));
-    let y0 = (v.floor() as usize).min(map.height.saturating_sub(2));
-    let x1 = (x0 + 1).min(map.width - 1);
-    let y1 = (y0 + 1).min(map.height - 1);
-    let (tx, ty) = (u - x0 as f32, v - y0 as f32);
-    let weights = [(1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty];
-    let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
-    weights.iter().zip(corners).filter(|(w, _)| **w != 0.0).map(|(w, (x, y))| w * dot(own, map.cell(x, y))).sum()
+    corners(map.width, map.height, u, v)
+        .iter()
+        .filter(|(_, w)| *w != 0.0)
+        .map(|&((x, y), w)| w * dot(own, map.cell(x, y)))
+        .sum()
 }
 
 /// A dot product with eight independent partial sums, so the compiler can vectorise it (a
@@ -401,6 +469,51 @@ pub(crate) mod tests {
         let small = FeatureMap::zeros(4, 3, 2);
         let bad = MfcFrame { grid_features: &small, ..frame };
         assert!(edge_mfc(&camera, (0, 1), &bad, &frame, &MfcConfig::default()).is_err());
+    }
+
+    #[test]
+    fn depth_tests_drop_occluded_cells_and_flag_seen_through_ones() {
+        // One camera, identical features everywhere: only the depths tell the cells apart. The
+        // source sees a wall at 1 m; the target sees something at 0.5 m in columns 0–2 (it
+        // stands in front of the wall) and a surface at 2 m in columns 5–7 (the wall has gone).
+        let camera = PinholeCamera::new(8.0, 8.0, 3.5, 2.5, 8, 6).unwrap();
+        let mut features = FeatureMap::zeros(8, 6, 2);
+        features.data.chunks_mut(2).for_each(|c| c.copy_from_slice(&[0.6, 0.8]));
+        let source_depth = vec![1.0f32; 48];
+        let target_depth: Vec<f32> = (0..48)
+            .map(|i| match i % 8 {
+                0..=2 => 2.0,
+                5..=7 => 0.5,
+                _ => 1.0,
+            })
+            .collect();
+        let identity = Isometry3::identity();
+        let source = MfcFrame { grid_features: &features, camera_from_world: &identity, inverse_depth: &source_depth };
+        let target = MfcFrame { inverse_depth: &target_depth, ..source };
+        let edge = edge_mfc(&camera, (0, 1), &source, &target, &MfcConfig::default()).unwrap();
+        for y in 0..6 {
+            let row = |x: usize| (edge.valid[y * 8 + x], edge.error[y * 8 + x]);
+            // Exactly on a cell the four corners are that cell and the next ones to the right
+            // and below, so the columns next to a step see both sides.
+            for x in 0..2 {
+                assert!(!row(x).0, "occluded ({x}, {y}) stays out");
+            }
+            for x in 2..4 {
+                assert_eq!(row(x), (true, 0.0), "({x}, {y}) has a corner at 1 m");
+            }
+            for x in 5..8 {
+                assert_eq!(row(x), (true, 1.0), "({x}, {y}) is seen through");
+            }
+        }
+        // With both tests off the depths are ignored: everything is valid and consistent.
+        let off = MfcConfig { occlusion_margin: None, free_space_margin: None, ..MfcConfig::default() };
+        let edge = edge_mfc(&camera, (0, 1), &source, &target, &off).unwrap();
+        assert_eq!(edge.valid_count(), 48);
+        assert!(edge.error.iter().all(|e| e.abs() < 1e-6));
+        // The tests need the target's depth on the grid.
+        let short = MfcFrame { inverse_depth: &target_depth[..10], ..source };
+        assert!(edge_mfc(&camera, (0, 1), &source, &short, &MfcConfig::default()).is_err());
+        assert!(edge_mfc(&camera, (0, 1), &source, &short, &off).is_ok());
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //!   tracker: tua::TrackingAdapter = base + lora (W0 + B·A), per local BA call:
 //!            mfc::edge_mfc over the window's edges ─ mfc::source_nll ─ backward through
 //!            upsample::Resample and the LoRA ─ one adamw step
-//!            u_track (patch) ─ upsampled to the grid ─ confidence::confidence ─ BA weights
+//!            u_track (patch) ─ spatial::smooth ─ upsampled to the grid ─ confidence::confidence ─ BA weights
 //! ```
 //!
 //! - [`mlp`]: MUNet `384 → 64 → 64 → 1`, ReLU, Softplus; batch forward with cached activations
@@ -25,6 +25,7 @@
 //! - [`mfc`]: the MFC map of an edge and the per-source NLL with its gradient.
 //! - [`tua`]: the adapter's training step and `u_track`.
 //! - [`confidence`]: `w` from `u` (the paper's rule or the code's).
+//! - [`spatial`]: the normalised binomial smoothing the tracker applies to `u_track`.
 //! - [`ssim`]: WildGS-SLAM's modified SSIM residual `L'_SSIM`.
 //! - [`loss`]: `L_uncer` with `λ(w, R)` and the variance regulariser `L_reg`.
 //! - [`rng`]: the seeded generator behind every initialisation.
@@ -39,6 +40,7 @@ pub mod loss;
 pub mod mfc;
 pub mod mlp;
 pub mod rng;
+pub mod spatial;
 pub mod ssim;
 pub mod tua;
 pub mod upsample;

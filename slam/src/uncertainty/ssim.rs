@@ -87,7 +87,7 @@ fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
 }
 
 /// Separable convolution with zero padding of a `w × h` plane.
-fn blur(plane: &[f32], w: usize, h: usize, kernel: &[f32], scratch: &mut Vec<f32>) -> Vec<f32> {
+pub(crate) fn blur(plane: &[f32], w: usize, h: usize, kernel: &[f32], scratch: &mut Vec<f32>) -> Vec<f32> {
     let r = kernel.len() / 2;
     scratch.clear();
     scratch.resize(w * h, 0.0);
