@@ -8,7 +8,9 @@ use crate::EngineError;
 use crate::geom::PinholeCamera;
 use crate::image::pyramid::downsample_depth;
 use crate::image::{DepthImage, ImageF32, RgbImage};
-use crate::pipeline::{InputFrame, Pipeline, PipelineConfig};
+use crate::pipeline::{InputFrame, Pipeline, PipelineConfig, TrackerKind};
+use crate::track::bundle::BundleConfig;
+use crate::track::uncertainty::TrackUncertaintyConfig;
 
 /// TUM stores depth as 16-bit millimetre-ish units: metres = raw / 5000.
 const TUM_DEPTH_SCALE: f32 = 5000.0;
@@ -133,20 +135,43 @@ fn ate_rmse(pipeline: &Pipeline, gt: &[(f64, Isometry3<f64>)]) -> Result<f64, En
     Ok((sum / trajectory.len() as f64).sqrt())
 }
 
-#[test]
-fn tracks_the_tum_fixture_within_the_ate_budget() -> Result<(), EngineError> {
+/// Tracks the fixture's nine frames with `config`; the ATE and the pipeline.
+fn track_fixture(config: PipelineConfig) -> Result<(f64, Pipeline), EngineError> {
     let frames = load_frames()?;
     assert_eq!(frames.len(), 9);
     let gt = load_ground_truth()?;
-    let mut pipeline = Pipeline::new(tum_camera()?, PipelineConfig::default())?;
+    let mut pipeline = Pipeline::new(tum_camera()?, config)?;
     for frame in frames {
         pipeline.process(frame)?;
     }
     let ate = ate_rmse(&pipeline, &gt)?;
     println!("ATE RMSE {:.2} mm, {} keyframes", ate * 1e3, pipeline.keyframe_count());
+    Ok((ate, pipeline))
+}
+
+#[test]
+fn tracks_the_tum_fixture_within_the_ate_budget() -> Result<(), EngineError> {
+    let (ate, pipeline) = track_fixture(PipelineConfig::default())?;
     assert!(ate < MAX_ATE_M, "ATE {ate} m");
     assert_eq!(pipeline.frames_tracked(), 9);
     assert!(pipeline.trajectory().iter().skip(1).all(|r| r.inlier_ratio > 0.5));
+    Ok(())
+}
+
+#[test]
+fn the_uncertainty_weighted_bundle_tracker_holds_the_budget_on_real_frames() -> Result<(), EngineError> {
+    // Real sensor depth has holes and edges the generator's lacks: MFC's depth tests and the
+    // smoothed confidence must not cost the tracker its accuracy there.
+    let bundle = |uncertainty| PipelineConfig {
+        tracker: TrackerKind::Bundle,
+        bundle: BundleConfig { uncertainty, ..BundleConfig::default() },
+        ..PipelineConfig::default()
+    };
+    let (uniform, _) = track_fixture(bundle(None))?;
+    let (weighted, pipeline) = track_fixture(bundle(Some(TrackUncertaintyConfig::default())))?;
+    println!("bundle ATE: uniform {:.2} mm, uncertainty {:.2} mm", uniform * 1e3, weighted * 1e3);
+    assert!(weighted < MAX_ATE_M, "ATE {weighted} m");
+    assert_eq!(pipeline.frames_tracked(), 9);
     Ok(())
 }
 
