@@ -43,7 +43,8 @@ mod checkpoint;
 /// Consecutive frames an occluded view may coast on the constant-velocity prediction
 /// ([`TrackUncertaintyConfig::occluded_below`]) before tracking solves again whatever the
 /// confidence says: a person who stays in front of the lens must not leave the camera
-/// extrapolating for ever (a third of a second at 30 Hz).
+/// extrapolating for ever (a third of a second at 30 Hz). The next measured frame replaces the
+/// coasted poses by the geodesic between it and the last frame measured before them.
 const MAX_OCCLUDED_FRAMES: usize = 10;
 
 /// An occlusion ends when the occlusion test's confidence is back above this multiple of
@@ -319,6 +320,9 @@ pub struct BundleTracker {
     confidence_override: Option<ConfidenceOverride>,
     /// Frames in a row whose view was occluded (coasting stops after [`MAX_OCCLUDED_FRAMES`]).
     occluded_frames: usize,
+    /// The newest records that coasted on the prediction, re-interpolated by the next measured
+    /// frame. Not checkpointed: a session resumed mid-occlusion keeps those predictions.
+    coasted_run: usize,
 }
 
 impl BundleTracker {
@@ -344,6 +348,7 @@ impl BundleTracker {
             uncertainty,
             confidence_override: None,
             occluded_frames: 0,
+            coasted_run: 0,
             config,
             prep,
             grid,
@@ -479,6 +484,11 @@ impl BundleTracker {
         let (camera_from_world, inlier_ratio, motion_iterations, occluded) =
             self.track_motion(&image, predicted, target_confidence)?;
         let (camera_from_world, camera_from_reference) = self.refine(dense.as_ref(), camera_from_world);
+        if occluded {
+            self.coasted_run += 1;
+        } else {
+            self.reinterpolate_coasted(timestamp_s, &camera_from_world);
+        }
         let last = self.graph.len() - 1;
         let last_keyframe = &self.graph.keyframes[last];
         let mean_flow_px = dba::mean_flow(
@@ -536,6 +546,25 @@ impl BundleTracker {
             iterations,
             u_track,
         })
+    }
+
+    /// Replaces the poses of the frames that coasted through an occlusion, extrapolations of
+    /// the motion before it, by the geodesic between the last frame measured before the
+    /// occlusion and the first one after (`camera_from_world` at `timestamp_s`), by time. No
+    /// keyframe was added while coasting, so both ends are in the same world frame.
+    fn reinterpolate_coasted(&mut self, timestamp_s: f64, camera_from_world: &Isometry3<f64>) {
+        let run = std::mem::take(&mut self.coasted_run);
+        let Some(before) = self.frames.len().checked_sub(run + 1).filter(|_| run > 0) else { return };
+        let world_from = |record: &FrameRecord| record.reference_at_tracking.inverse() * record.reference_from_camera;
+        let start = &self.frames[before];
+        let (t0, start_pose) = (start.timestamp_s, world_from(start));
+        let end_pose = camera_from_world.inverse();
+        let span = timestamp_s - t0;
+        for record in &mut self.frames[before + 1..] {
+            let t = if span > 0.0 { ((record.timestamp_s - t0) / span).clamp(0.0, 1.0) } else { 1.0 };
+            let world_from_camera = se3::interpolate(&start_pose, &end_pose, t);
+            record.reference_from_camera = record.reference_at_tracking * world_from_camera;
+        }
     }
 
     fn first_keyframe(

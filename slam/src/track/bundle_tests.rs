@@ -150,8 +150,8 @@ fn old_keyframes_keep_only_their_poses() {
 #[test]
 fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
     // Frames 10–24 are confident nowhere, as when a person fills the view: the tracker keeps
-    // the constant-velocity prediction for ten of them, makes no keyframe from them, and then
-    // tracks what stays visible until the view clears.
+    // the constant-velocity prediction for ten of them, makes no keyframe from them, then
+    // tracks what stays visible until the view clears, and re-interpolates the ten.
     let frames = 40;
     let synth = scene("static_xyz", frames);
     let uncertainty = TrackUncertaintyConfig { occluded_below: Some(0.2), ..Default::default() };
@@ -183,9 +183,10 @@ fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
         .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
         .collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap().rmse_m;
-    // The coasted frames keep their extrapolated poses (15 mm of constant-velocity drift over a
-    // third of a second of this camera's acceleration); tracking itself recovers.
-    assert!(ate < 0.04, "ATE {ate:.4} m");
+    // Once frame 20 is measured, the coasted frames move from the constant-velocity
+    // extrapolation onto the geodesic between frames 9 and 20: 8.1 mm, against 26.4 mm with
+    // the extrapolated poses kept (this camera accelerates over that third of a second).
+    assert!(ate < 0.015, "ATE {ate:.4} m");
 }
 
 #[test]
