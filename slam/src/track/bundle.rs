@@ -142,11 +142,10 @@ pub struct BundleConfig {
     /// The multi-view depth-consistency mask `M_i` of the depth prior; `None` uses every prior pixel.
     pub consistency: Option<ConsistencyConfig>,
     /// Uncertainty-weighted BA (MUNet + TUA on keyframe features); `None`: uniform weights 1.
-    /// Off by default. With the session-6 settings it lowers the ATE on all four of the
-    /// project's dynamic sequences with the default MUNet seed (11 of 12 runs over three seeds;
-    /// BENCHMARKS.md, the ablation), but it costs about 9 ms per frame and 400 ms per keyframe
-    /// on a CPU, and the dynamic mask it learns from classical features is still coarse (IoU
-    /// 0.38–0.52), so it stays opt-in.
+    /// Off by default. It lowers the ATE on all four of the project's dynamic sequences in all
+    /// 12 runs over three MUNet seeds, and its dynamic mask reaches IoU 0.66–0.72 with classical
+    /// features (BENCHMARKS.md, the ablation, session 7), but it costs about 9 ms per frame and
+    /// 0.6–1.4 s per keyframe on a 2-core CPU, so it stays opt-in.
     pub uncertainty: Option<TrackUncertaintyConfig>,
 }
 
@@ -554,7 +553,10 @@ impl BundleTracker {
     /// keyframe was added while coasting, so both ends are in the same world frame.
     fn reinterpolate_coasted(&mut self, timestamp_s: f64, camera_from_world: &Isometry3<f64>) {
         let run = std::mem::take(&mut self.coasted_run);
-        let Some(before) = self.frames.len().checked_sub(run + 1).filter(|_| run > 0) else { return };
+        if run == 0 {
+            return;
+        }
+        let Some(before) = self.frames.len().checked_sub(run + 1) else { return };
         let world_from = |record: &FrameRecord| record.reference_at_tracking.inverse() * record.reference_from_camera;
         let start = &self.frames[before];
         let (t0, start_pose) = (start.timestamp_s, world_from(start));

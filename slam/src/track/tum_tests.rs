@@ -135,23 +135,25 @@ fn ate_rmse(pipeline: &Pipeline, gt: &[(f64, Isometry3<f64>)]) -> Result<f64, En
     Ok((sum / trajectory.len() as f64).sqrt())
 }
 
-/// Tracks the fixture's nine frames with `config`; the ATE and the pipeline.
-fn track_fixture(config: PipelineConfig) -> Result<(f64, Pipeline), EngineError> {
+/// Tracks the fixture's nine frames with `config`; the ATE, the pipeline, and how many frames
+/// reported a `u_track` map.
+fn track_fixture(config: PipelineConfig) -> Result<(f64, Pipeline, usize), EngineError> {
     let frames = load_frames()?;
     assert_eq!(frames.len(), 9);
     let gt = load_ground_truth()?;
     let mut pipeline = Pipeline::new(tum_camera()?, config)?;
+    let mut maps = 0;
     for frame in frames {
-        pipeline.process(frame)?;
+        maps += usize::from(pipeline.process(frame)?.u_track.is_some());
     }
     let ate = ate_rmse(&pipeline, &gt)?;
     println!("ATE RMSE {:.2} mm, {} keyframes", ate * 1e3, pipeline.keyframe_count());
-    Ok((ate, pipeline))
+    Ok((ate, pipeline, maps))
 }
 
 #[test]
 fn tracks_the_tum_fixture_within_the_ate_budget() -> Result<(), EngineError> {
-    let (ate, pipeline) = track_fixture(PipelineConfig::default())?;
+    let (ate, pipeline, _) = track_fixture(PipelineConfig::default())?;
     assert!(ate < MAX_ATE_M, "ATE {ate} m");
     assert_eq!(pipeline.frames_tracked(), 9);
     assert!(pipeline.trajectory().iter().skip(1).all(|r| r.inlier_ratio > 0.5));
@@ -167,11 +169,14 @@ fn the_uncertainty_weighted_bundle_tracker_holds_the_budget_on_real_frames() -> 
         bundle: BundleConfig { uncertainty, ..BundleConfig::default() },
         ..PipelineConfig::default()
     };
-    let (uniform, _) = track_fixture(bundle(None))?;
-    let (weighted, pipeline) = track_fixture(bundle(Some(TrackUncertaintyConfig::default())))?;
-    println!("bundle ATE: uniform {:.2} mm, uncertainty {:.2} mm", uniform * 1e3, weighted * 1e3);
+    let (uniform, _, _) = track_fixture(bundle(None))?;
+    let (weighted, pipeline, maps) = track_fixture(bundle(Some(TrackUncertaintyConfig::default())))?;
+    println!("bundle ATE: uniform {:.2} mm, uncertainty {:.2} mm; {maps} u_track maps", uniform * 1e3, weighted * 1e3);
     assert!(weighted < MAX_ATE_M, "ATE {weighted} m");
     assert_eq!(pipeline.frames_tracked(), 9);
+    // The uncertainty path ran on the real frames: the keyframe after the first (and any
+    // removed candidate) reports its map.
+    assert!(maps >= 1, "no u_track map on the fixture");
     Ok(())
 }
 
