@@ -135,11 +135,11 @@ def read_calib(dataset: Path) -> tuple[float, float, float, float, list[float]]:
 # Scout
 
 
-def run_scout(scout: Path, dataset: Path, est: Path, tracker: str) -> tuple[float, float | None]:
-    """Runs `scout run`; returns (wall seconds, tracking ms/frame if printed)."""
+def run_scout(scout: Path, dataset: Path, est: Path, profile: str) -> tuple[float, float | None]:
+    """Runs `scout run --profile PROFILE`; returns (wall seconds, tracking ms/frame if printed)."""
     start = time.perf_counter()
     proc = subprocess.run(
-        [str(scout), "run", "--tum", str(dataset), "--out", str(est), "--quiet", "--tracker", tracker],
+        [str(scout), "run", "--tum", str(dataset), "--out", str(est), "--quiet", "--profile", profile],
         capture_output=True,
         text=True,
     )
@@ -346,7 +346,10 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, help="also write the markdown table here")
     parser.add_argument(
-        "--tracker", choices=["odometry", "bundle"], default="odometry", help="Scout tracker (default odometry)"
+        "--profile",
+        choices=["scout", "fast"],
+        default="scout",
+        help="Scout pipeline: scout (SCOUT-SLAM, the default) or fast (the odometry)",
     )
     parser.add_argument("--work-dir", type=Path, help="where synthetic sequences and estimates go (default: a temp dir)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary work dir")
@@ -391,7 +394,7 @@ def main() -> None:
         stem = f"{index}_{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}"
         scout_est = work / f"{stem}.scout.txt"
         o3d_est = work / f"{stem}.open3d.txt"
-        scout_wall, scout_ms = run_scout(scout, dataset, scout_est, args.tracker)
+        scout_wall, scout_ms = run_scout(scout, dataset, scout_est, args.profile)
         frames, o3d_ms, o3d_wall, failures = run_open3d(dataset, o3d_est, args.depth_trunc, args.o3d_init)
         result = Result(
             name=name,

@@ -9,7 +9,7 @@ use scout_slam::eval::{Alignment, AteResult, DEFAULT_MAX_DT_S, absolute_trajecto
 use scout_slam::io::write_trajectory;
 
 use crate::source::{FrameSource, SynthSource};
-use crate::stream::{StreamOptions, StreamReport, close_session, create_session, stream_session};
+use crate::stream::{SessionOptions, StreamOptions, StreamReport, close_session, open_session, stream_session};
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -29,6 +29,8 @@ pub struct DemoOptions {
 pub struct DemoReport {
     /// The stream's report.
     pub stream: StreamReport,
+    /// The pipeline the session ran, in the server's words.
+    pub pipeline: String,
     /// ATE of the streamed trajectory against the exact ground truth (SE(3) alignment).
     pub ate: AteResult,
     /// The written trajectory file.
@@ -46,7 +48,9 @@ pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
     tracing::info!(%url, preset = %options.preset, frames = source.len(), "demo: in-process server started");
     let result = async {
         let mut client = crate::connect::connect(&url, None).await?;
-        let session_id = create_session(&mut client, source.as_ref(), &format!("demo {}", options.preset)).await?;
+        let name = format!("demo {}", options.preset);
+        let session = open_session(&mut client, source.as_ref(), &name, &SessionOptions::default()).await?;
+        let session_id = session.id;
         let bar = crate::report::frame_progress(source.len(), "tracking", options.quiet);
         let progress = |done: usize| bar.set_position(done as u64);
         let mut report =
@@ -54,11 +58,11 @@ pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
         // Closing runs the final optimisation; its trajectory is the one to keep.
         report.trajectory = close_session(&client, &session_id).await?;
         bar.finish_and_clear();
-        Ok::<_, anyhow::Error>(report)
+        Ok::<_, anyhow::Error>((report, session.pipeline_description))
     }
     .await;
     server.shutdown().await.context("in-process server did not shut down cleanly")?;
-    let stream = result?;
+    let (stream, pipeline) = result?;
     let ground_truth = source.ground_truth().context("generated scenes have ground truth")?;
     let ate = absolute_trajectory_error(&ground_truth, &stream.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S)?;
     std::fs::create_dir_all(&options.out_dir)
@@ -67,5 +71,5 @@ pub async fn run_demo(options: &DemoOptions) -> anyhow::Result<DemoReport> {
     let groundtruth_path = options.out_dir.join("groundtruth.txt");
     write_trajectory(&trajectory_path, &stream.trajectory)?;
     write_trajectory(&groundtruth_path, &ground_truth)?;
-    Ok(DemoReport { stream, ate, trajectory_path, groundtruth_path })
+    Ok(DemoReport { stream, pipeline, ate, trajectory_path, groundtruth_path })
 }

@@ -11,10 +11,10 @@ use scout_client::offline::run_offline_then;
 use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
 use scout_client::report::{format_ate, frame_progress};
 use scout_client::source::{CameraChoice, FrameSource, TumSource};
-use scout_client::stream::{SessionOptions, StreamOptions, close_session, create_session_with, stream_session};
+use scout_client::stream::{SessionOptions, StreamOptions, close_session, open_session, stream_session};
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::{read_trajectory, write_trajectory};
-use scout_slam::pipeline::{MappingSettings, Pipeline, PipelineConfig, TrackerKind};
+use scout_slam::pipeline::Pipeline;
 
 /// Scout command-line client.
 ///
@@ -87,49 +87,102 @@ struct CameraArgs {
     depth_scale: f64,
 }
 
-/// Which tracker runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum TrackerArg {
-    /// Dense direct RGB-D odometry, frame to keyframe.
-    Odometry,
-    /// Keyframe graph with dense bundle adjustment (the only monocular tracker).
-    Bundle,
-}
-
-/// Tracker selection shared by `stream` and `run`.
+/// What the session runs, shared by `stream` and `run`. With none of these, both run what a
+/// default server session runs: SCOUT-SLAM (bundle adjustment with dual uncertainty; mapping
+/// where a real GPU is found).
 #[derive(Debug, Args)]
-struct TrackerArgs {
+struct PipelineArgs {
     /// Monocular: ignore depth; the trajectory has arbitrary scale (evaluated with Sim(3)).
     #[arg(long)]
     mono: bool,
-    /// The tracker (default: the server's for `stream`, odometry for `run`; `--mono` implies bundle).
-    #[arg(long, value_enum)]
-    tracker: Option<TrackerArg>,
+    /// `scout` (SCOUT-SLAM, the default) or `fast` (dense RGB-D odometry: quicker, no
+    /// uncertainty, not SCOUT-SLAM). Same as `--set pipeline.profile=...`.
+    #[arg(long, value_name = "PROFILE")]
+    profile: Option<String>,
+    /// A configuration key (repeatable), as in the server's config file, e.g.
+    /// `--set uncertainty.enabled=false` (uniform BA weights), `--set tracker.window=15`,
+    /// `--set mapping.enabled=true`. `run` takes every key of the server's config; `stream`
+    /// the per-session ones (pipeline.*, uncertainty.*, mapping.enabled, mapping.preset,
+    /// tracker.*, odometry.*), sent with CreateSession.
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_key_value)]
+    set: Vec<(String, String)>,
+    /// A TOML file in the server's format (`deploy/scout.toml` documents every key). `run` uses
+    /// it whole (then `SCOUT_*` environment variables, then `--set`); `stream` sends its
+    /// per-session keys.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
 }
 
-impl TrackerArgs {
+fn parse_key_value(text: &str) -> Result<(String, String), String> {
+    let (key, value) = text.split_once('=').ok_or_else(|| format!("expected KEY=VALUE, got {text:?}"))?;
+    Ok((key.trim().to_string(), value.trim().to_string()))
+}
+
+impl PipelineArgs {
     fn alignment(&self) -> Alignment {
         if self.mono { Alignment::Sim3 } else { Alignment::Se3 }
     }
 
-    fn pipeline_config(&self) -> PipelineConfig {
-        let tracker = match self.tracker {
-            Some(TrackerArg::Bundle) => TrackerKind::Bundle,
-            _ if self.mono => TrackerKind::Bundle,
-            _ => TrackerKind::Odometry,
-        };
-        PipelineConfig { tracker, monocular: self.mono, ..PipelineConfig::default() }
+    /// `--set` pairs with `--profile` first (a later `--set pipeline.profile` wins).
+    fn overrides(&self) -> Vec<(String, String)> {
+        let profile = self.profile.iter().map(|p| ("pipeline.profile".to_string(), p.clone()));
+        profile.chain(self.set.iter().cloned()).collect()
     }
 
-    fn session_options(&self) -> SessionOptions {
-        SessionOptions {
-            monocular: self.mono,
-            tracker: self.tracker.map(|t| match t {
-                TrackerArg::Odometry => scout_proto::v1::TrackerKind::Odometry,
-                TrackerArg::Bundle => scout_proto::v1::TrackerKind::BundleAdjustment,
-            }),
+    /// The whole server configuration `run` resolves its pipeline against.
+    fn server_config(&self) -> anyhow::Result<scout_server::Config> {
+        Ok(scout_server::Config::load(self.config.as_deref(), std::env::vars(), &self.overrides())?)
+    }
+
+    /// The per-session options `stream` sends: the file's session keys, then `--profile` and
+    /// `--set`.
+    fn session_options(&self) -> anyhow::Result<SessionOptions> {
+        let mut options = scout_server::options::SessionOptions::default();
+        if let Some(path) = &self.config {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            let table: toml::Table =
+                toml::from_str(&text).with_context(|| format!("{} is not TOML", path.display()))?;
+            let mut ignored = Vec::new();
+            for (key, value) in flatten_toml(&table) {
+                if scout_server::options::SESSION_KEYS.contains(&key.as_str()) {
+                    // "auto" is the server's own default: the session leaves it to the server.
+                    if !(key == "mapping.enabled" && value == "auto") {
+                        options.set(&key, &value)?;
+                    }
+                } else {
+                    ignored.push(key);
+                }
+            }
+            if !ignored.is_empty() {
+                println!("{}: not per-session, left to the server: {}", path.display(), ignored.join(", "));
+            }
+        }
+        for (key, value) in self.overrides() {
+            options.set(&key, &value)?;
+        }
+        Ok(SessionOptions { monocular: self.mono, pipeline: options })
+    }
+}
+
+/// `a.b = v` leaves of a TOML table as (`"a.b"`, `"v"`).
+fn flatten_toml(table: &toml::Table) -> Vec<(String, String)> {
+    fn walk(prefix: &str, value: &toml::Value, out: &mut Vec<(String, String)>) {
+        match value {
+            toml::Value::Table(table) => {
+                for (key, child) in table {
+                    let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                    walk(&path, child, out);
+                }
+            }
+            toml::Value::String(text) => out.push((prefix.to_string(), text.clone())),
+            other => out.push((prefix.to_string(), other.to_string())),
         }
     }
+    let mut out = Vec::new();
+    for (key, value) in table {
+        walk(key, value, &mut out);
+    }
+    out
 }
 
 impl CameraArgs {
@@ -178,11 +231,12 @@ struct StreamArgs {
     #[command(flatten)]
     camera: CameraArgs,
     #[command(flatten)]
-    tracker: TrackerArgs,
+    pipeline: PipelineArgs,
     /// After streaming, run the server's final optimisation (FinishSession) and write one render
     /// per keyframe at its refined pose and the input size into this folder, named exactly like
     /// the keyframe's colour file (for evaluation against the inputs); then close the session.
-    /// The server must map (mapping.enabled = true). Needs a single session (--sessions 1).
+    /// The session asks to map (the server must allow it: mapping.enabled not false). Needs a
+    /// single session (--sessions 1).
     #[arg(long)]
     render_dir: Option<PathBuf>,
     /// No progress bar.
@@ -201,7 +255,10 @@ struct RunArgs {
     #[command(flatten)]
     camera: CameraArgs,
     #[command(flatten)]
-    tracker: TrackerArgs,
+    pipeline: PipelineArgs,
+    /// Write a JSON report (pipeline, frames, keyframes, times, ATE when there is ground truth).
+    #[arg(long, value_name = "FILE")]
+    report: Option<PathBuf>,
     /// Also build the 3DGS map, and after its final refinement write one render per keyframe at
     /// its estimated pose and the input size into this folder, named exactly like the keyframe's
     /// colour file (for evaluation against the inputs). Mapping on a CPU takes seconds per keyframe.
@@ -301,9 +358,9 @@ async fn run(command: Command) -> anyhow::Result<()> {
 }
 
 async fn demo(args: DemoArgs) -> anyhow::Result<()> {
-    println!("compute: CPU engine threads (this release tracks on the CPU; no GPU or ONNX Runtime is used)");
     let options = DemoOptions { preset: args.preset, frames: args.frames, out_dir: args.out_dir, quiet: args.quiet };
     let report = run_demo(&options).await?;
+    println!("pipeline: {}", report.pipeline);
     let s = &report.stream;
     println!(
         "streamed {} frames of `{}` through gRPC in {:.1} s ({:.1} frames/s, mean latency {:.1} ms), {} keyframes",
@@ -353,9 +410,12 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
     }
     let source: Arc<dyn FrameSource> = tum.clone();
     let client = args.server.connect().await?;
-    let session_options = args.tracker.session_options();
+    let mut session_options = args.pipeline.session_options()?;
+    if args.render_dir.is_some() {
+        session_options.pipeline.mapping = Some(true);
+    }
     let stream_options =
-        StreamOptions { realtime: args.realtime, send_depth: !args.tracker.mono, ..StreamOptions::default() };
+        StreamOptions { realtime: args.realtime, send_depth: !args.pipeline.mono, ..StreamOptions::default() };
     let total = source.len() * args.sessions;
     let bar = frame_progress(total, "streaming", args.quiet);
     let started = std::time::Instant::now();
@@ -368,9 +428,14 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
         let tum = Arc::clone(&tum);
         let render_dir = args.render_dir.clone();
         let quiet = args.quiet;
+        let session_options = session_options.clone();
         tasks.push(tokio::spawn(async move {
             let name = format!("{} #{index}", source.name());
-            let session_id = create_session_with(&mut client, source.as_ref(), &name, &session_options).await?;
+            let session = open_session(&mut client, source.as_ref(), &name, &session_options).await?;
+            if index == 0 {
+                println!("pipeline: {}", session.pipeline_description);
+            }
+            let session_id = session.id;
             let last = std::sync::atomic::AtomicUsize::new(0);
             let progress = |done: usize| {
                 let before = last.swap(done, std::sync::atomic::Ordering::Relaxed);
@@ -424,7 +489,7 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
             path.display()
         );
         if let Some(gt) = source.ground_truth() {
-            let alignment = args.tracker.alignment();
+            let alignment = args.pipeline.alignment();
             let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
             println!("  ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
         }
@@ -435,16 +500,26 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
 
 fn offline(args: RunArgs) -> anyhow::Result<()> {
     let source = TumSource::open(&args.tum, &args.camera.choice(), args.camera.depth_scale)?;
-    let bar = frame_progress(source.len(), "tracking", args.quiet);
-    let mut config = args.tracker.pipeline_config();
+    let server_config = args.pipeline.server_config()?;
+    let mut options = scout_server::options::SessionOptions::default();
     if let Some(dir) = &args.render_dir {
         create_render_dir(dir)?;
-        // Offline: every keyframe is mapped, the tracker waits for the mapper when it is behind.
-        config.mapping = Some(MappingSettings { wait_for_mapper: true, ..MappingSettings::default() });
+        options.mapping = Some(true);
     }
+    let device = scout_server::options::Device::probe(&server_config, &options);
+    let resolved =
+        scout_server::options::ResolvedPipeline::resolve(&server_config, &options, args.pipeline.mono, device)?;
+    let mut config = resolved.pipeline_config(&server_config);
+    if let Some(mapping) = config.mapping.as_mut() {
+        // Offline: every keyframe is mapped, the tracker waits for the mapper when it is behind.
+        mapping.wait_for_mapper = true;
+    }
+    let description = resolved.describe();
+    println!("pipeline: {description}");
     let camera = source.camera();
     let write_renders = |pipeline: &Pipeline| -> anyhow::Result<()> {
-        let (Some(dir), Some(map)) = (&args.render_dir, pipeline.map_handle()) else { return Ok(()) };
+        let Some(map) = pipeline.map_handle() else { return Ok(()) };
+        let Some(dir) = &args.render_dir else { return Ok(()) };
         let render_camera = scout_slam::geom::PinholeCamera { distortion: None, ..camera };
         let mut written = 0;
         for (index, result) in pipeline.trajectory().iter().enumerate().filter(|(_, r)| r.is_keyframe) {
@@ -459,21 +534,45 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         println!("{written} keyframe renders -> {}", dir.display());
         Ok(())
     };
+    let bar = frame_progress(source.len(), "tracking", args.quiet);
     let report = run_offline_then(&source, config, &|done| bar.set_position(done as u64), &write_renders)?;
     bar.finish_and_clear();
     write_trajectory(&args.out, &report.trajectory)?;
     let frames = report.trajectory.len();
+    let per_frame = |ms: f64| ms / frames.max(1) as f64;
     println!(
-        "{frames} frames, {} keyframes in {:.2} s; tracking {:.1} ms/frame -> {}",
+        "{frames} frames, {} keyframes in {:.2} s; tracking {:.1} ms/frame ({:.1} frames/s), {} frames lost -> {}",
         report.keyframes,
         report.elapsed.as_secs_f64(),
-        report.tracking_ms / frames.max(1) as f64,
+        per_frame(report.tracking_ms),
+        frames as f64 / report.elapsed.as_secs_f64().max(1e-9),
+        report.lost_frames,
         args.out.display()
     );
-    if let Some(gt) = source.ground_truth() {
-        let alignment = args.tracker.alignment();
-        let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
-        println!("ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
+    let ate = match source.ground_truth() {
+        Some(gt) => {
+            let alignment = args.pipeline.alignment();
+            let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
+            println!("ATE RMSE {:.4} m over {} frames ({alignment:?} alignment)", ate.rmse_m, ate.matched);
+            Some(ate)
+        }
+        None => None,
+    };
+    if let Some(path) = &args.report {
+        let quote = |text: &str| format!("\"{}\"", text.replace('\\', "\\\\").replace('"', "\\\""));
+        let ate_m = ate.map_or("null".to_string(), |a| format!("{}", a.rmse_m));
+        let json = format!(
+            "{{\"pipeline\": {}, \"profile\": {}, \"frames\": {frames}, \"keyframes\": {}, \"lost_frames\": {}, \
+             \"elapsed_s\": {}, \"tracking_ms_per_frame\": {}, \"frames_per_s\": {}, \"ate_rmse_m\": {ate_m}}}\n",
+            quote(&description),
+            quote(resolved.profile.as_str()),
+            report.keyframes,
+            report.lost_frames,
+            report.elapsed.as_secs_f64(),
+            per_frame(report.tracking_ms),
+            frames as f64 / report.elapsed.as_secs_f64().max(1e-9),
+        );
+        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
 }

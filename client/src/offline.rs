@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use scout_slam::io::TrajectoryEntry;
-use scout_slam::pipeline::{Pipeline, PipelineConfig};
+use scout_slam::pipeline::{Pipeline, PipelineConfig, TrackingStatus};
 
 use crate::source::FrameSource;
 
@@ -18,6 +18,8 @@ pub struct OfflineReport {
     pub elapsed: Duration,
     /// Time inside the tracker only, summed over frames, milliseconds.
     pub tracking_ms: f64,
+    /// Frames the tracker reported lost (their poses are predictions).
+    pub lost_frames: usize,
 }
 
 /// Tracks every frame of `source` in order; `progress` is called after each frame.
@@ -40,10 +42,12 @@ pub fn run_offline_then(
     let mut pipeline = Pipeline::new(camera, config)?;
     let started = Instant::now();
     let mut tracking_ms = 0.0;
+    let mut lost_frames = 0;
     for index in 0..source.len() {
         let frame = source.frame(index)?.decode(index as u64, &camera, source.depth_scale())?;
         let result = pipeline.process(frame)?;
         tracking_ms += result.compute_ms;
+        lost_frames += usize::from(result.tracking == TrackingStatus::Lost);
         progress(index + 1);
     }
     pipeline.finish()?;
@@ -53,5 +57,11 @@ pub fn run_offline_then(
         .iter()
         .map(|r| TrajectoryEntry { timestamp_s: r.timestamp_s, world_from_camera: r.world_from_camera })
         .collect();
-    Ok(OfflineReport { trajectory, keyframes: pipeline.keyframe_count(), elapsed: started.elapsed(), tracking_ms })
+    Ok(OfflineReport {
+        trajectory,
+        keyframes: pipeline.keyframe_count(),
+        elapsed: started.elapsed(),
+        tracking_ms,
+        lost_frames,
+    })
 }

@@ -37,12 +37,20 @@ impl Default for StreamOptions {
 }
 
 /// What kind of session to create.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct SessionOptions {
     /// An RGB (monocular) session: depth is not used, the trajectory has arbitrary scale.
     pub monocular: bool,
-    /// The tracker; `None` keeps the server's default.
-    pub tracker: Option<v1::TrackerKind>,
+    /// What the session runs; unset fields keep the server's defaults (SCOUT-SLAM).
+    pub pipeline: scout_server::options::SessionOptions,
+}
+
+impl SessionOptions {
+    /// An RGB-D session of `profile`, everything else the server's default.
+    pub fn profile(profile: scout_server::config::Profile) -> Self {
+        let pipeline = scout_server::options::SessionOptions { profile: Some(profile), ..Default::default() };
+        Self { monocular: false, pipeline }
+    }
 }
 
 /// What a finished stream produced.
@@ -69,14 +77,26 @@ pub async fn create_session(client: &mut ScoutClient, source: &dyn FrameSource, 
     create_session_with(client, source, name, &SessionOptions::default()).await
 }
 
-/// Creates a session for `source`.
+/// Creates a session for `source`; returns its id.
 pub async fn create_session_with(
     client: &mut ScoutClient,
     source: &dyn FrameSource,
     name: &str,
     options: &SessionOptions,
 ) -> anyhow::Result<String> {
+    Ok(open_session(client, source, name, options).await?.id)
+}
+
+/// Creates a session for `source`; returns the server's description of it (its id, and the
+/// pipeline it runs with every default filled in).
+pub async fn open_session(
+    client: &mut ScoutClient,
+    source: &dyn FrameSource,
+    name: &str,
+    options: &SessionOptions,
+) -> anyhow::Result<v1::Session> {
     let camera = source.camera();
+    let (pipeline, tracker) = options.pipeline.to_request_fields();
     let request = v1::CreateSessionRequest {
         name: name.to_string(),
         intrinsics: Some(scout_proto::convert::camera_to_proto(&camera)),
@@ -84,11 +104,13 @@ pub async fn create_session_with(
         height: camera.height,
         input_kind: if options.monocular { v1::InputKind::Rgb } else { v1::InputKind::Rgbd } as i32,
         depth_scale: source.depth_scale(),
-        tracker: options.tracker.map(|kind| v1::TrackerOverrides { kind: kind as i32, ..Default::default() }),
+        tracker,
         uncertainty_encoding: v1::MapEncoding::Png8 as i32,
+        pipeline,
     };
     let session = client.create_session(request).await.context("CreateSession failed")?.into_inner();
-    Ok(session.id)
+    tracing::info!(session = %session.id, pipeline = %session.pipeline_description, "session created");
+    Ok(session)
 }
 
 /// Whether a failed stream is worth reconnecting for (the session itself is intact).

@@ -12,7 +12,6 @@ use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard, PoisonError};
 
 use scout_slam::gpu::AdapterSummary;
-use scout_slam::map::MapperConfig;
 use scout_slam::memory::MemoryEstimate;
 
 use crate::error::ServerError;
@@ -37,13 +36,14 @@ pub struct DeviceProfile {
     pub budget_bytes: u64,
     /// Where the budget came from, for the log and refusals.
     pub source: String,
-    /// The mapper preset sessions will get from their rasteriser (`paper` on a real GPU).
-    pub mapper_preset: MapperConfig,
+    /// A real (not CPU-driver) GPU adapter was found: mapping's `auto` maps every session, with
+    /// the `paper` preset (else `cpu`).
+    pub gpu: bool,
 }
 
 impl DeviceProfile {
     /// Settles the budget: `budget_mb` when non-zero, else the default of the device found.
-    /// Probes the adapter only when sessions map (without mapping no session touches a GPU,
+    /// Probes the adapter only when sessions may map (without mapping no session touches a GPU,
     /// so the device is the CPU path). The probe asks the driver and blocks briefly.
     pub fn detect(budget_mb: u64, mapping: bool) -> Self {
         let adapter = mapping.then(AdapterSummary::probe);
@@ -51,7 +51,6 @@ impl DeviceProfile {
             Some(Ok(summary)) if !summary.is_cpu => Some(summary),
             _ => None,
         };
-        let mapper_preset = if gpu.is_some() { MapperConfig::paper() } else { MapperConfig::cpu() };
         let (mb, source) = match (budget_mb, gpu, &adapter) {
             (0, Some(summary), _) => (
                 DEFAULT_GPU_BUDGET_MB,
@@ -71,7 +70,7 @@ impl DeviceProfile {
             (mb, _, _) => (mb, "configured".to_string()),
         };
         tracing::info!(budget_mb = mb, %source, "device memory budget");
-        Self { budget_bytes: mb * 1024 * 1024, source, mapper_preset }
+        Self { budget_bytes: mb * 1024 * 1024, source, gpu: gpu.is_some() }
     }
 }
 
@@ -157,11 +156,7 @@ mod tests {
 
     #[test]
     fn reserves_refuses_and_releases() {
-        let profile = DeviceProfile {
-            budget_bytes: 100 * 1024 * 1024,
-            source: "configured".into(),
-            mapper_preset: MapperConfig::cpu(),
-        };
+        let profile = DeviceProfile { budget_bytes: 100 * 1024 * 1024, source: "configured".into(), gpu: false };
         let metrics = Metrics::new().unwrap();
         let budget = MemoryBudget::new(profile, metrics.clone());
         budget.reserve("a", &estimate(60)).unwrap();
@@ -183,6 +178,6 @@ mod tests {
         let profile = DeviceProfile::detect(64, false);
         assert_eq!(profile.budget_bytes, 64 * 1024 * 1024);
         assert_eq!(profile.source, "configured");
-        assert_eq!(profile.mapper_preset, MapperConfig::cpu());
+        assert!(!profile.gpu);
     }
 }

@@ -30,14 +30,15 @@ use nalgebra::Isometry3;
 use scout_proto::v1;
 use scout_slam::EngineError;
 use scout_slam::io::codec::fnv1a;
-use scout_slam::pipeline::{FrameResult, PipelineCheckpoint, TrackerKind};
-use scout_slam::uncertainty::confidence::ConfidenceRule;
+use scout_slam::pipeline::{FrameResult, PipelineCheckpoint};
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ConfidenceChoice, MapperPresetChoice, OdometrySection, Profile, TrackerConfig};
+use crate::options::ResolvedPipeline;
 use crate::session::{SessionInfo, SessionSpec};
 
 /// The manifest format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const MANIFEST: &str = "manifest.toml";
 const JOURNAL: &str = "journal.bin";
 const MAP: &str = "map.bin";
@@ -82,28 +83,29 @@ pub struct CameraRecord {
     pub distortion: Option<[f64; 5]>,
 }
 
-/// The engine settings a session was created with that a restart must keep, even when the
-/// server's configuration changed since.
+/// What a session runs, every choice explicit (its [`crate::options::ResolvedPipeline`]), so a
+/// restart keeps it even when the server's configuration changed since (within what that
+/// server allows).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PipelineRecord {
-    /// `odometry` or `bundle`.
-    pub tracker: String,
-    /// Scale-free monocular (RGB) tracking.
+    /// `scout` or `fast`.
+    pub profile: Profile,
+    /// Colour only.
     pub monocular: bool,
-    /// Odometry keyframe threshold, pixels.
-    pub keyframe_flow_px: f64,
-    /// Depth range, metres.
-    pub max_depth_m: f64,
-    /// Odometry pyramid levels.
-    pub pyramid_levels: u32,
-    /// Odometry iterations per level.
-    pub iterations_per_level: u32,
-    /// Uncertainty-weighted BA's confidence rule (`code` or `paper`); absent when off.
+    /// Uncertainty-weighted BA's confidence rule; absent when off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub uncertainty: Option<String>,
+    pub uncertainty: Option<ConfidenceChoice>,
+    /// The mapper preset; absent when the session does not map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mapping: Option<MapperPresetChoice>,
     /// Mapping inbox size; absent when the session does not map.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mapping_inbox: Option<usize>,
+    /// The `scout` tracker's settings.
+    pub tracker: TrackerConfig,
+    /// The `fast` odometry's settings.
+    pub odometry: OdometrySection,
 }
 
 /// `manifest.toml`.
@@ -148,11 +150,7 @@ impl Manifest {
     pub fn of(info: &SessionInfo) -> Self {
         let spec = &info.spec;
         let c = &spec.camera;
-        let p = &spec.pipeline;
-        let rule = |r: ConfidenceRule| match r {
-            ConfidenceRule::Paper => "paper",
-            ConfidenceRule::Code => "code",
-        };
+        let r = &spec.resolved;
         Self {
             format_version: FORMAT_VERSION,
             id: info.id.clone(),
@@ -175,17 +173,13 @@ impl Manifest {
                 distortion: c.distortion.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
             },
             pipeline: PipelineRecord {
-                tracker: match p.tracker {
-                    TrackerKind::Odometry => "odometry".into(),
-                    TrackerKind::Bundle => "bundle".into(),
-                },
-                monocular: p.monocular,
-                keyframe_flow_px: p.odometry.keyframe_flow_px,
-                max_depth_m: p.odometry.max_depth_m,
-                pyramid_levels: p.odometry.pyramid_levels,
-                iterations_per_level: p.odometry.iterations_per_level,
-                uncertainty: p.bundle.uncertainty.map(|u| rule(u.confidence.rule).to_string()),
-                mapping_inbox: p.mapping.as_ref().map(|m| m.inbox),
+                profile: r.profile,
+                monocular: r.monocular,
+                uncertainty: r.uncertainty,
+                mapping: r.mapping,
+                mapping_inbox: spec.pipeline.mapping.as_ref().map(|m| m.inbox),
+                tracker: r.tracker.clone(),
+                odometry: r.odometry.clone(),
             },
             state: String::new(),
             keyframes: Vec::new(),
@@ -199,11 +193,17 @@ impl Manifest {
         let input_kind = v1::InputKind::from_str_name(&self.input_kind).ok_or_else(|| bad("input_kind"))?;
         let encoding =
             v1::MapEncoding::from_str_name(&self.uncertainty_encoding).ok_or_else(|| bad("uncertainty_encoding"))?;
-        let kind = match self.pipeline.tracker.as_str() {
-            "odometry" => v1::TrackerKind::Odometry,
-            "bundle" => v1::TrackerKind::BundleAdjustment,
-            _ => return Err(bad("tracker")),
+        let p = &self.pipeline;
+        let resolved = ResolvedPipeline {
+            profile: p.profile,
+            monocular: p.monocular,
+            uncertainty: p.uncertainty,
+            mapping: p.mapping,
+            tracker: p.tracker.clone(),
+            odometry: p.odometry.clone(),
+            dinov2: false,
         };
+        let (pipeline, tracker) = resolved.to_options().to_request_fields();
         let c = &self.camera;
         Ok(v1::CreateSessionRequest {
             name: self.name.clone(),
@@ -218,38 +218,18 @@ impl Manifest {
             height: c.height,
             input_kind: input_kind as i32,
             depth_scale: self.depth_scale,
-            tracker: Some(v1::TrackerOverrides {
-                keyframe_flow_px: Some(self.pipeline.keyframe_flow_px),
-                max_depth_m: Some(self.pipeline.max_depth_m),
-                pyramid_levels: Some(self.pipeline.pyramid_levels),
-                iterations_per_level: Some(self.pipeline.iterations_per_level),
-                kind: kind as i32,
-            }),
+            tracker,
+            pipeline,
             uncertainty_encoding: encoding as i32,
         })
     }
 
-    /// Restores the settings that came from the server's config at creation (uncertainty,
-    /// mapping) onto a spec built by [`Self::request`].
-    pub fn apply(&self, spec: &mut SessionSpec) -> Result<(), EngineError> {
-        let pipeline = &mut spec.pipeline;
-        pipeline.bundle.uncertainty = match self.pipeline.uncertainty.as_deref() {
-            None => None,
-            Some(rule) => {
-                let mut u = pipeline.bundle.uncertainty.unwrap_or_default();
-                u.confidence.rule = match rule {
-                    "paper" => ConfidenceRule::Paper,
-                    "code" => ConfidenceRule::Code,
-                    _ => return Err(EngineError::Dataset("manifest: unknown confidence rule".into())),
-                };
-                Some(u)
-            }
-        };
-        pipeline.mapping = self.pipeline.mapping_inbox.map(|inbox| scout_slam::pipeline::MappingSettings {
-            inbox,
-            ..pipeline.mapping.clone().unwrap_or_default()
-        });
-        Ok(())
+    /// Restores what the request cannot carry (the mapping inbox) onto a spec built by
+    /// [`Self::request`].
+    pub fn apply(&self, spec: &mut SessionSpec) {
+        if let (Some(mapping), Some(inbox)) = (spec.pipeline.mapping.as_mut(), self.pipeline.mapping_inbox) {
+            mapping.inbox = inbox;
+        }
     }
 }
 

@@ -54,8 +54,12 @@ pub struct Config {
     pub sessions: SessionsConfig,
     /// The shared compute scheduler.
     pub scheduler: SchedulerConfig,
-    /// Default tracker settings (sessions may override some of them).
+    /// Which pipeline sessions run by default (SCOUT-SLAM unless set otherwise).
+    pub pipeline: PipelineSection,
+    /// The `scout` profile's bundle-adjustment tracker (sessions may override these).
     pub tracker: TrackerConfig,
+    /// The `fast` profile's dense odometry (sessions may override these).
+    pub odometry: OdometrySection,
     /// Uncertainty-weighted bundle adjustment.
     pub uncertainty: UncertaintyConfig,
     /// Learned models over ONNX Runtime (each optional).
@@ -100,23 +104,78 @@ pub struct SchedulerConfig {
     pub device_memory_budget_mb: u64,
 }
 
-/// Which tracker RGB-D sessions run by default.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// The pipeline a session runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
-pub enum TrackerChoice {
-    /// Dense direct odometry, frame to keyframe.
-    Odometry,
-    /// Keyframe graph with dense bundle adjustment.
-    Bundle,
+pub enum Profile {
+    /// SCOUT-SLAM: the bundle-adjustment tracker with dual uncertainty (and mapping where
+    /// enabled). The default.
+    #[default]
+    Scout,
+    /// Dense direct RGB-D odometry, frame to keyframe: fast, no uncertainty, not SCOUT-SLAM.
+    /// Needs depth (RGB sessions always run `scout`).
+    Fast,
 }
 
-/// Default tracker settings.
+impl Profile {
+    /// The profile's name as configs and flags spell it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Profile::Scout => "scout",
+            Profile::Fast => "fast",
+        }
+    }
+}
+
+impl std::str::FromStr for Profile {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "scout" => Ok(Profile::Scout),
+            "fast" => Ok(Profile::Fast),
+            other => {
+                Err(format!("unknown profile {other:?}: use `scout` (SCOUT-SLAM, the default) or `fast` (odometry)"))
+            }
+        }
+    }
+}
+
+/// `[pipeline]`: what sessions run when they do not say.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineSection {
+    /// `scout` (SCOUT-SLAM, default) or `fast` (the odometry). A server set to `fast` refuses
+    /// sessions that ask for `scout`.
+    pub profile: Profile,
+}
+
+/// `[tracker]`: the `scout` profile's bundle-adjustment tracker (DESIGN §4.4). Sessions may
+/// override every key (CreateSession `pipeline.tracker`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
-    /// The tracker of RGB-D sessions (RGB sessions always use `bundle`).
-    pub kind: TrackerChoice,
-    /// Mean induced flow (pixels) above which a frame becomes a keyframe.
+    /// Mean flow to the last keyframe, in pixels of the 1/8 BA grid, above which a frame is a
+    /// keyframe candidate.
+    pub keyframe_flow_px: f64,
+    /// A keyframe candidate is forced after this many frames without one.
+    pub max_frames_between_keyframes: u32,
+    /// Keyframes in the local BA window.
+    pub window: u32,
+    /// Motion-only BA iterations per frame.
+    pub motion_iterations: u32,
+    /// Image pyramid levels of the flow measurement.
+    pub pyramid_levels: u32,
+    /// Depth beyond this range (metres) is not used as a prior.
+    pub max_depth_m: f64,
+}
+
+/// `[odometry]`: the `fast` profile's dense odometry. Sessions may override every key
+/// (CreateSession `tracker`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OdometrySection {
+    /// Mean induced flow (input pixels) above which a frame becomes a keyframe.
     pub keyframe_flow_px: f64,
     /// Depth beyond this range (metres) is ignored.
     pub max_depth_m: f64,
@@ -126,26 +185,125 @@ pub struct TrackerConfig {
     pub iterations_per_level: u32,
 }
 
+/// Whether sessions map: `auto` (the default) maps every session where a real GPU adapter is
+/// found and maps only sessions that ask for it otherwise; `on` maps every session unless it
+/// asks not to; `off` forbids mapping (a session that asks for it is refused). TOML accepts
+/// `true` / `false` for `on` / `off`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MappingMode {
+    /// On with a real GPU, on request otherwise.
+    #[default]
+    Auto,
+    /// Every session maps unless it asks not to.
+    On,
+    /// No session maps.
+    Off,
+}
+
+impl MappingMode {
+    fn as_str(self) -> &'static str {
+        match self {
+            MappingMode::Auto => "auto",
+            MappingMode::On => "on",
+            MappingMode::Off => "off",
+        }
+    }
+}
+
+impl Serialize for MappingMode {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.as_str())
+    }
+}
+
+impl<'de> Deserialize<'de> for MappingMode {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Flag(bool),
+            Word(String),
+        }
+        match Raw::deserialize(deserializer)? {
+            Raw::Flag(true) => Ok(MappingMode::On),
+            Raw::Flag(false) => Ok(MappingMode::Off),
+            Raw::Word(word) => match word.as_str() {
+                "auto" => Ok(MappingMode::Auto),
+                "on" | "true" => Ok(MappingMode::On),
+                "off" | "false" => Ok(MappingMode::Off),
+                other => Err(serde::de::Error::custom(format!(
+                    "mapping.enabled = {other:?}: use \"auto\" (on with a real GPU), true or false"
+                ))),
+            },
+        }
+    }
+}
+
 /// 3DGS mapping (DESIGN §4.6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MappingConfig {
-    /// Map every session (a mapping thread per session, fed keyframes by its tracker). Off by
-    /// default: on a CPU the `cpu` preset needs a few seconds per keyframe.
-    pub enabled: bool,
+    /// Which sessions map (a mapping thread per session, fed keyframes by its tracker):
+    /// `auto` (default: every session where a real GPU adapter is found, on request
+    /// otherwise; on a CPU the `cpu` preset needs seconds per keyframe), `true`, or `false`
+    /// (mapping forbidden).
+    pub enabled: MappingMode,
     /// Keyframes and pose updates queued per session for its mapper; a keyframe that finds the
     /// queue full is left out of the map (unless `wait_for_mapper`).
     pub inbox: usize,
     /// Block a session's tracker while its mapper's queue is full, so every keyframe is mapped
     /// (offline runs and tests; off by default: live sessions never stall on their mapper).
     pub wait_for_mapper: bool,
+    /// The mapper's preset: `auto` (default: `paper` on a real GPU, `cpu` otherwise), `paper`
+    /// or `cpu`. Sessions may choose their own.
+    pub preset: MapperPresetSetting,
     /// Largest Render request, pixels (width × height).
     pub max_render_pixels: u64,
 }
 
+/// A mapper preset by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MapperPresetChoice {
+    /// The paper's settings, for a real GPU.
+    Paper,
+    /// Reduced resolution and iterations for the CPU rasteriser.
+    Cpu,
+}
+
+/// `mapping.preset`: a preset, or `auto`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum MapperPresetSetting {
+    /// `paper` on a real GPU, `cpu` otherwise.
+    #[default]
+    Auto,
+    /// Always `paper`.
+    Paper,
+    /// Always `cpu`.
+    Cpu,
+}
+
+impl MapperPresetSetting {
+    /// The preset it names, `None` for `auto`.
+    pub fn choice(self) -> Option<MapperPresetChoice> {
+        match self {
+            MapperPresetSetting::Auto => None,
+            MapperPresetSetting::Paper => Some(MapperPresetChoice::Paper),
+            MapperPresetSetting::Cpu => Some(MapperPresetChoice::Cpu),
+        }
+    }
+}
+
 impl Default for MappingConfig {
     fn default() -> Self {
-        Self { enabled: false, inbox: 16, wait_for_mapper: false, max_render_pixels: 4096 * 4096 }
+        Self {
+            enabled: MappingMode::Auto,
+            inbox: 16,
+            wait_for_mapper: false,
+            preset: MapperPresetSetting::Auto,
+            max_render_pixels: 4096 * 4096,
+        }
     }
 }
 
@@ -153,8 +311,8 @@ impl Default for MappingConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UncertaintyConfig {
-    /// Weight BA residuals by the confidence from `u_track` (MUNet + TUA on keyframe features);
-    /// false gives every pixel weight 1.
+    /// Weight BA residuals by the confidence from `u_track` (MUNet + TUA on keyframe features),
+    /// the default; false gives every pixel weight 1 and refuses sessions that ask for it.
     pub enabled: bool,
     /// How `u_track` becomes a weight: `code` (the SCOUT code's rule, default) or `paper`
     /// (`clamp(1/u², ε, 1)`).
@@ -186,8 +344,7 @@ pub struct ModelsConfig {
 
 impl Default for UncertaintyConfig {
     fn default() -> Self {
-        // Opt-in until it wins on every benchmark sequence (BENCHMARKS.md, the ablation).
-        Self { enabled: false, confidence: ConfidenceChoice::Code }
+        Self { enabled: true, confidence: ConfidenceChoice::Code }
     }
 }
 
@@ -236,7 +393,9 @@ impl Default for Config {
             metrics_listen: "127.0.0.1:9464".into(),
             sessions: SessionsConfig::default(),
             scheduler: SchedulerConfig::default(),
+            pipeline: PipelineSection::default(),
             tracker: TrackerConfig::default(),
+            odometry: OdometrySection::default(),
             uncertainty: UncertaintyConfig::default(),
             models: ModelsConfig::default(),
             mapping: MappingConfig::default(),
@@ -268,9 +427,22 @@ impl Default for SchedulerConfig {
 
 impl Default for TrackerConfig {
     fn default() -> Self {
+        let bundle = scout_slam::track::bundle::BundleConfig::default();
+        Self {
+            keyframe_flow_px: bundle.keyframe_flow_px,
+            max_frames_between_keyframes: bundle.max_frames_between_keyframes as u32,
+            window: bundle.window as u32,
+            motion_iterations: bundle.motion_iterations,
+            pyramid_levels: bundle.pyramid_levels as u32,
+            max_depth_m: f64::from(bundle.max_depth_m),
+        }
+    }
+}
+
+impl Default for OdometrySection {
+    fn default() -> Self {
         let odometry = scout_slam::track::OdometryConfig::default();
         Self {
-            kind: TrackerChoice::Odometry,
             keyframe_flow_px: odometry.keyframe_flow_px,
             max_depth_m: odometry.max_depth_m,
             pyramid_levels: odometry.pyramid_levels,
@@ -357,6 +529,8 @@ impl Config {
         if !(self.scheduler.quantum_ms.is_finite() && self.scheduler.quantum_ms > 0.0) {
             return Err(ConfigError::Invalid("scheduler.quantum_ms must be positive".into()));
         }
+        crate::options::check_tracker(&self.tracker).map_err(ConfigError::Invalid)?;
+        crate::options::check_odometry(&self.odometry).map_err(ConfigError::Invalid)?;
         if self.auth.enabled && self.auth.tokens.is_empty() {
             return Err(ConfigError::Invalid("auth.enabled is true but auth.tokens is empty".into()));
         }

@@ -3,6 +3,7 @@
 //! [`server::start`] binds and runs everything; the pieces, each in its own module:
 //! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides,
 //! - [`auth`]: bearer tokens to tenants,
+//! - [`options`]: what a session runs (profile, uncertainty, mapping, tracker settings),
 //! - [`manager`] and [`session`]: the session manager and one actor per session,
 //! - [`checkpoint`]: session checkpoints on disk, so a restarted server resumes its sessions,
 //! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
@@ -18,6 +19,7 @@ pub mod config;
 pub mod error;
 pub mod manager;
 pub mod metrics;
+pub mod options;
 pub mod scheduler;
 pub mod server;
 pub mod service;

@@ -7,15 +7,13 @@ use std::time::Duration;
 
 use scout_proto::v1;
 use scout_slam::memory::estimate_session_memory;
-use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
-use scout_slam::track::uncertainty::TrackUncertaintyConfig;
-use scout_slam::uncertainty::confidence::ConfidenceRule;
 use tokio::sync::broadcast;
 
 use crate::budget::{DeviceProfile, MemoryBudget};
-use crate::config::{ConfidenceChoice, Config, TrackerChoice, UncertaintyConfig};
+use crate::config::{Config, MappingMode};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
+use crate::options::{Device, ResolvedPipeline, SessionOptions};
 use crate::scheduler::Scheduler;
 use crate::session::{ActorContext, OwnedEvent, SessionHandle, SessionInfo, SessionSpec, unix_ms};
 
@@ -41,7 +39,8 @@ pub struct SessionManager {
 impl SessionManager {
     /// A manager whose sessions run their engine work on `scheduler`.
     pub fn new(config: Config, scheduler: Scheduler, metrics: Metrics) -> Self {
-        let profile = DeviceProfile::detect(config.scheduler.device_memory_budget_mb, config.mapping.enabled);
+        let profile =
+            DeviceProfile::detect(config.scheduler.device_memory_budget_mb, config.mapping.enabled != MappingMode::Off);
         let budget = Arc::new(MemoryBudget::new(profile, metrics.clone()));
         let sessions: SessionMap = Arc::default();
         let (events, _) = broadcast::channel(EVENT_BUFFER);
@@ -124,72 +123,22 @@ impl SessionManager {
             Ok(encoding) => encoding,
             Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
         };
-        let mut pipeline = PipelineConfig {
-            monocular: input_kind == v1::InputKind::Rgb,
-            tracker: match self.config.tracker.kind {
-                TrackerChoice::Odometry => TrackerKind::Odometry,
-                TrackerChoice::Bundle => TrackerKind::Bundle,
-            },
-            ..PipelineConfig::default()
-        };
-        let path = |p: &str| (!p.is_empty()).then(|| std::path::PathBuf::from(p));
-        let models = &self.config.models;
-        pipeline.models = ModelPaths {
-            onnxruntime_library: path(&models.onnxruntime_library),
-            dinov2: path(&models.dinov2),
-            metric_depth: path(&models.metric_depth),
-        };
-        pipeline.bundle.uncertainty = match &self.config.uncertainty {
-            UncertaintyConfig { enabled: false, .. } => None,
-            UncertaintyConfig { confidence, .. } => {
-                let mut u = TrackUncertaintyConfig::default();
-                u.confidence.rule = match confidence {
-                    ConfidenceChoice::Paper => ConfidenceRule::Paper,
-                    ConfidenceChoice::Code => ConfidenceRule::Code,
-                };
-                Some(u)
-            }
-        };
-        if self.config.mapping.enabled {
-            let mapping = &self.config.mapping;
-            pipeline.mapping = Some(MappingSettings {
-                inbox: mapping.inbox,
-                wait_for_mapper: mapping.wait_for_mapper,
-                ..MappingSettings::default()
-            });
-        }
-        let tracker = &self.config.tracker;
-        let odometry = &mut pipeline.odometry;
-        odometry.keyframe_flow_px = tracker.keyframe_flow_px;
-        odometry.max_depth_m = tracker.max_depth_m;
-        odometry.pyramid_levels = tracker.pyramid_levels;
-        odometry.iterations_per_level = tracker.iterations_per_level;
-        if let Some(overrides) = request.tracker {
-            if let Some(v) = overrides.keyframe_flow_px {
-                odometry.keyframe_flow_px = v;
-            }
-            if let Some(v) = overrides.max_depth_m {
-                odometry.max_depth_m = v;
-            }
-            if let Some(v) = overrides.pyramid_levels {
-                odometry.pyramid_levels = v;
-            }
-            if let Some(v) = overrides.iterations_per_level {
-                odometry.iterations_per_level = v;
-            }
-            match v1::TrackerKind::try_from(overrides.kind) {
-                Ok(v1::TrackerKind::Odometry) => pipeline.tracker = TrackerKind::Odometry,
-                Ok(v1::TrackerKind::BundleAdjustment) => pipeline.tracker = TrackerKind::Bundle,
-                Ok(v1::TrackerKind::Unspecified) => {}
-                Err(_) => return Err(ServerError::InvalidArgument("unknown tracker.kind".into())),
-            }
-        }
-        let mapper = pipeline
-            .mapping
-            .as_ref()
-            .map(|m| m.config.clone().unwrap_or_else(|| self.budget.profile().mapper_preset.clone()));
+        let options = SessionOptions::from_request(&request)?;
+        let device = Device { gpu: self.budget.profile().gpu };
+        let resolved = ResolvedPipeline::resolve(&self.config, &options, input_kind == v1::InputKind::Rgb, device)?;
+        let pipeline = resolved.pipeline_config(&self.config);
+        let mapper = pipeline.mapping.as_ref().and_then(|m| m.config.clone());
         let memory = estimate_session_memory(&camera, &pipeline, mapper.as_ref());
-        Ok(SessionSpec { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding, pipeline, memory })
+        Ok(SessionSpec {
+            name: request.name,
+            camera,
+            input_kind,
+            depth_scale,
+            uncertainty_encoding,
+            resolved,
+            pipeline,
+            memory,
+        })
     }
 
     /// The session `id` if `owner` owns it; another tenant's session is not found.

@@ -15,13 +15,14 @@ use scout_slam::image::{decode_color, decode_depth};
 use scout_slam::map::RenderedView;
 use scout_slam::map::worker::MapHandle;
 use scout_slam::memory::MemoryEstimate;
-use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineCheckpoint, PipelineConfig};
+use scout_slam::pipeline::{FrameResult, InputFrame, Pipeline, PipelineCheckpoint, PipelineConfig, TrackingStatus};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tracing::Instrument;
 
 use crate::checkpoint::{CheckpointStore, Manifest, SessionDisk};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
+use crate::options::ResolvedPipeline;
 use crate::scheduler::{Priority, Scheduler, SessionGate};
 
 /// What a session was created with.
@@ -37,6 +38,8 @@ pub struct SessionSpec {
     pub depth_scale: f64,
     /// Encoding of per-pixel maps in updates.
     pub uncertainty_encoding: v1::MapEncoding,
+    /// What the session runs, every choice made (shown in Session, kept in checkpoints).
+    pub resolved: ResolvedPipeline,
     /// Engine configuration after overrides.
     pub pipeline: PipelineConfig,
     /// The session's estimated compute memory, reserved against the device budget.
@@ -66,6 +69,8 @@ pub struct SessionInfo {
     pub last_activity_unix_ms: i64,
     /// Whether a Track stream is attached.
     pub streaming: bool,
+    /// Tracking state of the latest frame.
+    pub tracking: v1::TrackingState,
 }
 
 impl SessionInfo {
@@ -88,6 +93,9 @@ impl SessionInfo {
             streaming: self.streaming,
             uncertainty_encoding: self.spec.uncertainty_encoding as i32,
             reserved_memory_bytes: self.spec.memory.total_bytes(),
+            pipeline: self.spec.resolved.to_options().to_request_fields().0,
+            pipeline_description: self.spec.resolved.describe(),
+            tracking: self.tracking as i32,
         }
     }
 }
@@ -221,6 +229,7 @@ impl SessionHandle {
             created_unix_ms,
             last_activity_unix_ms: unix_ms(),
             streaming: false,
+            tracking: v1::TrackingState::Unspecified,
         };
         let shared = Arc::new(Mutex::new(SessionShared { info, trajectory: pipeline.trajectory() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
@@ -253,7 +262,8 @@ impl SessionHandle {
     pub(crate) fn map(&self) -> Result<MapHandle, ServerError> {
         self.map.clone().ok_or_else(|| {
             ServerError::FailedPrecondition(
-                "this session does not map: start the server with mapping.enabled = true (SCOUT_MAPPING_ENABLED=true)"
+                "this session does not map: create it with pipeline.mapping = true (`scout stream --set mapping.enabled=true`), \
+                 on a server that allows mapping (mapping.enabled = true or \"auto\")"
                     .into(),
             )
         })
@@ -631,6 +641,7 @@ impl Actor {
             }
             shared.info.last_durable_sequence = Some(result.sequence);
             shared.info.last_activity_unix_ms = unix_ms();
+            shared.info.tracking = tracking_state(result.tracking);
             match refreshed {
                 Some(trajectory) => shared.trajectory = trajectory,
                 None => shared.trajectory.push(result),
@@ -708,6 +719,15 @@ fn decode_frame(frame: v1::Frame, spec: &SessionSpec) -> Result<InputFrame, Serv
     Ok(InputFrame { sequence: frame.sequence, timestamp_s: frame.timestamp_s, color, depth })
 }
 
+/// The proto spelling of a frame's tracking status.
+pub fn tracking_state(status: TrackingStatus) -> v1::TrackingState {
+    match status {
+        TrackingStatus::Ok => v1::TrackingState::Ok,
+        TrackingStatus::Lost => v1::TrackingState::Lost,
+        TrackingStatus::Relocalized => v1::TrackingState::Relocalized,
+    }
+}
+
 /// The proto update of a tracked frame; a keyframe's `u_track` and `u_map` in the session's
 /// encoding.
 pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: v1::MapEncoding) -> v1::TrackUpdate {
@@ -738,5 +758,6 @@ pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: v1::MapEnco
         }),
         u_track,
         u_map,
+        tracking: tracking_state(result.tracking) as i32,
     }
 }

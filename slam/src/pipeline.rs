@@ -19,11 +19,13 @@ use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
 use crate::gpu::{GpuContext, GpuRasterizer, Rasterizer};
+use crate::image::undistort::Undistorter;
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
+pub use crate::track::bundle::TrackingStatus;
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::{DirectOdometry, OdometryConfig};
 
@@ -164,6 +166,9 @@ pub struct FrameResult {
     /// passed its warm-up (`munet.warmup_steps` training steps, at least one; `None` before);
     /// not kept in [`Pipeline::trajectory`].
     pub u_map: Option<ImageF32>,
+    /// Whether the frame was tracked reliably (the BA tracker's judgement; the odometry always
+    /// reports [`TrackingStatus::Ok`]). Not checkpointed: restored frames read `Ok`.
+    pub tracking: TrackingStatus,
 }
 
 impl FrameResult {
@@ -188,6 +193,7 @@ impl FrameResult {
             compute_ms: 0.0,
             u_track: None,
             u_map: None,
+            tracking: TrackingStatus::Ok,
         }
     }
 }
@@ -204,6 +210,9 @@ pub struct Pipeline {
     config: PipelineConfig,
     bundle: Option<BundleTracker>,
     odometry: DirectOdometry,
+    /// The odometry's remap of distorted frames to the rectified camera (the BA tracker
+    /// undistorts in its own input preparation).
+    odometry_undistorter: Option<Undistorter>,
     world_from_keyframe: Isometry3<f64>,
     keyframe_count: usize,
     trajectory: Vec<FrameResult>,
@@ -222,9 +231,9 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
-    /// A pipeline for frames from `camera`; validates the camera and the config. Lens distortion
-    /// on the camera is not applied: frames must already be undistorted. Mapping work runs as
-    /// it comes (the inline gate).
+    /// A pipeline for frames from `camera`; validates the camera and the config. Frames of a
+    /// camera with lens distortion are undistorted by either tracker. Mapping work runs as it
+    /// comes (the inline gate).
     pub fn new(camera: PinholeCamera, config: PipelineConfig) -> Result<Self, EngineError> {
         Self::with_gate(camera, config, inline_gate())
     }
@@ -265,7 +274,12 @@ impl Pipeline {
         let bundle = if config.tracker == TrackerKind::Bundle || config.monocular {
             // With a depth network the tracker gets metric depth priors: it runs as RGB-D.
             let scale_free = config.monocular && depth_model.is_none();
-            let mut bundle = BundleTracker::new(&camera, config.bundle.clone(), scale_free)?;
+            let mut bundle_config = config.bundle.clone();
+            if let Some(consistency) = bundle_config.consistency.as_mut() {
+                // Semantic features tell surfaces apart; the classical descriptor does not.
+                consistency.use_features = config.models.dinov2.is_some();
+            }
+            let mut bundle = BundleTracker::new(&camera, bundle_config, scale_free)?;
             if config.bundle.uncertainty.is_some() {
                 match &config.models.dinov2 {
                     Some(path) => {
@@ -281,11 +295,10 @@ impl Pipeline {
             }
             Some(bundle)
         } else {
-            if camera.distortion.is_some_and(|d| !d.is_zero()) {
-                tracing::warn!("camera has lens distortion; the odometry assumes undistorted frames");
-            }
             None
         };
+        // The odometry tracks rectified frames, as the BA tracker's input preparation does.
+        let odometry_undistorter = if bundle.is_none() { Undistorter::new(&camera)? } else { None };
         let (mut mapper, mut final_refine_iterations, mut wait_for_mapper, mut munet_warmup_steps) =
             (None, 0, false, 0);
         if let Some(settings) = &config.mapping {
@@ -295,6 +308,7 @@ impl Pipeline {
             munet_warmup_steps = map_config.munet.warmup_steps;
             wait_for_mapper = settings.wait_for_mapper;
             let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
+            // Undistorted either way: the odometry's keyframes are rectified like the BA's.
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
             let map = match map_checkpoint {
                 Some(path) => {
@@ -321,6 +335,7 @@ impl Pipeline {
             config,
             bundle,
             odometry,
+            odometry_undistorter,
             world_from_keyframe: Isometry3::identity(),
             keyframe_count: 0,
             trajectory: Vec::new(),
@@ -355,7 +370,15 @@ impl Pipeline {
             .ok_or_else(|| EngineError::InvalidInput("frame has no depth; the RGB-D tracker needs it".into()))?;
         let started = Instant::now();
         // Everything fallible happens before the first mutation below.
-        let pyramid = self.odometry.build_pyramid(&self.camera, &frame.color, depth)?;
+        let rectified;
+        let (camera, color, depth) = match &self.odometry_undistorter {
+            Some(undistorter) => {
+                rectified = (undistorter.undistort_rgb(&frame.color)?, undistorter.undistort_depth(depth)?);
+                (undistorter.rectified_camera(), &rectified.0, &rectified.1)
+            }
+            None => (self.camera, &frame.color, depth),
+        };
+        let pyramid = self.odometry.build_pyramid(&camera, color, depth)?;
         let result = if self.trajectory.is_empty() {
             self.odometry.set_keyframe(&pyramid);
             self.world_from_keyframe = Isometry3::identity();
@@ -372,6 +395,7 @@ impl Pipeline {
                 compute_ms: 0.0,
                 u_track: None,
                 u_map: None,
+                tracking: TrackingStatus::Ok,
             }
         } else {
             let world_from_predicted = self.predict();
@@ -397,6 +421,7 @@ impl Pipeline {
                 compute_ms: 0.0,
                 u_track: None,
                 u_map: None,
+                tracking: TrackingStatus::Ok,
             }
         };
         if result.is_keyframe {
@@ -404,7 +429,7 @@ impl Pipeline {
                 index: result.keyframe_index,
                 timestamp_s: frame.timestamp_s,
                 camera_from_world: result.world_from_camera.inverse(),
-                color: frame.color.clone(),
+                color: color.clone(),
                 depth_m: Some(depth.clone()),
                 patch_features: None,
                 tua_confidence: None,
@@ -470,6 +495,7 @@ impl Pipeline {
             compute_ms: started.elapsed().as_secs_f64() * 1e3,
             u_track,
             u_map: None,
+            tracking: tracked.tracking,
         };
         if let Some(data) = keyframe_data {
             result.u_map = self.u_map(&data);

@@ -6,25 +6,31 @@
 
 use std::sync::Arc;
 
-use scout_client::stream::{StreamOptions, create_session, stream_session};
+use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, stream_session};
 use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
+use scout_server::config::{MappingMode, Profile};
 use scout_slam::map::MapperConfig;
 use scout_slam::map::worker::DEFAULT_UNIT_ITERATIONS;
 use tonic::Code;
+
+/// The odometry: these tests are about the map and the budget, not the tracker.
+fn fast() -> SessionOptions {
+    SessionOptions::profile(Profile::Fast)
+}
 
 const MIB: u64 = 1024 * 1024;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_memory_budget_admits_one_mapping_session_and_refuses_the_next() {
     let mut config = test_config();
-    config.mapping.enabled = true;
+    config.mapping.enabled = MappingMode::On;
     // Learn what one such session reserves from a server with room for many.
     config.scheduler.device_memory_budget_mb = 1 << 20;
     let source = small_scene("static_xyz", 12, 80, 60);
     let server = start(config.clone()).await;
     let mut probe = client(&server).await;
-    let id = create_session(&mut probe, source.as_ref(), "probe").await.unwrap();
+    let id = create_session_with(&mut probe, source.as_ref(), "probe", &fast()).await.unwrap();
     let session = probe.get_session(v1::GetSessionRequest { session_id: id }).await.unwrap().into_inner();
     let reserved = session.reserved_memory_bytes;
     assert!(reserved > 10 * MIB, "a mapping session reserves its Gaussian cap: {reserved} bytes");
@@ -34,8 +40,8 @@ async fn the_memory_budget_admits_one_mapping_session_and_refuses_the_next() {
     config.scheduler.device_memory_budget_mb = (reserved * 3 / 2).div_ceil(MIB);
     let server = start(config).await;
     let mut c = client(&server).await;
-    let first = create_session(&mut c, source.as_ref(), "first").await.unwrap();
-    let refused = create_session(&mut c, source.as_ref(), "second").await.unwrap_err();
+    let first = create_session_with(&mut c, source.as_ref(), "first", &fast()).await.unwrap();
+    let refused = create_session_with(&mut c, source.as_ref(), "second", &fast()).await.unwrap_err();
     let status = refused.downcast_ref::<tonic::Status>().expect("a gRPC status");
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
     assert!(status.message().contains("scheduler.device_memory_budget_mb"), "{}", status.message());
@@ -57,7 +63,7 @@ async fn the_memory_budget_admits_one_mapping_session_and_refuses_the_next() {
 
     // The close released the reservation: the next session fits.
     assert_eq!(server.manager().budget().reserved_bytes(), 0);
-    let third = create_session(&mut c, source.as_ref(), "third").await.unwrap();
+    let third = create_session_with(&mut c, source.as_ref(), "third", &fast()).await.unwrap();
     c.close_session(v1::CloseSessionRequest { session_id: third }).await.unwrap();
     server.shutdown().await.unwrap();
 }

@@ -139,6 +139,7 @@ async fn bad_requests_get_the_right_status() {
         depth_scale: 5000.0,
         tracker: None,
         uncertainty_encoding: 0,
+        pipeline: None,
     };
     let mut nan = good.clone();
     nan.intrinsics.as_mut().unwrap().fx = f64::NAN;
@@ -150,7 +151,35 @@ async fn bad_requests_get_the_right_status() {
     negative_scale.depth_scale = -1.0;
     let mut no_kind = good.clone();
     no_kind.input_kind = 0;
+    let with_pipeline = |pipeline: v1::PipelineOptions, tracker: Option<v1::TrackerOverrides>| {
+        v1::CreateSessionRequest { pipeline: Some(pipeline), tracker, ..good.clone() }
+    };
+    let huge_window = with_pipeline(
+        v1::PipelineOptions {
+            tracker: Some(v1::BundleOverrides { window: Some(1_000_000_000), ..Default::default() }),
+            ..Default::default()
+        },
+        None,
+    );
+    let fast = v1::PipelineProfile::Fast as i32;
+    let fast_with_uncertainty =
+        with_pipeline(v1::PipelineOptions { profile: fast, uncertainty: Some(true), ..Default::default() }, None);
+    let odometry_keys_on_scout = with_pipeline(
+        v1::PipelineOptions::default(),
+        Some(v1::TrackerOverrides { pyramid_levels: Some(3), ..Default::default() }),
+    );
+    let kind_against_profile = with_pipeline(
+        v1::PipelineOptions { profile: fast, ..Default::default() },
+        Some(v1::TrackerOverrides { kind: v1::TrackerKind::BundleAdjustment as i32, ..Default::default() }),
+    );
+    let mut monocular_fast = with_pipeline(v1::PipelineOptions { profile: fast, ..Default::default() }, None);
+    monocular_fast.input_kind = v1::InputKind::Rgb as i32;
     for (what, request, code) in [
+        ("a BA window of 10^9 keyframes", huge_window, Code::InvalidArgument),
+        ("uncertainty in the fast profile", fast_with_uncertainty, Code::InvalidArgument),
+        ("odometry overrides on a scout session", odometry_keys_on_scout, Code::InvalidArgument),
+        ("tracker.kind against pipeline.profile", kind_against_profile, Code::InvalidArgument),
+        ("a monocular fast session", monocular_fast, Code::InvalidArgument),
         ("NaN intrinsics", nan, Code::InvalidArgument),
         ("zero width", zero_size, Code::InvalidArgument),
         ("missing intrinsics", no_intrinsics, Code::InvalidArgument),
@@ -180,7 +209,8 @@ async fn bad_requests_get_the_right_status() {
     };
     assert_eq!(status.code(), Code::InvalidArgument);
 
-    // A session of a server without mapping: Render and ExportMap say how to turn it on.
+    // A session that does not map (the server maps by default only with a real GPU): Render and
+    // ExportMap say how to turn it on.
     let session = client.create_session(good).await.unwrap().into_inner().id;
     let status =
         client.render(v1::RenderRequest { session_id: session.clone(), ..Default::default() }).await.unwrap_err();
@@ -214,5 +244,50 @@ async fn the_session_limit_refuses_with_resource_exhausted() {
     let status = error.downcast_ref::<tonic::Status>().expect("a gRPC status");
     assert_eq!(status.code(), Code::ResourceExhausted);
     assert!(status.message().contains("max_sessions"));
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_may_ask_for_less_than_the_server_allows_never_more() {
+    let mut config = test_config();
+    config.mapping.enabled = scout_server::config::MappingMode::Off;
+    config.uncertainty.enabled = false;
+    let server = start(config).await;
+    let mut client = client(&server).await;
+    let source = small_scene("static_xyz", 2, 160, 120);
+    let camera = source.camera();
+    let request = |pipeline: v1::PipelineOptions| v1::CreateSessionRequest {
+        name: "options".into(),
+        intrinsics: Some(scout_proto::convert::camera_to_proto(&camera)),
+        width: camera.width,
+        height: camera.height,
+        input_kind: v1::InputKind::Rgbd as i32,
+        pipeline: Some(pipeline),
+        ..Default::default()
+    };
+    for (asked, key) in [
+        (v1::PipelineOptions { mapping: Some(true), ..Default::default() }, "mapping.enabled"),
+        (v1::PipelineOptions { uncertainty: Some(true), ..Default::default() }, "uncertainty.enabled"),
+    ] {
+        let status = client.create_session(request(asked)).await.unwrap_err();
+        assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+        assert!(status.message().contains(key), "{}", status.message());
+    }
+    // Asking for less is granted, and Session shows every option resolved.
+    let less = v1::PipelineOptions {
+        mapping: Some(false),
+        tracker: Some(v1::BundleOverrides { window: Some(12), ..Default::default() }),
+        ..Default::default()
+    };
+    let session = client.create_session(request(less)).await.unwrap().into_inner();
+    let resolved = session.pipeline.unwrap();
+    assert_eq!(resolved.profile, v1::PipelineProfile::Scout as i32);
+    assert_eq!((resolved.uncertainty, resolved.mapping), (Some(false), Some(false)));
+    assert_eq!(resolved.tracker.unwrap().window, Some(12));
+    assert!(session.pipeline_description.starts_with("SCOUT-SLAM"), "{}", session.pipeline_description);
+    assert!(session.pipeline_description.contains("uncertainty off"), "{}", session.pipeline_description);
+    let fast = v1::PipelineOptions { profile: v1::PipelineProfile::Fast as i32, ..Default::default() };
+    let session = client.create_session(request(fast)).await.unwrap().into_inner();
+    assert!(session.pipeline_description.contains("not SCOUT-SLAM"), "{}", session.pipeline_description);
     server.shutdown().await.unwrap();
 }

@@ -12,15 +12,22 @@ use scout_client::source::{CameraChoice, FrameSource, SynthSource, TumSource};
 use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, stream_session};
 use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
+use scout_server::config::{MappingMode, Profile};
 use scout_slam::image::{ColorEncoding, decode_color};
 use scout_slam::synth::SynthConfig;
 use tonic::Code;
 
-const BUNDLE: SessionOptions = SessionOptions { monocular: false, tracker: Some(v1::TrackerKind::BundleAdjustment) };
+/// The bundle-adjustment tracker with uniform weights (these tests are about finishing, not
+/// uncertainty).
+fn bundle() -> SessionOptions {
+    let mut options = SessionOptions::profile(Profile::Scout);
+    options.pipeline.uncertainty = Some(false);
+    options
+}
 
 fn mapping_config() -> scout_server::Config {
     let mut config = test_config();
-    config.mapping.enabled = true;
+    config.mapping.enabled = MappingMode::On;
     config
 }
 
@@ -46,7 +53,7 @@ async fn finish_refines_keeps_the_session_and_close_does_not_rerun_it() {
     let mut client = client(&server).await;
     let source = small_scene("static_xyz", 10, 80, 60);
     let camera = source.camera();
-    let session = create_session_with(&mut client, source.as_ref(), "finished", &BUNDLE).await.unwrap();
+    let session = create_session_with(&mut client, source.as_ref(), "finished", &bundle()).await.unwrap();
     let first_part = StreamOptions { stop_after: Some(7), ..StreamOptions::default() };
     stream_session(&client, &session, Arc::clone(&source), &first_part, &|_| {}).await.unwrap();
 
@@ -102,7 +109,7 @@ async fn stream_render_dir_writes_one_png_per_keyframe() {
     // A server that does not map: the error quotes what to change.
     let plain = start(test_config()).await;
     let mut unmapped = client(&plain).await;
-    let session = create_session_with(&mut unmapped, source.as_ref(), "unmapped", &BUNDLE).await.unwrap();
+    let session = create_session_with(&mut unmapped, source.as_ref(), "unmapped", &bundle()).await.unwrap();
     stream_session(&unmapped, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
     let error = finish_and_render(&unmapped, &session, &tum, &dir, &|_, _| {}).await.unwrap_err();
     assert!(format!("{error:#}").contains("mapping.enabled"), "{error:#}");
@@ -110,7 +117,7 @@ async fn stream_render_dir_writes_one_png_per_keyframe() {
 
     let server = start(mapping_config()).await;
     let mut client = client(&server).await;
-    let session = create_session_with(&mut client, source.as_ref(), "rendered", &BUNDLE).await.unwrap();
+    let session = create_session_with(&mut client, source.as_ref(), "rendered", &bundle()).await.unwrap();
     stream_session(&client, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
     let report = finish_and_render(&client, &session, &tum, &dir, &|_, _| {}).await.unwrap();
     let keyframes = client

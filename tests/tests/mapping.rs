@@ -6,11 +6,17 @@
 
 use std::sync::Arc;
 
-use scout_client::stream::{StreamOptions, create_session, stream_session};
+use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, stream_session};
 use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
+use scout_server::config::{MappingMode, Profile};
 use scout_slam::image::{ColorEncoding, decode_color};
 use tonic::Code;
+
+/// The odometry: these tests are about the map and the budget, not the tracker.
+fn fast() -> SessionOptions {
+    SessionOptions::profile(Profile::Fast)
+}
 
 /// The properties of a 3DGS vertex, in the order viewers expect.
 const PROPERTIES: [&str; 17] = [
@@ -54,11 +60,11 @@ fn parse_ply(bytes: &[u8]) -> Vec<[f32; 17]> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mapping_session_renders_and_exports_its_map() {
     let mut config = test_config();
-    config.mapping.enabled = true;
+    config.mapping.enabled = MappingMode::On;
     let server = start(config).await;
     let mut client = client(&server).await;
     let source = small_scene("static_xyz", 24, 80, 60);
-    let session = create_session(&mut client, source.as_ref(), "mapped").await.unwrap();
+    let session = create_session_with(&mut client, source.as_ref(), "mapped", &fast()).await.unwrap();
     let report =
         stream_session(&client, &session, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
     assert!(report.keyframes >= 1);

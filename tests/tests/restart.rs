@@ -10,6 +10,7 @@ use std::sync::Arc;
 use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, fetch_trajectory, stream_session};
 use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
+use scout_server::config::{MappingMode, Profile};
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 
 fn checkpointed(dir: &std::path::Path) -> scout_server::Config {
@@ -22,7 +23,8 @@ fn checkpointed(dir: &std::path::Path) -> scout_server::Config {
 async fn a_restarted_server_resumes_the_session_where_it_stopped() {
     let dir = tempfile::tempdir().unwrap();
     let source = small_scene("static_xyz", 16, 160, 120);
-    let options = SessionOptions { monocular: false, tracker: Some(v1::TrackerKind::BundleAdjustment) };
+    let mut options = SessionOptions::profile(Profile::Scout);
+    options.pipeline.uncertainty = Some(false);
 
     let server = start(checkpointed(dir.path())).await;
     let mut first = client(&server).await;
@@ -137,12 +139,14 @@ fn depth_render(session: &str, camera: &scout_slam::geom::PinholeCamera) -> v1::
 async fn a_mapping_session_resumes_with_its_map() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = checkpointed(dir.path());
-    config.mapping.enabled = true;
+    config.mapping.enabled = MappingMode::On;
     let source = small_scene("static_xyz", 12, 80, 60);
     let camera = source.camera();
     let server = start(config.clone()).await;
     let mut first = client(&server).await;
-    let session = create_session_with(&mut first, source.as_ref(), "mapped", &SessionOptions::default()).await.unwrap();
+    let session = create_session_with(&mut first, source.as_ref(), "mapped", &SessionOptions::profile(Profile::Fast))
+        .await
+        .unwrap();
     let cut = StreamOptions { stop_after: Some(6), ..StreamOptions::default() };
     stream_session(&first, &session, Arc::clone(&source), &cut, &|_| {}).await.unwrap();
     // Waits behind the keyframes queued for the mapping thread, as the shutdown checkpoint does.

@@ -81,7 +81,8 @@ async fn monocular_and_bundle_sessions_track_through_grpc() {
     let source = small_scene("static_xyz", 30, 320, 240);
     let gt = source.ground_truth().unwrap();
     for (monocular, alignment, limit) in [(true, Alignment::Sim3, 0.05), (false, Alignment::Se3, 0.02)] {
-        let options = SessionOptions { monocular, tracker: Some(scout_proto::v1::TrackerKind::BundleAdjustment) };
+        // The default pipeline (SCOUT-SLAM) in both input kinds.
+        let options = SessionOptions { monocular, ..SessionOptions::default() };
         let session = create_session_with(&mut client, source.as_ref(), "bundle", &options).await.unwrap();
         let stream = StreamOptions { send_depth: !monocular, ..StreamOptions::default() };
         let report = stream_session(&client, &session, Arc::clone(&source), &stream, &|_| {}).await.unwrap();

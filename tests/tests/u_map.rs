@@ -10,20 +10,18 @@ use scout_client::source::{FrameSource, SynthSource};
 use scout_client::stream::{SessionOptions, create_session_with};
 use scout_e2e::{client, start, test_config};
 use scout_proto::v1;
-use scout_server::config::TrackerChoice;
+use scout_server::config::MappingMode;
 use scout_slam::synth::SynthConfig;
 use tokio_stream::wrappers::ReceiverStream;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mapped_keyframe_updates_carry_u_map() {
     let mut config = test_config();
-    config.mapping.enabled = true;
+    config.mapping.enabled = MappingMode::On;
     // The tracker waits for its mapper with one keyframe queued: the mapper is never more than a
     // few keyframes behind, so later keyframes find MUNet trained whatever the machine's speed.
     config.mapping.wait_for_mapper = true;
     config.mapping.inbox = 1;
-    config.uncertainty.enabled = true;
-    config.tracker.kind = TrackerChoice::Bundle;
     let server = start(config).await;
     let mut client = client(&server).await;
     // The room filmed at 10 Hz, so the camera moves three times as far per frame: at 30 Hz this

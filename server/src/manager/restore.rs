@@ -63,7 +63,7 @@ impl SessionManager {
             )));
         }
         let mut spec: SessionSpec = self.spec_from_request(manifest.request()?)?;
-        manifest.apply(&mut spec)?;
+        manifest.apply(&mut spec);
         let (camera, config) = (spec.camera, spec.pipeline.clone());
         // A restored session holds its memory like a new one; the budget may have shrunk since.
         self.budget.reserve(&manifest.id, &spec.memory)?;

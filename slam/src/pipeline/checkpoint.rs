@@ -14,7 +14,7 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use super::{FrameResult, Pipeline, PipelineConfig};
+use super::{FrameResult, Pipeline, PipelineConfig, TrackingStatus};
 use crate::EngineError;
 use crate::geom::PinholeCamera;
 use crate::image::pyramid::RgbdPyramid;
@@ -138,6 +138,7 @@ impl Pipeline {
                 keyframe_index: keyframe_index as u32,
                 u_track: None,
                 u_map: None,
+                tracking: TrackingStatus::Ok,
                 ..frame.clone()
             });
             added += 1;
@@ -197,6 +198,7 @@ impl Pipeline {
                 compute_ms: d.f64()?,
                 u_track: None,
                 u_map: None,
+                tracking: TrackingStatus::Ok,
             };
             let result = FrameResult {
                 mean_flow_px: if result.mean_flow_px < 0.0 { f64::INFINITY } else { result.mean_flow_px },

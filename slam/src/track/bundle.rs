@@ -131,6 +131,12 @@ pub struct BundleConfig {
     /// Flow targets farther than this (grid pixels) from the current reprojection are
     /// down-weighted (Huber).
     pub huber_px: f32,
+    /// Redescending outlier rejection after the Huber stage: a correspondence farther than
+    /// this many robust standard deviations (1.4826 × the median distance over the problem's
+    /// weighted correspondences, at least [`MIN_ROBUST_SIGMA_PX`]) from the reprojection gets
+    /// weight 0, nearer ones Tukey's biweight. Movers that cover a large part of the view are
+    /// consistent among themselves, which Huber only down-weights; `None` keeps Huber alone.
+    pub tukey_sigmas: Option<f32>,
     /// Scale of flow confidences in the BA cost relative to the depth prior (DROID's BA kernel
     /// multiplies its confidences by 0.001, which is what makes μ = 0.05 a strong prior).
     pub flow_weight_scale: f32,
@@ -203,6 +209,7 @@ impl Default for BundleConfig {
             max_depth_m: 6.0,
             flow_weight_scale: 0.001,
             huber_px: 0.05,
+            tukey_sigmas: Some(DEFAULT_TUKEY_SIGMAS),
             photometric_refinement: None,
             consistency: Some(ConsistencyConfig::default()),
             uncertainty: None,
@@ -282,6 +289,28 @@ pub struct BundleResult {
     /// the uncertainty: a new keyframe's, or a removed candidate's (a still camera's map of
     /// people keeps updating though its keyframe does not change). `None` otherwise.
     pub u_track: Option<ImageF32>,
+    /// Whether the frame was measured with enough support.
+    pub tracking: TrackingStatus,
+}
+
+/// Fraction of confident flow targets (both directions above 0.5) below which a measured frame
+/// counts as lost: its pose rests on almost nothing of the view. The fraction is small on
+/// real and synthetic frames even when tracking is fine (median about 3 %; 0.7 % at the 1st
+/// percentile on dynamic_walk, 0.2 % on a semi-real 7-Scenes sequence), so only a near-total
+/// loss counts; a failed solve reports 0.
+pub const LOST_INLIER_RATIO: f64 = 0.002;
+
+/// Whether a frame's pose is a measurement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrackingStatus {
+    /// Measured with enough support.
+    #[default]
+    Ok,
+    /// Not measured reliably (too few confident correspondences, the solve failed, or the view
+    /// was occluded): the pose is the constant-velocity prediction or a weak estimate.
+    Lost,
+    /// Measured again after lost frames.
+    Relocalized,
 }
 
 /// What adding a keyframe candidate did.
@@ -319,6 +348,8 @@ pub struct BundleTracker {
     confidence_override: Option<ConfidenceOverride>,
     /// Frames in a row whose view was occluded (coasting stops after [`MAX_OCCLUDED_FRAMES`]).
     occluded_frames: usize,
+    /// The previous frame's tracking status.
+    last_status: TrackingStatus,
     /// The newest records that coasted on the prediction, re-interpolated by the next measured
     /// frame. Not checkpointed: a session resumed mid-occlusion keeps those predictions.
     coasted_run: usize,
@@ -347,6 +378,7 @@ impl BundleTracker {
             uncertainty,
             confidence_override: None,
             occluded_frames: 0,
+            last_status: TrackingStatus::Ok,
             coasted_run: 0,
             config,
             prep,
@@ -488,6 +520,20 @@ impl BundleTracker {
         } else {
             self.reinterpolate_coasted(timestamp_s, &camera_from_world);
         }
+        tracing::debug!(timestamp_s, inlier_ratio, occluded, "motion-only BA");
+        let tracking = if occluded || inlier_ratio < LOST_INLIER_RATIO {
+            TrackingStatus::Lost
+        } else if self.last_status == TrackingStatus::Lost {
+            TrackingStatus::Relocalized
+        } else {
+            TrackingStatus::Ok
+        };
+        if tracking == TrackingStatus::Lost && self.last_status != TrackingStatus::Lost {
+            tracing::warn!(timestamp_s, inlier_ratio, occluded, "tracking lost; the pose is a prediction");
+        } else if tracking == TrackingStatus::Relocalized {
+            tracing::info!(timestamp_s, inlier_ratio, "tracking recovered");
+        }
+        self.last_status = tracking;
         let last = self.graph.len() - 1;
         let last_keyframe = &self.graph.keyframes[last];
         let mean_flow_px = dba::mean_flow(
@@ -544,6 +590,7 @@ impl BundleTracker {
             inlier_ratio,
             iterations,
             u_track,
+            tracking,
         })
     }
 
@@ -607,6 +654,7 @@ impl BundleTracker {
             inlier_ratio: 1.0,
             iterations: 0,
             u_track: None,
+            tracking: TrackingStatus::Ok,
         })
     }
 
@@ -811,7 +859,7 @@ impl BundleTracker {
                 }
             };
             iterations += report.iterations;
-            let robust = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+            let robust = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px, self.tukey_sigmas());
             let mut problem = BaProblem {
                 camera: self.grid,
                 camera_from_world: &mut poses,
@@ -953,6 +1001,13 @@ impl BundleTracker {
         }
     }
 
+    /// The redescending stage's cut-off for this session: RGB-D only. A scale-free monocular
+    /// session's reprojections are looser while its scale settles, and the cut-off took its
+    /// static unit sequence from under 3 cm to 3.1 cm.
+    fn tukey_sigmas(&self) -> Option<f32> {
+        self.config.tukey_sigmas.filter(|_| !self.monocular)
+    }
+
     /// Keyframe `index`'s BA confidence: the override's for its frame, else the networks'.
     fn own_confidence(&self, index: usize) -> Option<Cow<'_, [f32]>> {
         self.uncertainty.as_ref()?;
@@ -1044,15 +1099,19 @@ impl BundleTracker {
     fn mask_prior(&mut self, index: usize) {
         let Some(config) = self.config.consistency else { return };
         let Some(prior) = &self.graph.keyframes[index].depth_prior else { return };
-        fn view(k: &KeyframeNode) -> Option<PriorView<'_>> {
+        fn view(k: &KeyframeNode, use_features: bool) -> Option<PriorView<'_>> {
             k.depth_prior.as_ref().map(|p| PriorView {
                 camera_from_world: &k.camera_from_world,
                 prior_inverse_depth: &p.inverse_depth,
-                features: k.features.as_ref(),
+                features: k.features.as_ref().filter(|_| use_features),
             })
         }
-        let neighbours: Vec<PriorView<'_>> =
-            self.graph.keyframes[..index].iter().rev().filter_map(view).take(config.neighbours).collect();
+        let neighbours: Vec<PriorView<'_>> = self.graph.keyframes[..index]
+            .iter()
+            .rev()
+            .filter_map(|k| view(k, config.use_features))
+            .take(config.neighbours)
+            .collect();
         if neighbours.is_empty() {
             return;
         }
@@ -1060,7 +1119,7 @@ impl BundleTracker {
         let own = PriorView {
             camera_from_world: &keyframe.camera_from_world,
             prior_inverse_depth: &prior.inverse_depth,
-            features: keyframe.features.as_ref(),
+            features: keyframe.features.as_ref().filter(|_| config.use_features),
         };
         let (keep, stats) = consistency_mask(&self.grid, &own, &neighbours, &config);
         tracing::debug!(keyframe = index, dropped = stats.dropped, of = stats.prior_pixels, "depth-consistency mask");
@@ -1239,7 +1298,7 @@ impl BundleTracker {
                 e
             })
             .collect();
-        let mut edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px);
+        let mut edges = reweight_edges(&self.grid, &edges, &poses, &depths, self.config.huber_px, self.tukey_sigmas());
         let both_ends = self.uncertainty.as_ref().is_some_and(|u| u.config().target_confidence_in_ba);
         for edge in &mut edges {
             let own = self.own_confidence(start + edge.source);
@@ -1374,22 +1433,64 @@ fn sample_grid(values: &[f32], width: usize, height: usize, u: f32, v: f32) -> f
     (1.0 - ty) * ((1.0 - tx) * at(x0, y0) + tx * at(x1, y0)) + ty * ((1.0 - tx) * at(x0, y1) + tx * at(x1, y1))
 }
 
-/// Reweights every edge of a problem against the reprojection under the given estimate.
+/// Reweights every edge of a problem against the reprojection under the given estimate: Huber
+/// at `threshold_px`, then (with `tukey_sigmas`) Tukey's biweight at that many robust standard
+/// deviations of the problem's distances.
 fn reweight_edges(
     camera: &PinholeCamera,
     edges: &[dba::BaEdge],
     poses: &[Isometry3<f64>],
     depths: &[Vec<f32>],
     threshold_px: f32,
+    tukey_sigmas: Option<f32>,
 ) -> Vec<dba::BaEdge> {
-    edges
+    let predicted: Vec<Vec<[f32; 2]>> = edges
         .iter()
-        .map(|edge| {
-            let predicted = dba::reproject(camera, &poses[edge.source], &poses[edge.target], &depths[edge.source]);
-            huber_reweighted(edge, &predicted, threshold_px)
+        .map(|edge| dba::reproject(camera, &poses[edge.source], &poses[edge.target], &depths[edge.source]))
+        .collect();
+    let mut reweighted: Vec<dba::BaEdge> =
+        edges.iter().zip(&predicted).map(|(edge, p)| huber_reweighted(edge, p, threshold_px)).collect();
+    let Some(sigmas) = tukey_sigmas else { return reweighted };
+    let distance = |t: &[f32; 2], p: &[f32; 2]| (t[0] - p[0]).hypot(t[1] - p[1]);
+    let mut distances: Vec<f32> = edges
+        .iter()
+        .zip(&predicted)
+        .flat_map(|(edge, p)| {
+            edge.target_px
+                .iter()
+                .zip(p)
+                .zip(&edge.weight)
+                .filter(|(_, w)| w[0] > 0.0 || w[1] > 0.0)
+                .map(|((t, p), _)| distance(t, p))
         })
-        .collect()
+        .filter(|d| d.is_finite())
+        .collect();
+    if distances.is_empty() {
+        return reweighted;
+    }
+    let mid = distances.len() / 2;
+    distances.select_nth_unstable_by(mid, f32::total_cmp);
+    let sigma = (1.4826 * distances[mid]).max(MIN_ROBUST_SIGMA_PX);
+    let cutoff = sigmas * sigma;
+    for ((edge, p), out) in edges.iter().zip(&predicted).zip(&mut reweighted) {
+        for ((t, p), w) in edge.target_px.iter().zip(p).zip(&mut out.weight) {
+            let r = distance(t, p) / cutoff;
+            let biweight = if r.is_finite() && r < 1.0 { (1.0 - r * r).powi(2) } else { 0.0 };
+            *w = [w[0] * biweight, w[1] * biweight];
+        }
+    }
+    reweighted
 }
+
+/// The least robust standard deviation of flow residuals, grid pixels: below it the patch
+/// aligner's own noise dominates, and a tighter cut-off would reject static pixels.
+pub const MIN_ROBUST_SIGMA_PX: f32 = 0.1;
+
+/// [`BundleConfig::tukey_sigmas`]' default, Tukey's 95 %-efficiency constant. With uniform
+/// weights it took a semi-real 7-Scenes sequence with two walkers from 18.4 to 6.5 cm (the real
+/// static one stays 3.1 cm) and dynamic_walk / dynamic_crowd from 13.9 / 5.9 to 11.9 / 6.8 mm
+/// (BENCHMARKS.md, session 8).
+pub const DEFAULT_TUKEY_SIGMAS: f32 = 4.685;
 
 /// `source`'s inverse depth seen from `camera_from_world`: each grid pixel lifted, moved and
 /// splatted to its nearest cell, the nearest surface winning; 0 where nothing lands.

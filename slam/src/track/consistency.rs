@@ -26,11 +26,17 @@ pub struct ConsistencyConfig {
     pub match_cosine: f32,
     /// `|1/d_j − 1/d_i| · d_j` below this is an agreement (a relative depth difference).
     pub accurate_relative: f64,
+    /// Let the keyframes' features decide which neighbours vote (when the tracker has
+    /// features). The bundle tracker turns it on only for DINOv2: the classical descriptor's
+    /// cosine does not tell surfaces apart on real frames, and with it a semi-real 7-Scenes
+    /// sequence with people went from 6.5 to 11.9 cm with uniform BA weights (synthetic
+    /// sequences: 4.7 / 2.7 against 4.6 / 3.0 mm; BENCHMARKS.md, session 8).
+    pub use_features: bool,
 }
 
 impl Default for ConsistencyConfig {
     fn default() -> Self {
-        Self { neighbours: 6, match_cosine: 0.9, accurate_relative: 0.02 }
+        Self { neighbours: 6, match_cosine: 0.9, accurate_relative: 0.02, use_features: false }
     }
 }
 

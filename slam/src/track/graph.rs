@@ -42,12 +42,17 @@ pub struct KeyframeNode {
 }
 
 /// An edge whose targets are kept for global BA after one of its keyframes left the window.
-/// Targets are stored as fixed point (1/64 grid px) and weights as bytes: 6 bytes per pixel.
+/// Targets are stored as fixed point (1/64 grid px) and weights as bytes relative to the edge's
+/// largest weight: 6 bytes per pixel. The scale matters: BA weights carry the flow weight scale
+/// (0.001), which a byte of absolute weight would round to zero, leaving global BA without its
+/// long-range factors.
 pub struct RetiredEdge {
     source: usize,
     target: usize,
     target_px: Vec<[i16; 2]>,
     weight: Vec<[u8; 2]>,
+    /// The weight a byte of 255 stands for.
+    weight_scale: f32,
 }
 
 const FIXED_POINT: f32 = 64.0;
@@ -66,8 +71,10 @@ impl RetiredEdge {
                 }
             })
             .collect();
-        let weight = edge.weight.iter().map(|w| [to_byte(w[0]), to_byte(w[1])]).collect();
-        Self { source: edge.source, target: edge.target, target_px, weight }
+        let largest = edge.weight.iter().flatten().copied().filter(|w| w.is_finite()).fold(0.0f32, f32::max);
+        let weight_scale = if largest > 0.0 { largest } else { 1.0 };
+        let weight = edge.weight.iter().map(|w| [to_byte(w[0] / weight_scale), to_byte(w[1] / weight_scale)]).collect();
+        Self { source: edge.source, target: edge.target, target_px, weight, weight_scale }
     }
 
     fn expand(&self) -> BaEdge {
@@ -82,7 +89,8 @@ impl RetiredEdge {
                 }
             })
             .collect();
-        let weight = self.weight.iter().map(|w| [f32::from(w[0]) / 255.0, f32::from(w[1]) / 255.0]).collect();
+        let scale = self.weight_scale / 255.0;
+        let weight = self.weight.iter().map(|w| [f32::from(w[0]) * scale, f32::from(w[1]) * scale]).collect();
         BaEdge { source: self.source, target: self.target, target_px, weight }
     }
 }
@@ -251,5 +259,21 @@ mod tests {
         assert!((back.target_px[0][1] - 45.678).abs() <= 0.5 / FIXED_POINT);
         assert!(back.target_px[1][0].is_nan() && back.target_px[2][0].is_nan());
         assert!((back.weight[0][1] - 0.5).abs() < 1.0 / 255.0);
+    }
+
+    #[test]
+    fn retired_edges_keep_the_scale_of_ba_weights() {
+        // BA weights are confidences times the flow weight scale (0.001).
+        let edge = BaEdge {
+            source: 0,
+            target: 1,
+            target_px: vec![[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]],
+            weight: vec![[0.001, 0.001], [0.0005, 0.00025], [0.0, 0.0]],
+        };
+        let back = RetiredEdge::compress(&edge).expand();
+        for (kept, original) in back.weight.iter().flatten().zip(edge.weight.iter().flatten()) {
+            assert!((kept - original).abs() <= 0.001 / 255.0, "{kept} vs {original}");
+        }
+        assert!(back.weight[1][1] > 0.0, "small weights stay non-zero");
     }
 }
