@@ -1,7 +1,8 @@
 //! Hand-held camera paths like TUM's `xyz`, `halfsphere`, `rpy` and `static`, plus jitter.
 //!
 //! Each path is a smooth function of time, so the pose of frame `i` needs no earlier frames.
-//! Speeds stay TUM-like (at most about 0.35 m/s and 30°/s). Jitter is smooth low-frequency noise
+//! At the default speed factor of 1 speeds stay TUM-like (at most about 0.35 m/s and 30°/s);
+//! a factor `k` sweeps the same path `k` times as fast (the jitter keeps its pace). Jitter is smooth low-frequency noise
 //! (Catmull–Rom through random knots), seeded, in two layers: a slow sway and a faster tremor.
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
@@ -11,9 +12,9 @@ use super::rng::{SplitMix64, stream_seed};
 use crate::geom::se3;
 
 /// Where the `Xyz`, `Rpy` and `Static` camera stands (world, metres).
-const HOME_EYE: [f64; 3] = [-0.8, -1.6, 1.45];
+pub(crate) const HOME_EYE: [f64; 3] = [-0.8, -1.6, 1.45];
 /// What it looks at: past the table towards the far wall.
-const HOME_TARGET: [f64; 3] = [0.5, 1.5, 0.85];
+pub(crate) const HOME_TARGET: [f64; 3] = [0.5, 1.5, 0.85];
 /// Centre and radius of the `Halfsphere` path: the table.
 const SPHERE_CENTRE: [f64; 3] = [0.0, 1.2, 0.8];
 const SPHERE_RADIUS_M: f64 = 1.2;
@@ -68,8 +69,13 @@ fn jitter(seed: u64, translation_m: f64, rotation_rad: f64, t_s: f64) -> Vector6
     })
 }
 
-/// The camera pose (`world_from_camera`) of `motion` at `t_s` seconds after the first frame.
-pub(crate) fn world_from_camera(motion: CameraMotion, seed: u64, t_s: f64) -> Isometry3<f64> {
+/// The camera pose (`world_from_camera`) of `motion` at `t_s` seconds after the first frame,
+/// the path swept at `speed` times its normal rate (jitter at its own rate).
+pub(crate) fn world_from_camera(motion: CameraMotion, speed: f64, seed: u64, t_s: f64) -> Isometry3<f64> {
+    let jitter_t_s = t_s;
+    // From here on `t_s` is path time. Exact for speed 1: the default paths are bit-for-bit
+    // those without a speed factor.
+    let t_s = t_s * speed;
     let home_eye = Vector3::from(HOME_EYE);
     let home = look_at(&home_eye, &Vector3::from(HOME_TARGET));
     let (x, y, z) = (Vector3::x(), Vector3::y(), Vector3::z());
@@ -82,7 +88,7 @@ pub(crate) fn world_from_camera(motion: CameraMotion, seed: u64, t_s: f64) -> Is
             let wobble = about(y, wave(2.5 * deg, 8.1, 0.5, t_s))
                 * about(x, wave(2.0 * deg, 6.7, 1.3, t_s))
                 * about(z, wave(1.5 * deg, 9.3, 2.2, t_s));
-            (home_eye + home * offset_in_camera, home * wobble, jitter(seed, 0.006, 0.4 * deg, t_s))
+            (home_eye + home * offset_in_camera, home * wobble, jitter(seed, 0.006, 0.4 * deg, jitter_t_s))
         }
         CameraMotion::Halfsphere => {
             let azimuth = wave(40.0 * deg, 16.0, 0.0, t_s);
@@ -91,15 +97,15 @@ pub(crate) fn world_from_camera(motion: CameraMotion, seed: u64, t_s: f64) -> Is
             let direction =
                 Vector3::new(azimuth.sin() * elevation.cos(), -azimuth.cos() * elevation.cos(), elevation.sin());
             let eye = centre + direction * SPHERE_RADIUS_M;
-            (eye, look_at(&eye, &centre), jitter(seed, 0.008, 0.5 * deg, t_s))
+            (eye, look_at(&eye, &centre), jitter(seed, 0.008, 0.5 * deg, jitter_t_s))
         }
         CameraMotion::Rpy => {
             let turn = about(y, wave(16.0 * deg, 4.6, 0.0, t_s))
                 * about(x, wave(10.0 * deg, 3.9, 1.2, t_s))
                 * about(z, wave(12.0 * deg, 6.2, 2.1, t_s));
-            (home_eye, home * turn, jitter(seed, 0.01, 0.3 * deg, t_s))
+            (home_eye, home * turn, jitter(seed, 0.01, 0.3 * deg, jitter_t_s))
         }
-        CameraMotion::Static => (home_eye, home, jitter(seed, 0.003, 0.25 * deg, t_s)),
+        CameraMotion::Static => (home_eye, home, jitter(seed, 0.003, 0.25 * deg, jitter_t_s)),
     };
     let base = Isometry3::from_parts(Translation3::from(eye), UnitQuaternion::from_rotation_matrix(&rotation));
     base * se3::exp(&shake)
@@ -115,8 +121,8 @@ mod tests {
         for motion in [CameraMotion::Xyz, CameraMotion::Halfsphere, CameraMotion::Rpy, CameraMotion::Static] {
             let (mut max_mps, mut max_dps) = (0.0f64, 0.0f64);
             for i in 0..600 {
-                let a = world_from_camera(motion, 7, i as f64 * dt);
-                let b = world_from_camera(motion, 7, (i + 1) as f64 * dt);
+                let a = world_from_camera(motion, 1.0, 7, i as f64 * dt);
+                let b = world_from_camera(motion, 1.0, 7, (i + 1) as f64 * dt);
                 let step = a.inverse() * b;
                 max_mps = max_mps.max(step.translation.vector.norm() / dt);
                 max_dps = max_dps.max(step.rotation.angle().to_degrees() / dt);

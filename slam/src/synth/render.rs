@@ -8,8 +8,9 @@
 
 use nalgebra::Isometry3;
 
+use super::config::TextureStyle;
 use super::scene::{Hit, PersonPose, Scene, V3, intersect_people};
-use super::texture::albedo;
+use super::texture::{albedo, is_glossy};
 use crate::geom::PinholeCamera;
 
 /// Noise-free render of one view.
@@ -23,6 +24,11 @@ pub(crate) struct View {
     pub(crate) cos_incidence: Vec<f32>,
     /// Whether a moving object is the first hit.
     pub(crate) dynamic: Vec<bool>,
+    /// Luma of the albedo (unlit surface colour) of the full scene's first hit at the pixel
+    /// centre, 0 where nothing was hit (for depth holes on dark surfaces).
+    pub(crate) albedo_luma: Vec<f32>,
+    /// Whether the full scene's first hit at the pixel centre is glossy.
+    pub(crate) glossy: Vec<bool>,
     /// Colour without moving objects.
     pub(crate) static_color: Vec<[f32; 3]>,
     /// Depth without moving objects, metres.
@@ -49,16 +55,23 @@ fn irradiance(hit: &Hit) -> f32 {
     AMBIENT + LAMP_STRENGTH * 2.0 * falloff * lamp_cos + SUN_STRENGTH * sun_cos
 }
 
-/// Shaded colour of a hit seen along `dir` (un-normalised, unit optical-axis component).
-fn shade(hit: &Hit, dir: V3, fx: f64) -> [f32; 3] {
+/// Shaded colour of a hit seen along `dir` (un-normalised, unit optical-axis component), and the
+/// luma of its albedo.
+fn shade_albedo(hit: &Hit, dir: V3, fx: f64, style: TextureStyle) -> ([f32; 3], f32) {
     let dir_len = dir.norm();
     let cos = (hit.normal.dot(dir) / dir_len).abs().max(0.05);
     // Pixel footprint on the surface: range / focal length, stretched by the slant. The square
     // root is a compromise between blurring grazing floors and aliasing them.
     let footprint_m = (hit.t * dir_len / fx / cos.sqrt()) as f32;
-    let a = albedo(hit, footprint_m);
+    let a = albedo(hit, footprint_m, style);
     let e = irradiance(hit);
-    [(a[0] * e).clamp(0.0, 1.0), (a[1] * e).clamp(0.0, 1.0), (a[2] * e).clamp(0.0, 1.0)]
+    let luma = 0.299 * a[0] + 0.587 * a[1] + 0.114 * a[2];
+    ([(a[0] * e).clamp(0.0, 1.0), (a[1] * e).clamp(0.0, 1.0), (a[2] * e).clamp(0.0, 1.0)], luma)
+}
+
+/// Shaded colour of a hit seen along `dir`.
+fn shade(hit: &Hit, dir: V3, fx: f64, style: TextureStyle) -> [f32; 3] {
+    shade_albedo(hit, dir, fx, style).0
 }
 
 /// Renders `world_from_camera`'s view of `scene` with `people` in it.
@@ -71,6 +84,7 @@ pub(crate) fn render_view(
     let width = camera.width as usize;
     let height = camera.height as usize;
     let n = width * height;
+    let style = scene.texture;
     let r = world_from_camera.rotation.to_rotation_matrix();
     let m = r.matrix();
     let t = world_from_camera.translation.vector;
@@ -102,6 +116,8 @@ pub(crate) fn render_view(
         depth_m: vec![0.0; n],
         cos_incidence: vec![0.0; n],
         dynamic: vec![false; n],
+        albedo_luma: vec![0.0; n],
+        glossy: vec![false; n],
         static_color: vec![[0.0; 3]; n],
         static_depth_m: vec![0.0; n],
     };
@@ -113,17 +129,22 @@ pub(crate) fn render_view(
             let dir = ray(x as f64, y as f64);
             let (static_hit, full) = cast(dir);
             if let Some(hit) = static_hit {
-                let c = shade(&hit, dir, camera.fx);
+                let (c, luma) = shade_albedo(&hit, dir, camera.fx, style);
                 view.static_color[i] = c;
                 view.static_depth_m[i] = hit.t as f32;
                 static_id[i] = hit.id;
                 if !full.is_some_and(|f| f.dynamic) {
                     view.color[i] = c;
+                    view.albedo_luma[i] = luma;
+                    view.glossy[i] = is_glossy(&hit);
                 }
             }
             if let Some(hit) = full {
                 if hit.dynamic {
-                    view.color[i] = shade(&hit, dir, camera.fx);
+                    let (c, luma) = shade_albedo(&hit, dir, camera.fx, style);
+                    view.color[i] = c;
+                    view.albedo_luma[i] = luma;
+                    view.glossy[i] = is_glossy(&hit);
                 }
                 view.depth_m[i] = hit.t as f32;
                 view.cos_incidence[i] = (hit.normal.dot(dir) / dir.norm()).abs() as f32;
@@ -154,9 +175,9 @@ pub(crate) fn render_view(
             for (dx, dy) in OFFSETS {
                 let dir = ray(x as f64 + dx, y as f64 + dy);
                 let (static_hit, full) = cast(dir);
-                let static_c = static_hit.map(|h| shade(&h, dir, camera.fx)).unwrap_or([0.0; 3]);
+                let static_c = static_hit.map(|h| shade(&h, dir, camera.fx, style)).unwrap_or([0.0; 3]);
                 let full_c = match full {
-                    Some(h) if h.dynamic => shade(&h, dir, camera.fx),
+                    Some(h) if h.dynamic => shade(&h, dir, camera.fx, style),
                     Some(_) => static_c,
                     None => [0.0; 3],
                 };

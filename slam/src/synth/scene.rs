@@ -7,7 +7,9 @@
 
 use std::ops::{Add, Mul, Sub};
 
-use super::config::CameraMotion;
+use super::config::{CameraMotion, MoverPaths, SynthConfig, TextureStyle};
+use super::motion::HOME_EYE;
+use super::motion::HOME_TARGET;
 use super::texture::Material;
 
 /// A small 3-vector for the render loop (plain fields keep it fast in the opt-level-1 dev build).
@@ -129,8 +131,159 @@ pub(crate) struct Walker {
     material: Material,
 }
 
+/// One segment of a [`Script`].
+#[derive(Debug, Clone)]
+enum Leg {
+    /// Walk in a straight line at constant speed, facing the walking direction.
+    Walk { from: (f64, f64), to: (f64, f64), duration_s: f64 },
+    /// Stand still.
+    Stop { at: (f64, f64), heading: (f64, f64), duration_s: f64 },
+    /// Turn on the spot from one heading to another through `via` (each step at most 90°),
+    /// eased in and out.
+    Turn { at: (f64, f64), headings: Vec<(f64, f64)>, duration_s: f64 },
+    /// Out of the room (not rendered); the next leg may start anywhere.
+    Away { duration_s: f64 },
+}
+
+impl Leg {
+    fn duration_s(&self) -> f64 {
+        match self {
+            Leg::Walk { duration_s, .. }
+            | Leg::Stop { duration_s, .. }
+            | Leg::Turn { duration_s, .. }
+            | Leg::Away { duration_s } => *duration_s,
+        }
+    }
+}
+
+/// A person following a looping script of walk / stop / turn / away legs. Only arithmetic and
+/// square roots (no trigonometry), so poses are the same bits on every platform.
+#[derive(Debug, Clone)]
+pub(crate) struct Script {
+    legs: Vec<Leg>,
+    /// Script time at t = 0, seconds.
+    start_s: f64,
+    material: Material,
+}
+
+/// Builds a [`Script`] leg by leg, keeping track of where the person stands and faces.
+struct ScriptBuilder {
+    legs: Vec<Leg>,
+    at: (f64, f64),
+    heading: (f64, f64),
+}
+
+fn normalised(v: (f64, f64)) -> (f64, f64) {
+    let len = v.0.hypot(v.1);
+    if len > 1e-12 { (v.0 / len, v.1 / len) } else { (0.0, 1.0) }
+}
+
+impl ScriptBuilder {
+    fn new(at: (f64, f64), heading: (f64, f64)) -> Self {
+        Self { legs: Vec::new(), at, heading: normalised(heading) }
+    }
+
+    /// Walks to `to` at `speed_mps`, first turning (quickly, 0.3 s per 90°) if not facing it.
+    fn walk_to(mut self, to: (f64, f64), speed_mps: f64) -> Self {
+        let direction = normalised((to.0 - self.at.0, to.1 - self.at.1));
+        if direction.0 * self.heading.0 + direction.1 * self.heading.1 < 0.999 {
+            self = self.turn_to(direction, 0.3);
+        }
+        let length = (to.0 - self.at.0).hypot(to.1 - self.at.1);
+        self.legs.push(Leg::Walk { from: self.at, to, duration_s: length / speed_mps });
+        self.at = to;
+        self
+    }
+
+    fn stop(mut self, duration_s: f64) -> Self {
+        self.legs.push(Leg::Stop { at: self.at, heading: self.heading, duration_s });
+        self
+    }
+
+    /// Turns to face `heading`, taking `duration_s` per 90° (turns over 90° go through the
+    /// perpendicular on the shorter side, or the left for a U-turn).
+    fn turn_to(mut self, heading: (f64, f64), duration_s_per_90: f64) -> Self {
+        let h = normalised(heading);
+        let (h0, dot) = (self.heading, self.heading.0 * h.0 + self.heading.1 * h.1);
+        let cross = h0.0 * h.1 - h0.1 * h.0;
+        let mut headings = vec![h0];
+        let mut steps = 1.0;
+        if dot < 0.0 {
+            // Through the perpendicular on the side of the turn: left (+90°) unless it goes right.
+            let perpendicular = if cross < 0.0 { (h0.1, -h0.0) } else { (-h0.1, h0.0) };
+            headings.push(perpendicular);
+            steps = 2.0;
+        }
+        headings.push(h);
+        self.legs.push(Leg::Turn { at: self.at, headings, duration_s: duration_s_per_90 * steps });
+        self.heading = h;
+        self
+    }
+
+    fn away(mut self, duration_s: f64) -> Self {
+        self.legs.push(Leg::Away { duration_s });
+        self
+    }
+
+    fn build(self, start_s: f64, material: Material) -> Script {
+        Script { legs: self.legs, start_s, material }
+    }
+}
+
+#[inline]
+fn smoothstep(t: f64) -> f64 {
+    let t = t.clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+impl Script {
+    fn period_s(&self) -> f64 {
+        self.legs.iter().map(Leg::duration_s).sum()
+    }
+
+    /// The person at `t_s`, or `None` while away.
+    fn pose_at(&self, t_s: f64) -> Option<PersonPose> {
+        const STEP_M: f64 = 0.7;
+        let period = self.period_s();
+        if period <= 0.0 {
+            return None;
+        }
+        let mut t = (self.start_s + t_s).rem_euclid(period);
+        let last = self.legs.len().saturating_sub(1);
+        for (index, leg) in self.legs.iter().enumerate() {
+            let duration = leg.duration_s();
+            if t > duration && index < last {
+                t -= duration;
+                continue;
+            }
+            let f = if duration > 0.0 { (t / duration).clamp(0.0, 1.0) } else { 1.0 };
+            let (at, heading, bob_m) = match leg {
+                Leg::Walk { from, to, .. } => {
+                    let p = (from.0 + (to.0 - from.0) * f, from.1 + (to.1 - from.1) * f);
+                    // A 2 cm bob per step, a parabola per stride (no trigonometry).
+                    let walked = (to.0 - from.0).hypot(to.1 - from.1) * f / STEP_M;
+                    let phase = walked - walked.floor();
+                    (p, normalised((to.0 - from.0, to.1 - from.1)), 0.08 * phase * (1.0 - phase))
+                }
+                Leg::Stop { at, heading, .. } => (*at, *heading, 0.0),
+                Leg::Turn { at, headings, .. } => {
+                    let steps = headings.len().saturating_sub(1).max(1);
+                    let x = smoothstep(f) * steps as f64;
+                    let k = (x.floor() as usize).min(steps - 1);
+                    let g = x - k as f64;
+                    let (a, b) = (headings[k], headings[(k + 1).min(headings.len() - 1)]);
+                    (*at, normalised((a.0 + (b.0 - a.0) * g, a.1 + (b.1 - a.1) * g)), 0.0)
+                }
+                Leg::Away { .. } => return None,
+            };
+            return Some(PersonPose { centre: V3::new(at.0, at.1, bob_m), heading, material: self.material });
+        }
+        None
+    }
+}
+
 /// A person at one instant: a box of [`PERSON_SIZE`] standing at `(x, y)`, facing `heading`.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct PersonPose {
     centre: V3,
     /// Unit walking direction (x, y): the box's local +y.
@@ -183,11 +336,16 @@ fn face(axis: usize, dir: V3) -> u32 {
 pub(crate) struct Scene {
     boxes: Vec<SceneBox>,
     walkers: Vec<Walker>,
+    scripts: Vec<Script>,
+    /// How the room and furniture are textured.
+    pub(crate) texture: TextureStyle,
 }
 
 impl Scene {
-    /// The room, furnished; with `dynamic`, the people whose paths cross `motion`'s view.
-    pub(crate) fn new(motion: CameraMotion, dynamic: bool) -> Self {
+    /// The room of `config`, furnished and textured; with `dynamic`, the people whose paths
+    /// cross `motion`'s view.
+    pub(crate) fn new(config: &SynthConfig) -> Self {
+        let (motion, dynamic) = (config.motion, config.dynamic);
         let b = |min: V3, max: V3, material: Material| SceneBox { min, max, material };
         let boxes = vec![
             b(ROOM_MIN, ROOM_MAX, Material::Room),
@@ -204,13 +362,18 @@ impl Scene {
             b(V3::new(2.45, -1.2, 0.0), V3::new(3.0, 0.6, 1.1), Material::Wood { tone: 4, panel_m: 0.6 }),
             b(V3::new(-3.0, -1.8, 0.0), V3::new(-2.5, 0.2, 0.45), Material::Fabric),
         ];
-        let walkers = if dynamic { walkers_for(motion) } else { Vec::new() };
-        Self { boxes, walkers }
+        let (walkers, scripts) = match (dynamic, config.movers) {
+            (false, _) => (Vec::new(), Vec::new()),
+            (true, MoverPaths::Loops) => (walkers_for(motion), Vec::new()),
+            (true, MoverPaths::Approach) => (Vec::new(), approach_scripts()),
+        };
+        Self { boxes, walkers, scripts, texture: config.texture }
     }
 
     /// The people at time `t_s` (seconds since the first frame).
     pub(crate) fn people_at(&self, t_s: f64) -> Vec<PersonPose> {
-        self.walkers.iter().map(|w| w.pose_at(t_s)).collect()
+        let walking = self.walkers.iter().map(|w| w.pose_at(t_s));
+        walking.chain(self.scripts.iter().filter_map(|s| s.pose_at(t_s))).collect()
     }
 
     /// Nearest hit of the ray `origin + t·dir` (`t > 0`) with the room or its furniture.
@@ -357,8 +520,68 @@ fn walkers_for(motion: CameraMotion) -> Vec<Walker> {
     }
 }
 
+/// Period of the [`MoverPaths::Approach`] script, seconds.
+pub(crate) const APPROACH_PERIOD_S: f64 = 14.0;
+
+/// The [`MoverPaths::Approach`] people, laid out in the home camera's frame on the floor: `a`
+/// metres ahead, `c` metres to the right of the `Xyz` / `Rpy` / `Static` camera's home position.
+///
+/// The first walks in from the left at 1.45 m, stops, turns to face the camera, walks to
+/// 1.05 m and stops there (up to about 45 % of the view), turns around, walks away to 2.3 m,
+/// turns right and leaves (10.2 s in all); then is away for the rest of the 14 s period. The
+/// second mirrors this from the right, half a period later, entering as the first walks away. All numbers are chosen for the `Xyz` camera: its
+/// ±0.16 m forward travel keeps the closest person's coverage below 60 %.
+fn approach_scripts() -> Vec<Script> {
+    let (eye, target) = (HOME_EYE, HOME_TARGET);
+    let forward = normalised((target[0] - eye[0], target[1] - eye[1]));
+    let right = (forward.1, -forward.0);
+    let floor_point = |a: f64, c: f64| (eye[0] + forward.0 * a + right.0 * c, eye[1] + forward.1 * a + right.1 * c);
+    let toward_camera = (-forward.0, -forward.1);
+    let script = |side: f64, start_s: f64, look: u32| {
+        let p = |a: f64, c: f64| floor_point(a, side * c);
+        let across = (side * right.0, side * right.1);
+        let built = ScriptBuilder::new(p(1.45, -1.9), across)
+            .walk_to(p(1.45, -0.05), 1.1)
+            .stop(0.8)
+            .turn_to(toward_camera, 0.6)
+            .walk_to(p(1.05, -0.05), 0.5)
+            .stop(1.5)
+            .turn_to(forward, 0.5)
+            .walk_to(p(2.3, -0.05), 0.9)
+            .turn_to(across, 0.5)
+            .walk_to(p(2.3, 2.1), 1.1);
+        let busy: f64 = built.legs.iter().map(Leg::duration_s).sum();
+        built.away((APPROACH_PERIOD_S - busy).max(0.0)).build(start_s, Material::Person { look })
+    };
+    vec![script(1.0, 0.0, 0), script(-1.0, -0.5 * APPROACH_PERIOD_S, 2)]
+}
+
 #[cfg(test)]
 impl Scene {
+    /// The scripted people's legs at `t_s`: `(person, leg kind)` for each scripted person
+    /// present, the kind being "walk", "stop", "turn" or "away".
+    pub(crate) fn script_legs_at(&self, t_s: f64) -> Vec<&'static str> {
+        self.scripts
+            .iter()
+            .map(|s| {
+                let period = s.period_s();
+                let mut t = (s.start_s + t_s).rem_euclid(period);
+                for leg in &s.legs {
+                    if t <= leg.duration_s() {
+                        return match leg {
+                            Leg::Walk { .. } => "walk",
+                            Leg::Stop { .. } => "stop",
+                            Leg::Turn { .. } => "turn",
+                            Leg::Away { .. } => "away",
+                        };
+                    }
+                    t -= leg.duration_s();
+                }
+                "away"
+            })
+            .collect()
+    }
+
     /// Distance from `point` to the nearest furniture or person at `t_s` (negative inside one),
     /// and to the nearest room wall; for checking that camera paths never pass through things.
     pub(crate) fn clearance_m(&self, point: V3, t_s: f64) -> f64 {

@@ -4,6 +4,9 @@
 //! PNG unit) and missing (0) outside 0.4–4.5 m, at grazing angles, on about half the pixels
 //! along depth discontinuities and on 0.5 % of pixels at random. Every random draw is keyed by
 //! (seed, frame index, pixel), so a frame renders the same alone or in sequence.
+//!
+//! Optionally ([`super::SynthConfig::depth_holes`]) depth is also missing on dark surfaces and
+//! on glossy ones at grazing or specular angles, as structured-light sensors lose them.
 
 use super::DEPTH_SCALE;
 use super::rng::{GOLDEN, SplitMix64, stream_seed};
@@ -22,8 +25,43 @@ const EDGE_DROPOUT: f64 = 0.5;
 /// Surfaces seen more obliquely than this `|cos|` give no return.
 const GRAZING_COS: f32 = 0.08;
 
+/// Dark surfaces: albedo luma at or below this always gives a hole…
+const DARK_ALWAYS: f32 = 0.10;
+/// …and above this never (in between the hole probability falls linearly).
+const DARK_NEVER: f32 = 0.25;
+/// Glossy surfaces: at `|cos|` below this always a hole…
+const GLOSSY_GRAZING_ALWAYS: f32 = 0.3;
+/// …and above this no grazing hole (in between the probability falls linearly).
+const GLOSSY_GRAZING_NEVER: f32 = 0.5;
+/// Glossy surfaces seen more head-on than this `|cos|` reflect the projector straight back.
+const GLOSSY_SPECULAR_COS: f32 = 0.985;
+
 const TAG_COLOR: u64 = 1;
 const TAG_DEPTH: u64 = 2;
+const TAG_HOLES: u64 = 3;
+
+/// Per-pixel surface facts for depth holes: albedo luma and glossiness of the first hit.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct HoleSurfaces<'a> {
+    /// Albedo luma per pixel.
+    pub(crate) albedo_luma: &'a [f32],
+    /// Glossiness per pixel.
+    pub(crate) glossy: &'a [bool],
+}
+
+/// Probability that a surface with `luma`, glossiness `glossy` seen at `|cos| = cos` gives no depth.
+pub(crate) fn hole_probability(luma: f32, glossy: bool, cos: f32) -> f32 {
+    let ramp = |x: f32, always: f32, never: f32| ((never - x) / (never - always)).clamp(0.0, 1.0);
+    let dark = ramp(luma, DARK_ALWAYS, DARK_NEVER);
+    let gloss = if !glossy {
+        0.0
+    } else if cos > GLOSSY_SPECULAR_COS {
+        1.0
+    } else {
+        ramp(cos, GLOSSY_GRAZING_ALWAYS, GLOSSY_GRAZING_NEVER)
+    };
+    dark.max(gloss)
+}
 
 /// Quantises linear colour to 8 bits, adding Gaussian noise of `sigma` (full-scale units).
 pub(crate) fn to_rgb8(color: &[[f32; 3]], width: u32, height: u32, sigma: f32, seed: u64, frame: u64) -> RgbImage {
@@ -46,18 +84,20 @@ pub(crate) fn quantise(depth_m: f64) -> f32 {
 }
 
 /// Turns exact depth into a sensor reading; with `noisy` false only the range limits and the
-/// quantisation apply.
+/// quantisation apply (and the holes, when `holes` gives the surfaces).
 pub(crate) fn to_sensor_depth(
     depth_m: &[f32],
     cos_incidence: &[f32],
     width: u32,
     height: u32,
     noisy: bool,
+    holes: Option<HoleSurfaces<'_>>,
     seed: u64,
     frame: u64,
 ) -> DepthImage {
     let (w, h) = (width as usize, height as usize);
     let frame_seed = stream_seed(seed, TAG_DEPTH, frame);
+    let holes_seed = stream_seed(seed, TAG_HOLES, frame);
     let mut out = DepthImage::zeros(width, height);
     for y in 0..h {
         for x in 0..w {
@@ -65,6 +105,16 @@ pub(crate) fn to_sensor_depth(
             let z = depth_m[i];
             if !(MIN_RANGE_M..=MAX_RANGE_M).contains(&z) {
                 continue;
+            }
+            if let Some(surfaces) = holes {
+                let p = hole_probability(surfaces.albedo_luma[i], surfaces.glossy[i], cos_incidence[i]);
+                // Certain holes need no draw; partial ones flicker from frame to frame.
+                if p >= 1.0
+                    || (p > 0.0
+                        && (SplitMix64::new(holes_seed ^ (i as u64).wrapping_mul(GOLDEN)).next_f64() as f32) < p)
+                {
+                    continue;
+                }
             }
             if !noisy {
                 out.data[i] = quantise(f64::from(z));

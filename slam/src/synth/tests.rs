@@ -57,7 +57,8 @@ fn camera_timestamps_and_ground_truth() {
 fn config_is_validated_and_presets_resolve() {
     for name in PRESETS {
         let config = SynthConfig::preset(name).expect("every listed preset resolves");
-        assert_eq!(config.dynamic, name.starts_with("dynamic"), "{name}");
+        assert_eq!(config.dynamic, !name.starts_with("static"), "{name}");
+        assert!(preset_description(name).is_some_and(|d| !d.is_empty()), "{name} has no description");
     }
     for name in ["static_xyz", "static_halfsphere", "static_rpy", "dynamic_walk", "dynamic_crowd", "dynamic_static_cam"]
     {
@@ -70,6 +71,9 @@ fn config_is_validated_and_presets_resolve() {
         SynthConfig { fps: f64::NAN, ..SynthConfig::default() },
         SynthConfig { fps: -30.0, ..SynthConfig::default() },
         SynthConfig { color_noise_sigma: f32::INFINITY, ..SynthConfig::default() },
+        SynthConfig { motion_speed: 0.0, ..SynthConfig::default() },
+        SynthConfig { motion_speed: f64::NAN, ..SynthConfig::default() },
+        SynthConfig { motion_blur_samples: 17, ..SynthConfig::default() },
     ];
     for config in bad {
         let err = Synthesizer::new(config.clone()).expect_err("invalid config accepted");
@@ -124,11 +128,14 @@ fn ground_truth_poses_and_geometry_agree() {
 #[test]
 fn dynamic_coverage_is_in_range_and_zero_without_people() {
     for name in PRESETS {
-        let synth = small(name, 48, 36);
+        // The mask is sharp whatever the blur: render without it to keep the test quick.
+        let config =
+            SynthConfig { width: 48, height: 36, motion_blur_samples: 0, ..SynthConfig::preset(name).expect("preset") };
+        let synth = Synthesizer::new(config).expect("valid config");
         let frames: Vec<f64> = (0..synth.len()).step_by(5).map(|i| coverage(&synth.frame(i))).collect();
         let mean = frames.iter().sum::<f64>() / frames.len() as f64;
         let max = frames.iter().cloned().fold(0.0, f64::max);
-        if name.starts_with("dynamic") {
+        if synth.config().dynamic {
             assert!((0.05..=0.6).contains(&mean), "{name}: mean coverage {mean}");
         } else {
             assert_eq!(max, 0.0, "{name}: a static preset shows moving objects");
@@ -396,4 +403,384 @@ fn timing() {
     }
     let frame_ms = start.elapsed().as_secs_f64() * 1000.0 / n as f64;
     println!("render_view {render_ms:.1} ms, frame {frame_ms:.1} ms");
+}
+
+/// FNV-1a over every byte a frame carries (colour, depth bits, mask, static views, pose bits).
+fn frame_hash(frame: &SynthFrame) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    eat(&frame.color.data);
+    eat(&frame.static_color.data);
+    for d in frame.depth.data.iter().chain(&frame.static_depth.data) {
+        eat(&d.to_bits().to_le_bytes());
+    }
+    let mask: Vec<u8> = frame.dynamic_mask.iter().map(|&d| u8::from(d)).collect();
+    eat(&mask);
+    let t = frame.world_from_camera.translation.vector;
+    let q = frame.world_from_camera.rotation;
+    for v in [t.x, t.y, t.z, q.i, q.j, q.k, q.w] {
+        eat(&v.to_bits().to_le_bytes());
+    }
+    h
+}
+
+/// The presets that existed before the evaluation variants.
+const ORIGINAL_PRESETS: [&str; 8] = [
+    "static_xyz",
+    "static_halfsphere",
+    "static_rpy",
+    "static_static",
+    "dynamic_walk",
+    "dynamic_crowd",
+    "dynamic_static_cam",
+    "dynamic_rpy",
+];
+
+/// The evaluation variants.
+const VARIANT_PRESETS: [&str; 8] = [
+    "noise_texture_walk",
+    "flat_texture_halfsphere",
+    "big_movers",
+    "halfsphere_fast",
+    "rpy_fast",
+    "exposure_walk",
+    "blur_walk",
+    "depth_holes_walk",
+];
+
+#[test]
+fn original_presets_are_byte_identical_to_before_the_variants() {
+    // Frames 0, 45 and 150 of every original preset at 64×48, hashed before the variant fields
+    // were added (commit 67a488f). Any change to these frames breaks recorded benchmarks. The
+    // poses go through the platform's `sin`, so another libm could in principle move a last bit.
+    let expected: [(&str, [u64; 3]); 8] = [
+        ("static_xyz", [0xb60bf1069e8bafd6, 0x2c2fc27579347e33, 0xf9498a680cd36c22]),
+        ("static_halfsphere", [0x9265a824eb6848ef, 0x730fbf2708d6f3ab, 0x5953ccbd5316044a]),
+        ("static_rpy", [0xc3d9c138cf15ea8b, 0x7b01dd27678993a5, 0x4f51b3e7ac5ed802]),
+        ("static_static", [0xcff4c2070312b6fe, 0xd4b116a02669d160, 0x3442ba46e5d07287]),
+        ("dynamic_walk", [0xef5a3369db5f1782, 0x59c744263a102242, 0x44cdc6df5dde30e8]),
+        ("dynamic_crowd", [0xb6652b89d3d6dabd, 0xfbd1e0aaaa317c10, 0x75e506352bbe1678]),
+        ("dynamic_static_cam", [0x3c6893eff4b020a2, 0x699639f7ddf648cc, 0x76e1b723cae2d43d]),
+        ("dynamic_rpy", [0x699c50ed156857fb, 0x430c0a7023e62b90, 0x8dae1371a555ecab]),
+    ];
+    for (name, hashes) in expected {
+        let synth = small(name, 64, 48);
+        assert_eq!(synth.config().variant_summary(), "", "{name}");
+        for (index, want) in [0usize, 45, 150].into_iter().zip(hashes) {
+            assert_eq!(frame_hash(&synth.frame(index)), want, "{name} frame {index} changed");
+        }
+    }
+    assert_eq!(&PRESETS[..8], &ORIGINAL_PRESETS[..]);
+}
+
+#[test]
+fn variant_presets_validate_and_render() {
+    for name in VARIANT_PRESETS {
+        assert!(PRESETS.contains(&name), "{name} not listed");
+        let config = SynthConfig { width: 64, height: 48, frames: 3, ..SynthConfig::preset(name).expect("preset") };
+        config.validate().expect("valid");
+        assert!(config.dynamic, "{name} should have people");
+        assert!(!config.variant_summary().is_empty(), "{name} differs from nothing");
+        let synth = Synthesizer::new(config).expect("valid config");
+        for index in 0..3 {
+            let frame = synth.frame(index);
+            assert_eq!(frame.color.data.len(), 64 * 48 * 3, "{name}");
+            assert_eq!(frame.depth.data.len(), 64 * 48, "{name}");
+            assert!(frame.depth.data.iter().any(|&d| d > 0.0), "{name}: no depth at all");
+            assert_eq!(frame, synth.frame(index), "{name}: frame {index} not reproducible");
+        }
+    }
+}
+
+/// Mean absolute 4-neighbour Laplacian of the grey image: the energy of the finest detail.
+fn fine_detail(frame: &SynthFrame) -> f64 {
+    let gray = frame.static_color.to_gray();
+    let (w, h) = (gray.width as usize, gray.height as usize);
+    let mut sum = 0.0;
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let l = 4.0 * gray.at(x, y) - gray.at(x - 1, y) - gray.at(x + 1, y) - gray.at(x, y - 1) - gray.at(x, y + 1);
+            sum += f64::from(l.abs());
+        }
+    }
+    sum / ((w - 2) * (h - 2)) as f64
+}
+
+/// Fraction of 8×8 blocks of the static grey image with a standard deviation below 1 %.
+fn flat_blocks(frame: &SynthFrame) -> f64 {
+    let gray = frame.static_color.to_gray();
+    let (bw, bh) = (gray.width as usize / 8, gray.height as usize / 8);
+    let mut flat = 0;
+    for by in 0..bh {
+        for bx in 0..bw {
+            let values: Vec<f32> = (0..64).map(|k| gray.at(bx * 8 + k % 8, by * 8 + k / 8)).collect();
+            let mean = values.iter().sum::<f32>() / 64.0;
+            let var = values.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 64.0;
+            flat += usize::from(var.sqrt() < 0.01);
+        }
+    }
+    flat as f64 / (bw * bh) as f64
+}
+
+#[test]
+fn texture_styles_change_detail_but_not_geometry() {
+    let rich = small("dynamic_walk", 160, 120).frame(20);
+    let noise = small("noise_texture_walk", 160, 120).frame(20);
+    assert_eq!(noise.static_depth, rich.static_depth);
+    assert_eq!(noise.dynamic_mask, rich.dynamic_mask);
+    let (fine_rich, fine_noise) = (fine_detail(&rich), fine_detail(&noise));
+    assert!(fine_noise > 1.5 * fine_rich, "noise texture detail {fine_noise} vs rich {fine_rich}");
+
+    let rich = small("dynamic_crowd", 96, 72).frame(20);
+    let flat = small("flat_texture_halfsphere", 96, 72).frame(20);
+    assert_eq!(flat.static_depth, rich.static_depth);
+    let (flat_rich, flat_flat) = (flat_blocks(&rich), flat_blocks(&flat));
+    assert!(flat_flat > 0.25 && flat_flat > 5.0 * flat_rich, "flat blocks {flat_flat} vs rich {flat_rich}");
+}
+
+#[test]
+fn big_movers_come_close_stop_and_turn() {
+    let synth = small("big_movers", 64, 48);
+    let fps = synth.config().fps;
+    // Every 6th frame of one 14 s script period.
+    let period_frames = (scene::APPROACH_PERIOD_S * fps) as usize;
+    let coverages: Vec<f64> = (0..period_frames).step_by(6).map(|i| coverage(&synth.frame(i))).collect();
+    let visible: Vec<f64> = coverages.iter().copied().filter(|&c| c > 0.0).collect();
+    let mean_visible = visible.iter().sum::<f64>() / visible.len() as f64;
+    let max = coverages.iter().copied().fold(0.0, f64::max);
+    assert!(
+        visible.len() > coverages.len() / 2,
+        "people visible in only {} of {} frames",
+        visible.len(),
+        coverages.len()
+    );
+    assert!((0.2..=0.45).contains(&mean_visible), "mean coverage while visible {mean_visible}");
+    assert!(max > 0.3 && max <= 0.6, "max coverage {max}");
+
+    // The first person stops: consecutive frames in a stop leg have the same pose.
+    let at = |i: usize| synth.scene.people_at(i as f64 / fps);
+    let legs = |i: usize| synth.scene.script_legs_at(i as f64 / fps);
+    let stop = (0..period_frames).find(|&i| legs(i)[0] == "stop" && legs(i + 1)[0] == "stop").expect("a stop leg");
+    assert_eq!(at(stop)[0], at(stop + 1)[0], "frame {stop}: the person moved while stopped");
+    let walk = (0..period_frames).find(|&i| legs(i)[0] == "walk" && legs(i + 1)[0] == "walk").expect("a walk leg");
+    assert_ne!(at(walk)[0], at(walk + 1)[0], "frame {walk}: the person stood still while walking");
+    // It turns: some turn leg changes the heading between its frames.
+    let turn = (0..period_frames).find(|&i| legs(i)[0] == "turn" && legs(i + 2)[0] == "turn").expect("a turn leg");
+    assert_ne!(at(turn)[0], at(turn + 2)[0], "frame {turn}: no turning");
+    // And it is away for part of the period.
+    assert!((0..period_frames).any(|i| legs(i)[0] == "away"));
+}
+
+#[test]
+fn auto_exposure_scales_brightness_but_not_geometry() {
+    let config = SynthConfig { width: 64, height: 48, ..SynthConfig::preset("exposure_walk").expect("preset") };
+    let synth = Synthesizer::new(config.clone()).expect("valid");
+    let plain = Synthesizer::new(SynthConfig { auto_exposure: false, ..config }).expect("valid");
+    let gains: Vec<f32> = (0..600).map(|i| synth.exposure_gain(i)).collect();
+    let (lo, hi) = gains.iter().fold((f32::MAX, 0.0f32), |(lo, hi), &g| (lo.min(g), hi.max(g)));
+    assert!(lo >= 0.6 && hi <= 1.5 && hi / lo > 1.6, "gain range {lo}..{hi}");
+    let max_step = gains.windows(2).map(|w| (w[1] / w[0] - 1.0).abs()).fold(0.0, f32::max);
+    assert!(max_step < 0.04, "gain changes by {max_step} in one frame");
+    assert_eq!(plain.exposure_gain(17), 1.0);
+
+    let mean = |image: &crate::image::RgbImage| {
+        image.data.iter().map(|&v| f64::from(v)).sum::<f64>() / image.data.len() as f64
+    };
+    // Frames 0 and 60 sit on a dark and a bright knot.
+    let (dark, bright) = (synth.frame(0), synth.frame(60));
+    let gain_ratio = f64::from(synth.exposure_gain(60) / synth.exposure_gain(0));
+    let ratio = mean(&bright.color) / mean(&dark.color);
+    assert!(gain_ratio > 1.4, "gain ratio {gain_ratio}");
+    assert!((ratio / gain_ratio - 1.0).abs() < 0.1, "brightness ratio {ratio} for gain ratio {gain_ratio}");
+    let static_ratio = mean(&bright.static_color) / mean(&dark.static_color);
+    assert!((static_ratio / ratio - 1.0).abs() < 0.03, "static view ratio {static_ratio} vs colour {ratio}");
+    for (index, frame) in [(0, dark), (60, bright)] {
+        let reference = plain.frame(index);
+        assert_eq!(frame.depth, reference.depth, "frame {index}: depth changed with exposure");
+        assert_eq!(frame.static_depth, reference.static_depth);
+        assert_eq!(frame.dynamic_mask, reference.dynamic_mask);
+        assert_eq!(frame.world_from_camera, reference.world_from_camera);
+        let gain = f64::from(synth.exposure_gain(index));
+        let unclipped = mean(&reference.static_color) * gain;
+        assert!((mean(&frame.static_color) / unclipped - 1.0).abs() < 0.05, "frame {index}");
+    }
+}
+
+#[test]
+fn motion_blur_smears_edges_only_and_needs_motion() {
+    let config = SynthConfig {
+        width: 128,
+        height: 96,
+        color_noise_sigma: 0.0,
+        ..SynthConfig::preset("blur_walk").expect("preset")
+    };
+    let blurred = Synthesizer::new(config.clone()).expect("valid");
+    let sharp = Synthesizer::new(SynthConfig { motion_blur_samples: 0, ..config.clone() }).expect("valid");
+    // Frame 3: the xyz camera moves at about 0.28 m/s sideways.
+    let (b, s) = (blurred.frame(3), sharp.frame(3));
+    assert_eq!(b.world_from_camera, s.world_from_camera, "the ground truth is the mid-exposure pose");
+    assert_eq!((&b.depth, &b.dynamic_mask, &b.static_color), (&s.depth, &s.dynamic_mask, &s.static_color));
+    let (gb, gs) = (b.color.to_gray(), s.color.to_gray());
+    let (w, h) = (128usize, 96usize);
+    let mut cells: Vec<(f32, f32)> = Vec::new();
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let gradient = (gs.at(x + 1, y) - gs.at(x - 1, y)).abs() + (gs.at(x, y + 1) - gs.at(x, y - 1)).abs();
+            cells.push((gradient, (gb.at(x, y) - gs.at(x, y)).abs()));
+        }
+    }
+    cells.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = cells.len();
+    let mean_diff = |part: &[(f32, f32)]| part.iter().map(|c| f64::from(c.1)).sum::<f64>() / part.len() as f64;
+    let (flat, edges) = (mean_diff(&cells[..n / 2]), mean_diff(&cells[n - n / 5..]));
+    let all = mean_diff(&cells);
+    assert!(all * 255.0 > 0.5, "blur changed the image by only {} levels", all * 255.0);
+    assert!(edges > 3.0 * flat, "difference at edges {edges} vs flat areas {flat}");
+
+    // A camera held still (tremor only) with nobody about: no visible blur.
+    let still = SynthConfig { motion: CameraMotion::Static, dynamic: false, ..config };
+    let b = Synthesizer::new(still.clone()).expect("valid").frame(3);
+    let s = Synthesizer::new(SynthConfig { motion_blur_samples: 0, ..still }).expect("valid").frame(3);
+    let diffs: Vec<i32> =
+        b.color.data.iter().zip(&s.color.data).map(|(&x, &y)| (i32::from(x) - i32::from(y)).abs()).collect();
+    let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+    // Tremor moves the camera by a few hundredths of a pixel over the exposure: only rounding
+    // and texels near the pixel grid's limit (book spines at 3 m) change, under a fifth of the
+    // moving camera's blur.
+    assert!(mean < 0.15 && mean < 0.2 * all * 255.0, "still camera blurred by {mean} levels vs moving {}", all * 255.0);
+}
+
+#[test]
+fn depth_holes_fall_on_dark_and_glossy_surfaces() {
+    let config = SynthConfig { width: 64, height: 48, ..SynthConfig::preset("depth_holes_walk").expect("preset") };
+    let holes = Synthesizer::new(config.clone()).expect("valid");
+    let base = Synthesizer::new(SynthConfig { depth_holes: false, ..config }).expect("valid");
+    let (mut extra, mut dark, mut glossy, mut pixels) = (0usize, 0usize, 0usize, 0usize);
+    for index in [0, 40, 80, 120] {
+        let (fh, fb) = (holes.frame(index), base.frame(index));
+        let people = holes.scene.people_at(index as f64 / holes.config().fps);
+        let view = render::render_view(&holes.scene, &people, &holes.camera, &fh.world_from_camera);
+        for i in 0..fh.depth.data.len() {
+            pixels += 1;
+            let (h, b) = (fh.depth.data[i], fb.depth.data[i]);
+            if h > 0.0 {
+                assert_eq!(h, b, "frame {index} pixel {i}: holes changed a reading");
+                continue;
+            }
+            let p = sensor::hole_probability(view.albedo_luma[i], view.glossy[i], view.cos_incidence[i]);
+            if b > 0.0 {
+                extra += 1;
+                assert!(p > 0.0, "frame {index} pixel {i}: a hole on a bright matte surface");
+                dark += usize::from(sensor::hole_probability(view.albedo_luma[i], false, 1.0) > 0.0);
+                glossy += usize::from(view.glossy[i]);
+            }
+        }
+    }
+    let extra_fraction = extra as f64 / pixels as f64;
+    assert!(extra_fraction > 0.03, "only {extra_fraction} more pixels without depth");
+    assert!(dark > 0 && glossy > 0, "holes: {dark} dark, {glossy} glossy");
+}
+
+/// Mean linear (m/s) and angular (°/s) speed of the ground truth over `frames` frames.
+fn mean_speeds(synth: &Synthesizer, frames: usize) -> (f64, f64) {
+    let dt = 1.0 / synth.config().fps;
+    let (mut linear, mut angular) = (0.0, 0.0);
+    for i in 0..frames {
+        let step = synth.world_from_camera(i).inverse() * synth.world_from_camera(i + 1);
+        linear += step.translation.vector.norm() / dt;
+        angular += step.rotation.angle().to_degrees() / dt;
+    }
+    (linear / frames as f64, angular / frames as f64)
+}
+
+#[test]
+fn fast_paths_move_at_tum_speeds() {
+    let fast = small("halfsphere_fast", 32, 24);
+    let (mps, dps) = mean_speeds(&fast, 300);
+    // The 1.2 m sphere ties travel to turning: at TUM's turn rate the camera moves at the top
+    // of TUM's range.
+    assert!((0.2..=0.31).contains(&mps), "halfsphere_fast {mps} m/s");
+    assert!((15.0..=20.0).contains(&dps), "halfsphere_fast {dps} deg/s");
+    let (slow_mps, _) = mean_speeds(&small("dynamic_crowd", 32, 24), 300);
+    let (slow_mps, slow_dps) = (slow_mps, mean_speeds(&small("dynamic_crowd", 32, 24), 300).1);
+    assert!(slow_mps < mps && slow_dps < 0.85 * dps, "not faster: {slow_mps} m/s {slow_dps} deg/s");
+    let (_, dps) = mean_speeds(&small("rpy_fast", 32, 24), 300);
+    assert!((40.0..=50.0).contains(&dps), "rpy_fast {dps} deg/s");
+    // Same path, swept faster: frame 2i of ×2 is near frame 4i of... the shape is the same.
+    let double = Synthesizer::new(SynthConfig { motion_speed: 2.0, ..small("static_rpy", 32, 24).config().clone() })
+        .expect("valid");
+    let normal = small("static_rpy", 32, 24);
+    let a = double.world_from_camera(30).rotation;
+    let b = normal.world_from_camera(60).rotation;
+    assert!(a.angle_to(&b).to_degrees() < 2.0, "a faster path should pass through the same poses (jitter aside)");
+}
+
+#[test]
+#[ignore = "prints one figure per variant preset at 320x240: cargo test --release -p scout-slam synth::tests::variant_report -- --ignored --nocapture"]
+fn variant_report() {
+    let full = |name: &str| Synthesizer::new(SynthConfig::preset(name).expect("preset")).expect("synth");
+    let mean_of = |synth: &Synthesizer, f: &dyn Fn(&SynthFrame) -> f64| {
+        let v: Vec<f64> = [10usize, 100, 200].iter().map(|&i| f(&synth.frame(i))).collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    for name in ["dynamic_walk", "noise_texture_walk", "dynamic_crowd", "flat_texture_halfsphere"] {
+        for (w, h) in [(96, 72), (160, 120), (320, 240)] {
+            let f = small(name, w, h).frame(20);
+            println!("TEX {name} {w}x{h} fine {:.4} flat {:.2}", fine_detail(&f), flat_blocks(&f));
+        }
+    }
+    println!(
+        "noise_texture_walk: fine detail {:.4} (dynamic_walk {:.4})",
+        mean_of(&full("noise_texture_walk"), &fine_detail),
+        mean_of(&full("dynamic_walk"), &fine_detail)
+    );
+    println!(
+        "flat_texture_halfsphere: flat 8x8 blocks {:.2} (dynamic_crowd {:.2})",
+        mean_of(&full("flat_texture_halfsphere"), &flat_blocks),
+        mean_of(&full("dynamic_crowd"), &flat_blocks)
+    );
+    let big = full("big_movers");
+    let c: Vec<f64> = (0..big.len()).map(|i| coverage(&big.frame(i))).collect();
+    let visible: Vec<f64> = c.iter().copied().filter(|&x| x > 0.0).collect();
+    println!(
+        "big_movers: coverage mean {:.3} over the {} of {} frames with someone visible, max {:.3}",
+        visible.iter().sum::<f64>() / visible.len() as f64,
+        visible.len(),
+        c.len(),
+        c.iter().copied().fold(0.0, f64::max)
+    );
+    for name in ["halfsphere_fast", "dynamic_crowd", "rpy_fast", "dynamic_rpy"] {
+        let (mps, dps) = mean_speeds(&full(name), 300);
+        println!("{name}: mean {mps:.3} m/s, {dps:.1} deg/s");
+    }
+    let exposure = full("exposure_walk");
+    let brightness: Vec<f64> = (0..exposure.len())
+        .step_by(15)
+        .map(|i| {
+            let f = exposure.frame(i);
+            f.color.data.iter().map(|&v| f64::from(v)).sum::<f64>() / f.color.data.len() as f64
+        })
+        .collect();
+    let (lo, hi) = brightness.iter().fold((f64::MAX, 0.0f64), |(l, h), &b| (l.min(b), h.max(b)));
+    println!("exposure_walk: mean brightness {lo:.1}..{hi:.1} levels (x{:.2})", hi / lo);
+    let blur = full("blur_walk");
+    let sharp = Synthesizer::new(SynthConfig { motion_blur_samples: 0, ..blur.config().clone() }).expect("synth");
+    let (b, s) = (blur.frame(3), sharp.frame(3));
+    let d = b.color.data.iter().zip(&s.color.data).map(|(&x, &y)| (f64::from(x) - f64::from(y)).abs()).sum::<f64>()
+        / b.color.data.len() as f64;
+    println!("blur_walk: frame 3 differs from the sharp frame by {d:.2} levels on average");
+    let holes = full("depth_holes_walk");
+    let base = full("dynamic_walk");
+    let missing =
+        |f: &SynthFrame| f.depth.data.iter().filter(|&&d| d == 0.0).count() as f64 / f.depth.data.len() as f64;
+    println!(
+        "depth_holes_walk: missing depth {:.3} (dynamic_walk {:.3})",
+        mean_of(&holes, &missing),
+        mean_of(&base, &missing)
+    );
 }

@@ -5,7 +5,10 @@
 //! structured patterns a real room has: planks, ceiling tiles, wainscot, posters, books, panels,
 //! clothes. All of it is pre-filtered by the pixel footprint (see [`super::noise`]).
 
-use super::noise::{fbm, interval_coverage, line_coverage, mix, rect_coverage, scale, stripes};
+use super::config::TextureStyle;
+use super::noise::{
+    band_weight, fbm, interval_coverage, line_coverage, mix, rect_coverage, scale, stripes, value_noise,
+};
 use super::rng::{hash3, unit_f32};
 use super::scene::Hit;
 
@@ -48,9 +51,105 @@ const OUTFITS: [[[f32; 3]; 5]; 4] = [
     [[0.85, 0.80, 0.70], [0.40, 0.20, 0.45], [0.25, 0.35, 0.55], [0.50, 0.35, 0.25], [0.10, 0.08, 0.06]],
 ];
 
+/// Whether a surface is glossy (varnished or lacquered): the floor, the table top (wood tone 0),
+/// the wardrobe (tone 2) and the sideboard (tone 4). Glossy surfaces lose depth at grazing and
+/// specular angles when [`super::SynthConfig::depth_holes`] is on; their colour is unaffected.
+pub(crate) fn is_glossy(hit: &Hit) -> bool {
+    match hit.material {
+        Material::Room => hit.axis == 2 && hit.normal.z > 0.0,
+        Material::Wood { tone, .. } => matches!(tone, 0 | 2 | 4),
+        _ => false,
+    }
+}
+
+/// Mean colour of a surface of the rich style, for the plain styles' base colours.
+fn surface_base(hit: &Hit) -> [f32; 3] {
+    match hit.material {
+        Material::Room => match hit.axis {
+            2 if hit.normal.z > 0.0 => [0.58, 0.40, 0.24],
+            2 => [0.86, 0.86, 0.83],
+            0 if hit.normal.x > 0.0 => [0.78, 0.74, 0.64],
+            0 => [0.62, 0.70, 0.74],
+            _ if hit.normal.y > 0.0 => [0.70, 0.76, 0.64],
+            _ => [0.80, 0.76, 0.72],
+        },
+        Material::Wood { tone, .. } => WOOD_TONES[tone as usize % WOOD_TONES.len()],
+        Material::Parcel => [0.72, 0.55, 0.36],
+        Material::Shelf => [0.55, 0.35, 0.30],
+        Material::Fabric => [0.35, 0.25, 0.32],
+        Material::Person { .. } => [0.5, 0.5, 0.5],
+    }
+}
+
+/// [`TextureStyle::Noise`]: the surface's plain colour under strong noise with most of its
+/// energy in the finest octaves the pixel resolves (see [`fine_noise`]); a different pattern on
+/// every face.
+fn noise_surface(hit: &Hit, u: f32, v: f32, fp: f32) -> [f32; 3] {
+    let seed = hash3(hit.id, 0x6e6f, 0x6973);
+    let n = fine_noise(seed & 0xffff, u, v, fp);
+    scale(surface_base(hit), (1.0 + 2.2 * n).max(0.0))
+}
+
+/// Zero-mean noise of 7 octaves from 8 to 512 cycles per metre, each 1.3 times as strong as the
+/// one below, pre-filtered like [`fbm`] but normalised by the octaves the pixel resolves: the
+/// contrast stays about the same at every distance (standard deviation about 0.17) while the
+/// grain follows the pixel grid (a few pixels), and it changes smoothly with distance.
+fn fine_noise(seed: u32, u: f32, v: f32, fp: f32) -> f32 {
+    // cos/sin of 0.6 rad: the per-octave lattice rotation, as in `fbm`.
+    const C: f32 = 0.825_335_6;
+    const S: f32 = 0.564_642_5;
+    const BASE_CYCLES_PER_M: f32 = 8.0;
+    let (mut x, mut y) = (u * BASE_CYCLES_PER_M, v * BASE_CYCLES_PER_M);
+    let mut cycles_per_pixel = BASE_CYCLES_PER_M * fp;
+    let (mut amplitude, mut sum, mut norm2) = (1.0f32, 0.0f32, 0.0f32);
+    for k in 0..7u32 {
+        let weight = band_weight(cycles_per_pixel);
+        if weight <= 0.0 {
+            break;
+        }
+        sum += amplitude * weight * (value_noise(seed.wrapping_add(k.wrapping_mul(0x9e37)), x, y) - 0.5);
+        norm2 += (amplitude * weight) * (amplitude * weight);
+        amplitude *= 1.3;
+        cycles_per_pixel *= 2.0;
+        let (nx, ny) = (2.0 * (C * x - S * y) + 17.3, 2.0 * (S * x + C * y) - 9.1);
+        x = nx;
+        y = ny;
+    }
+    // At least the coarsest octave's full weight: contrast fades only where even it is filtered.
+    2.0 * sum / norm2.sqrt().max(1.0)
+}
+
+/// Index of the cell of `size` holding `x`, the nearest other cell, and that cell's share of a
+/// pixel footprint `fp` centred at `x` (a box filter across the cell boundary, at most 0.5).
+fn cell_share(x: f32, size: f32, fp: f32) -> (i32, i32, f32) {
+    let f = x / size;
+    let i = f.floor();
+    let d = (f - i) * size;
+    let w = fp.max(1e-4);
+    let i = i as i32;
+    if d < 0.5 * size {
+        (i, i - 1, (0.5 - d / w).clamp(0.0, 0.5))
+    } else {
+        (i, i + 1, (0.5 - (size - d) / w).clamp(0.0, 0.5))
+    }
+}
+
+/// [`TextureStyle::Flat`]: 1 m square patches of the surface's colour at ±20 % brightness,
+/// box-filtered at their borders, with 3 % of low-frequency shading as the only detail.
+fn flat_surface(hit: &Hit, u: f32, v: f32, fp: f32) -> [f32; 3] {
+    const PATCH_M: f32 = 1.0;
+    let seed = hash3(hit.id, 0x666c, 0x6174);
+    let (iu, ju, wu) = cell_share(u, PATCH_M, fp);
+    let (iv, jv, wv) = cell_share(v, PATCH_M, fp);
+    let k = |a: i32, b: i32| 0.8 + 0.4 * unit_f32(hash3(a as u32, b as u32, seed));
+    let brightness =
+        (1.0 - wu) * ((1.0 - wv) * k(iu, iv) + wv * k(iu, jv)) + wu * ((1.0 - wv) * k(ju, iv) + wv * k(ju, jv));
+    scale(surface_base(hit), brightness * (1.0 + 0.03 * fbm(seed & 0xffff, u, v, 0.7, 3, 0.5, fp)))
+}
+
 /// Surface albedo (linear RGB, about `[0, 1]`) at a hit; `footprint_m` is the pixel's size on
-/// the surface.
-pub(crate) fn albedo(hit: &Hit, footprint_m: f32) -> [f32; 3] {
+/// the surface. `style` applies to the room and furniture; people always wear their clothes.
+pub(crate) fn albedo(hit: &Hit, footprint_m: f32, style: TextureStyle) -> [f32; 3] {
     let p = hit.local;
     let (x, y, z) = (p.x as f32, p.y as f32, p.z as f32);
     // Surface coordinates: the two axes spanning the face; v is height on vertical faces.
@@ -60,6 +159,13 @@ pub(crate) fn albedo(hit: &Hit, footprint_m: f32) -> [f32; 3] {
         _ => (x, y),
     };
     let fp = footprint_m;
+    if !hit.dynamic {
+        match style {
+            TextureStyle::Rich => {}
+            TextureStyle::Noise => return noise_surface(hit, u, v, fp),
+            TextureStyle::Flat => return flat_surface(hit, u, v, fp),
+        }
+    }
     match hit.material {
         Material::Room => match hit.axis {
             2 if hit.normal.z > 0.0 => floor(x, y, fp),

@@ -26,8 +26,15 @@ pub fn write_tum(synth: &Synthesizer, dir: &Path, progress: &mut dyn FnMut(usize
     }
     let config = synth.config();
     let about = format!(
-        "# scout-slam synthetic sequence: {}x{}, {} frames at {} Hz, motion {:?}, dynamic {}, seed {}",
-        config.width, config.height, config.frames, config.fps, config.motion, config.dynamic, config.seed
+        "# scout-slam synthetic sequence: {}x{}, {} frames at {} Hz, motion {:?}, dynamic {}, seed {}{}",
+        config.width,
+        config.height,
+        config.frames,
+        config.fps,
+        config.motion,
+        config.dynamic,
+        config.seed,
+        config.variant_summary()
     );
     let mut rgb_list = format!("# color images\n{about}\n# timestamp filename\n");
     let mut depth_list = format!("# depth maps\n{about}\n# timestamp filename\n");
