@@ -44,7 +44,7 @@ enum Command {
     Sessions(SessionsArgs),
     /// Render a session's map from any pose (the server must run with mapping.enabled = true).
     Render(RenderArgs),
-    /// Write a generated scene to disk in TUM layout (with ground truth, masks, static views).
+    /// Write a generated scene to disk in TUM layout (ground truth, masks, static views); `--list` shows the presets.
     Synth(SynthArgs),
 }
 
@@ -254,16 +254,37 @@ struct RenderArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+    scout synth --list\n  \
+    scout synth --preset big_movers --frames 90 --out /tmp/big_movers\n  \
+    scout synth --preset blur_walk --width 640 --height 480 --seed 3 --out /tmp/blur_640\n\n\
+    Each frame is a pure function of the preset, size, seed and index: the same command writes the same bytes.\n\
+    Ground truth is exact (for blur_walk: the mid-exposure pose); masks/ marks every pixel showing a person.")]
 struct SynthArgs {
-    /// Scene preset.
+    /// Scene preset (`--list` prints them all, each with a line on what it exercises).
     #[arg(long, default_value = "dynamic_walk")]
     preset: String,
-    /// Number of frames (default: the preset's).
+    /// Number of frames (default: the preset's, 300 = 10 s at 30 Hz).
     #[arg(long)]
     frames: Option<usize>,
-    /// Output folder.
+    /// Image width in pixels (default 320). The intrinsics scale with it: fx = 262.5 * W / 320,
+    /// cx = W / 2 - 0.5 (written to calib.txt).
+    #[arg(long, value_name = "W")]
+    width: Option<u32>,
+    /// Image height in pixels (default 240): fy = 262.5 * H / 240, cy = H / 2 - 0.5. Keep W:H at
+    /// 4:3 for square pixels (fx = fy).
+    #[arg(long, value_name = "H")]
+    height: Option<u32>,
+    /// Seed of the sensor noise, depth dropouts, hand jitter and exposure curve (default 7); the
+    /// room, its textures and the people's paths are the same for every seed.
+    #[arg(long, value_name = "S")]
+    seed: Option<u64>,
+    /// Print every preset name with its one-line description, and exit.
     #[arg(long)]
-    out: PathBuf,
+    list: bool,
+    /// Output folder, created if missing (rgb/, depth/, masks/, static/, the lists, groundtruth.txt, calib.txt).
+    #[arg(long, required_unless_present = "list")]
+    out: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -564,10 +585,43 @@ async fn sessions(args: SessionsArgs) -> anyhow::Result<()> {
 }
 
 fn synth(args: SynthArgs) -> anyhow::Result<()> {
-    let source = scout_client::source::SynthSource::preset(&args.preset, args.frames)?;
-    let bar = frame_progress(source.len(), "rendering", false);
-    scout_slam::synth::write_tum(source.synthesizer(), &args.out, &mut |done, _| bar.set_position(done as u64))?;
+    use scout_slam::synth::{PRESETS, SynthConfig, Synthesizer, preset_description, write_tum};
+    if args.list {
+        let width = PRESETS.iter().map(|name| name.len()).max().unwrap_or(0);
+        for name in PRESETS {
+            println!("{name:width$}  {}", preset_description(name).unwrap_or(""));
+        }
+        return Ok(());
+    }
+    let Some(out) = args.out else { bail!("--out is required (or --list to see the presets)") };
+    let mut config = SynthConfig::preset(&args.preset).with_context(|| {
+        format!("unknown scene preset {:?}; known: {} (--list describes them)", args.preset, PRESETS.join(", "))
+    })?;
+    if let Some(frames) = args.frames {
+        config.frames = frames;
+    }
+    if let Some(width) = args.width {
+        config.width = width;
+    }
+    if let Some(height) = args.height {
+        config.height = height;
+    }
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    let synth = Synthesizer::new(config).context("cannot generate this scene")?;
+    let bar = frame_progress(synth.len(), "rendering", false);
+    write_tum(&synth, &out, &mut |done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
-    println!("wrote {} frames of `{}` to {}", source.len(), args.preset, args.out.display());
+    let config = synth.config();
+    println!(
+        "wrote {} frames of `{}` ({}x{}, seed {}) to {}",
+        synth.len(),
+        args.preset,
+        config.width,
+        config.height,
+        config.seed,
+        out.display()
+    );
     Ok(())
 }
