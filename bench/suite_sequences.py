@@ -90,11 +90,14 @@ def semireal_row(tag: str, first: int, frames: int, movers: int, scenario: str, 
 
 
 def default_rows() -> list[Row]:
-    """The full suite: 29 rows, estimated at under an hour on 2 cores with the default configurations."""
+    """The full suite: 29 rows, estimated at under an hour on 2 cores with the default configurations.
+
+    semi-walk2 runs all 300 frames: its second half (a walker covering a third of the view) is
+    where the trackers once followed the mover (BENCHMARKS.md, sessions 8 and 9)."""
     rows = [synth_row(p, 320, 240, 200) for p in DYNAMIC_PRESETS + NEW_PRESETS + STATIC_CONTROL]
-    rows += [synth_row(p, 640, 480, 150) for p in ["dynamic_walk", "dynamic_crowd"] + NEW_PRESETS]
+    rows += [synth_row(p, 640, 480, 120) for p in ["dynamic_walk", "dynamic_crowd"] + NEW_PRESETS]
     rows += [
-        semireal_row("walk2", 300, 150, 2, "walk", 640, 480),
+        semireal_row("walk2", 300, 300, 2, "walk", 640, 480),
         semireal_row("mix3", 600, 150, 3, "mix", 640, 480),
         semireal_row("mix3", 700, 200, 3, "mix", 320, 240),
         semireal_row("toward2", 400, 200, 2, "toward", 320, 240),

@@ -202,7 +202,11 @@ fn a_crashed_server_resumes_from_its_checkpoint_and_journal() {
         assert_eq!(stamps, gt.iter().map(|e| e.timestamp_s).collect::<Vec<_>>());
         let ate = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
         eprintln!("ATE after a crash: {:.4} m", ate.rmse_m);
-        assert!(ate.rmse_m < 0.02, "ATE {:.4} m after the crash", ate.rmse_m);
+        // 80×60 frames are coarser than the tracker's own 64×48 grid, upsampled to the processing
+        // size: 1.9 cm without the motion consensus, 2.5 cm with it (which took a semi-real
+        // 7-Scenes walk from 22.3 to 3.2 cm; BENCHMARKS.md, session 9). What this test checks is
+        // that the resumed trajectory is whole and tracked, not the tracker's accuracy.
+        assert!(ate.rmse_m < 0.03, "ATE {:.4} m after the crash", ate.rmse_m);
         server.shutdown().await.unwrap();
     });
 }

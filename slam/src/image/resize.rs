@@ -19,19 +19,24 @@ pub fn resize_f32(image: &ImageF32, width: u32, height: u32) -> ImageF32 {
     }
     let mut out = ImageF32::zeros(width, height);
     let (sw, sh) = (source.width as usize, source.height as usize);
-    for y in 0..height as usize {
+    // The horizontal taps are the same on every row: computed once.
+    let columns: Vec<(usize, usize, f32)> = (0..width as usize)
+        .map(|x| {
+            let sx = source_coordinate(x, source.width, width).clamp(0.0, (sw - 1) as f32);
+            let x0 = (sx.floor() as usize).min(sw.saturating_sub(2));
+            (x0, (x0 + 1).min(sw - 1), sx - x0 as f32)
+        })
+        .collect();
+    for (y, out_row) in out.data.chunks_exact_mut(width as usize).enumerate() {
         let sy = source_coordinate(y, source.height, height).clamp(0.0, (sh - 1) as f32);
         let y0 = (sy.floor() as usize).min(sh.saturating_sub(2));
         let y1 = (y0 + 1).min(sh - 1);
         let ay = sy - y0 as f32;
-        for x in 0..width as usize {
-            let sx = source_coordinate(x, source.width, width).clamp(0.0, (sw - 1) as f32);
-            let x0 = (sx.floor() as usize).min(sw.saturating_sub(2));
-            let x1 = (x0 + 1).min(sw - 1);
-            let ax = sx - x0 as f32;
-            let top = source.at(x0, y0) * (1.0 - ax) + source.at(x1, y0) * ax;
-            let bottom = source.at(x0, y1) * (1.0 - ax) + source.at(x1, y1) * ax;
-            out.data[y * width as usize + x] = top * (1.0 - ay) + bottom * ay;
+        let (row0, row1) = (&source.data[y0 * sw..(y0 + 1) * sw], &source.data[y1 * sw..(y1 + 1) * sw]);
+        for (o, &(x0, x1, ax)) in out_row.iter_mut().zip(&columns) {
+            let top = row0[x0] * (1.0 - ax) + row0[x1] * ax;
+            let bottom = row1[x0] * (1.0 - ax) + row1[x1] * ax;
+            *o = top * (1.0 - ay) + bottom * ay;
         }
     }
     out

@@ -19,6 +19,7 @@ use std::borrow::Cow;
 
 use nalgebra::Isometry3;
 
+use super::consensus::{ConsensusConfig, Correspondence, find_consensus};
 use super::consistency::{ConsistencyConfig, PriorView, consistency_mask};
 use super::dba::{self, BaConfig, BaProblem, DepthPrior};
 use super::flow::{ClassicalOperator, ClassicalOperatorConfig, FlowImage, UpdateOperator};
@@ -137,6 +138,11 @@ pub struct BundleConfig {
     /// weight 0, nearer ones Tukey's biweight. Movers that cover a large part of the view are
     /// consistent among themselves, which Huber only down-weights; `None` keeps Huber alone.
     pub tukey_sigmas: Option<f32>,
+    /// Motion-only tracking first finds the rigid motion that most of the measured flow agrees
+    /// on ([`super::consensus`]; RGB-D only: hypotheses need the current frame's depth), starts
+    /// its solve there and drops the correspondences that motion does not explain. `None`
+    /// trusts the constant-velocity prediction and the robust stages alone.
+    pub consensus: Option<ConsensusConfig>,
     /// Scale of flow confidences in the BA cost relative to the depth prior (DROID's BA kernel
     /// multiplies its confidences by 0.001, which is what makes μ = 0.05 a strong prior).
     pub flow_weight_scale: f32,
@@ -210,6 +216,7 @@ impl Default for BundleConfig {
             flow_weight_scale: 0.001,
             huber_px: 0.05,
             tukey_sigmas: Some(DEFAULT_TUKEY_SIGMAS),
+            consensus: Some(ConsensusConfig::default()),
             photometric_refinement: None,
             consistency: Some(ConsistencyConfig::default()),
             uncertainty: None,
@@ -453,8 +460,9 @@ impl BundleTracker {
         depth: Option<&DepthImage>,
     ) -> Result<(RgbImage, Option<DepthImage>), EngineError> {
         let depth = if self.monocular { None } else { depth };
-        let prepared = self.prep.prepare(color, depth)?;
-        Ok((self.prep.prepare_color(color)?, prepared.depth))
+        let prepared = self.prep.prepare(color, depth, true)?;
+        let color = prepared.color.ok_or_else(|| EngineError::Numerical("prepared frame without colour".into()))?;
+        Ok((color, prepared.depth))
     }
 
     /// `camera_from_world` of the window's keyframes (those bundle adjustment still moves), or
@@ -500,20 +508,29 @@ impl BundleTracker {
         depth: Option<&DepthImage>,
     ) -> Result<BundleResult, EngineError> {
         let depth = if self.monocular { None } else { depth };
-        let prepared = self.prep.prepare(color, depth)?;
+        let prepared = self.prep.prepare(color, depth, self.extractor.is_some())?;
         let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
         let dense = self.dense_pyramid(&prepared)?;
         if self.graph.is_empty() {
             if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                 refiner.set_keyframe(pyramid);
             }
-            return self.first_keyframe(timestamp_s, color, &prepared, image);
+            return self.first_keyframe(timestamp_s, &prepared, image);
         }
         let predicted = self.predict();
-        let current = self.current_frame_uncertainty(color)?;
+        let current = self.current_frame_uncertainty(&prepared)?;
         let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
+        let current_depth = match (&self.config.consensus, &prepared.depth) {
+            (Some(_), Some(depth)) => Some(grid_inverse_depth(
+                depth,
+                self.grid.width as usize,
+                self.grid.height as usize,
+                self.config.max_depth_m,
+            )),
+            _ => None,
+        };
         let (camera_from_world, inlier_ratio, motion_iterations, occluded) =
-            self.track_motion(&image, predicted, target_confidence)?;
+            self.track_motion(&image, predicted, target_confidence, current_depth.as_deref())?;
         let (camera_from_world, camera_from_reference) = self.refine(dense.as_ref(), camera_from_world);
         if occluded {
             self.coasted_run += 1;
@@ -553,7 +570,7 @@ impl BundleTracker {
         if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
             let features = current.map(|c| (c.features, c.patch_features));
             let CandidateOutcome { kept, camera_from_world: refined, iterations: local_iterations, u_track: map } =
-                self.add_keyframe(timestamp_s, color, &prepared, image, camera_from_world, forced, features)?;
+                self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced, features)?;
             iterations += local_iterations;
             pose = refined;
             u_track = map;
@@ -619,11 +636,10 @@ impl BundleTracker {
     fn first_keyframe(
         &mut self,
         timestamp_s: f64,
-        color: &RgbImage,
         prepared: &PreparedFrame,
         image: FlowImage,
     ) -> Result<BundleResult, EngineError> {
-        let (features, patch_features) = self.extract_features(color)?;
+        let (features, patch_features) = self.extract_features(prepared)?;
         let (inverse_depth, depth_prior) = self.initial_depth(prepared, None, &Isometry3::identity());
         self.graph.keyframes.push(KeyframeNode {
             frame_index: self.frames.len(),
@@ -660,12 +676,14 @@ impl BundleTracker {
 
     /// A keyframe's features, at the grid and at the extractor's resolution, when an extractor
     /// is set.
-    fn extract_features(&mut self, color: &RgbImage) -> Result<(Option<FeatureMap>, Option<FeatureMap>), EngineError> {
-        let Some(extractor) = &mut self.extractor else {
+    fn extract_features(
+        &mut self,
+        prepared: &PreparedFrame,
+    ) -> Result<(Option<FeatureMap>, Option<FeatureMap>), EngineError> {
+        let (Some(extractor), Some(color)) = (&mut self.extractor, &prepared.color) else {
             return Ok((None, None));
         };
-        let prepared = self.prep.prepare_color(color)?;
-        let patch = extractor.extract(&prepared)?;
+        let patch = extractor.extract(color)?;
         let grid = patch.resized(self.grid.width as usize, self.grid.height as usize);
         Ok((Some(grid), Some(patch)))
     }
@@ -674,12 +692,12 @@ impl BundleTracker {
     /// ([`TrackUncertaintyConfig::target_confidence`]) or occlusions are detected
     /// ([`TrackUncertaintyConfig::occluded_below`]); the features are kept for the keyframe
     /// the frame may become. A confidence that fails to compute leaves the frame unweighted.
-    fn current_frame_uncertainty(&mut self, color: &RgbImage) -> Result<Option<CurrentFrame>, EngineError> {
+    fn current_frame_uncertainty(&mut self, prepared: &PreparedFrame) -> Result<Option<CurrentFrame>, EngineError> {
         match &self.uncertainty {
             Some(u) if u.config().target_confidence || u.config().occluded_below.is_some() => {}
             _ => return Ok(None),
         }
-        let (features, patch_features) = self.extract_features(color)?;
+        let (features, patch_features) = self.extract_features(prepared)?;
         let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
         let confidence = match (external, &self.uncertainty, &patch_features) {
             (Some(external), _, _) => Some(external),
@@ -776,6 +794,7 @@ impl BundleTracker {
         image: &FlowImage,
         predicted: Isometry3<f64>,
         current_confidence: Option<&[f32]>,
+        current_inverse_depth: Option<&[f32]>,
     ) -> Result<(Isometry3<f64>, f64, u32, bool), EngineError> {
         let newest = self.graph.len();
         let first = newest.saturating_sub(self.config.motion_sources).max(self.graph.window_start);
@@ -832,6 +851,18 @@ impl BundleTracker {
                     return Ok((pose, 0.0, iterations, true));
                 }
                 // Occluded for longer than coasting may last: measure what is visible.
+            }
+            if let (Some(config), Some(current_depth)) = (&self.config.consensus, current_inverse_depth) {
+                let correspondences = correspondences(&self.grid, &edges, &poses, &depths, current_depth);
+                let candidates = [pose, self.last_poses[1].unwrap_or(pose)];
+                let seed = self.frames.len() as u64 ^ (iterations as u64) << 32;
+                if let Some(found) = find_consensus(&self.grid, &correspondences, &candidates, config, seed) {
+                    pose = found.camera_from_world;
+                    let cutoff = (CONSENSUS_MASK_FACTOR * config.threshold_px) as f32;
+                    for edge in &mut edges {
+                        keep_explained(&self.grid, edge, &poses[edge.source], &depths[edge.source], &pose, cutoff);
+                    }
+                }
             }
             poses.push(pose);
             depths.push(vec![1.0; self.grid.width as usize * self.grid.height as usize]);
@@ -895,7 +926,6 @@ impl BundleTracker {
     fn add_keyframe(
         &mut self,
         timestamp_s: f64,
-        color: &RgbImage,
         prepared: &PreparedFrame,
         image: FlowImage,
         camera_from_world: Isometry3<f64>,
@@ -905,7 +935,7 @@ impl BundleTracker {
         let previous = self.graph.len() - 1;
         let (features, patch_features) = match features {
             Some(features) => features,
-            None => self.extract_features(color)?,
+            None => self.extract_features(prepared)?,
         };
         let (inverse_depth, depth_prior) =
             self.initial_depth(prepared, self.graph.keyframes.last(), &camera_from_world);
@@ -1480,6 +1510,64 @@ fn reweight_edges(
         }
     }
     reweighted
+}
+
+/// Motion-only tracking keeps a correspondence by Tukey's biweight of its distance to where the
+/// consensus motion puts it, cut off at this multiple of the consensus threshold.
+const CONSENSUS_MASK_FACTOR: f64 = 2.0;
+
+/// Scales an edge's weights by Tukey's biweight of each pixel's distance to where the motion
+/// `target_from_world` puts it (cut off at [`CONSENSUS_MASK_FACTOR`] × the consensus
+/// threshold): what that motion does not explain stops counting.
+fn keep_explained(
+    grid: &PinholeCamera,
+    edge: &mut dba::BaEdge,
+    source_from_world: &Isometry3<f64>,
+    source_inverse_depth: &[f32],
+    target_from_world: &Isometry3<f64>,
+    cutoff: f32,
+) {
+    let predicted = dba::reproject(grid, source_from_world, target_from_world, source_inverse_depth);
+    for ((w, t), p) in edge.weight.iter_mut().zip(&edge.target_px).zip(&predicted) {
+        let r = (t[0] - p[0]).hypot(t[1] - p[1]) / cutoff;
+        let keep = if r.is_finite() && r < 1.0 { (1.0 - r * r).powi(2) } else { 0.0 };
+        *w = [w[0] * keep, w[1] * keep];
+    }
+}
+
+/// The consensus search's correspondences of a motion-only problem: every weighted pixel of
+/// every source keyframe (`poses[i]`, `depths[i]` of edge source `i`), its point in the world,
+/// where its flow lands, and the current frame's point there where its depth is measured
+/// (`current_inverse_depth` at grid resolution, nearest cell).
+fn correspondences(
+    grid: &PinholeCamera,
+    edges: &[dba::BaEdge],
+    poses: &[Isometry3<f64>],
+    depths: &[Vec<f32>],
+    current_inverse_depth: &[f32],
+) -> Vec<Correspondence> {
+    let (width, height) = (grid.width as usize, grid.height as usize);
+    let mut out = Vec::new();
+    for edge in edges {
+        let world_from_source = poses[edge.source].inverse();
+        let depth = &depths[edge.source];
+        for (index, (t, w)) in edge.target_px.iter().zip(&edge.weight).enumerate() {
+            let weight = f64::from(w[0].max(0.0) * w[1].max(0.0)).sqrt();
+            let d = depth[index];
+            if !(weight > 0.0 && d > 0.0 && t[0].is_finite() && t[1].is_finite()) {
+                continue;
+            }
+            let source = grid.unproject((index % width) as f64, (index / width) as f64, 1.0 / f64::from(d));
+            let target_px = [f64::from(t[0]), f64::from(t[1])];
+            let (x, y) = (target_px[0].round(), target_px[1].round());
+            let target_camera = (x >= 0.0 && y >= 0.0 && (x as usize) < width && (y as usize) < height)
+                .then(|| current_inverse_depth[y as usize * width + x as usize])
+                .filter(|&d| d > 0.0)
+                .map(|d| grid.unproject(target_px[0], target_px[1], 1.0 / f64::from(d)));
+            out.push(Correspondence { world: world_from_source * source, target_px, target_camera, weight });
+        }
+    }
+    out
 }
 
 /// The least robust standard deviation of flow residuals, grid pixels: below it the patch

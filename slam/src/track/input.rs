@@ -43,6 +43,8 @@ pub struct PreparedFrame {
     pub gray: ImageF32,
     /// Depth in metres (0 = missing), when the input had depth.
     pub depth: Option<DepthImage>,
+    /// Colour at the processing size, when asked for (feature extractors, the mapper).
+    pub color: Option<RgbImage>,
 }
 
 impl Preprocessor {
@@ -93,24 +95,14 @@ impl Preprocessor {
         self.input
     }
 
-    /// The colour image at the processing size (undistorted, resized, cropped like
-    /// [`Self::prepare`]'s intensity), for feature extractors.
-    pub fn prepare_color(&self, color: &RgbImage) -> Result<RgbImage, EngineError> {
-        let rectified;
-        let color = match &self.undistorter {
-            Some(u) => {
-                rectified = u.undistort_rgb(color)?;
-                &rectified
-            }
-            None => color,
-        };
-        let (resized_w, resized_h) =
-            (self.config.width + 2 * self.config.crop_px, self.config.height + 2 * self.config.crop_px);
-        Ok(resize_crop_rgb(color, resized_w, resized_h, self.config.crop_px))
-    }
-
-    /// Undistorts, resizes and crops one frame.
-    pub fn prepare(&self, color: &RgbImage, depth: Option<&DepthImage>) -> Result<PreparedFrame, EngineError> {
+    /// Undistorts, resizes and crops one frame, undistorting each image once; `with_color` also
+    /// keeps the colour at the processing size.
+    pub fn prepare(
+        &self,
+        color: &RgbImage,
+        depth: Option<&DepthImage>,
+        with_color: bool,
+    ) -> Result<PreparedFrame, EngineError> {
         let rectified_color;
         let color = match &self.undistorter {
             Some(u) => {
@@ -123,6 +115,7 @@ impl Preprocessor {
         let resized_h = self.config.height + 2 * self.config.crop_px;
         let gray = resize_f32(&color.to_gray(), resized_w, resized_h);
         let gray = self.crop(gray);
+        let processed_color = with_color.then(|| resize_crop_rgb(color, resized_w, resized_h, self.config.crop_px));
         let depth = match depth {
             Some(depth) => {
                 let rectified = match &self.undistorter {
@@ -133,7 +126,7 @@ impl Preprocessor {
             }
             None => None,
         };
-        Ok(PreparedFrame { gray, depth })
+        Ok(PreparedFrame { gray, depth, color: processed_color })
     }
 
     fn crop(&self, image: ImageF32) -> ImageF32 {
@@ -173,7 +166,8 @@ mod tests {
         let prep = Preprocessor::new(&camera, InputConfig::default()).unwrap();
         let color = RgbImage { width: 640, height: 480, data: vec![128; 640 * 480 * 3] };
         let depth = DepthImage { width: 640, height: 480, data: vec![1.5; 640 * 480] };
-        let frame = prep.prepare(&color, Some(&depth)).unwrap();
+        let frame = prep.prepare(&color, Some(&depth), true).unwrap();
+        assert_eq!(frame.color.as_ref().map(|c| (c.width, c.height)), Some((512, 384)));
         assert_eq!((frame.gray.width, frame.gray.height), (512, 384));
         assert!(frame.depth.unwrap().data.iter().all(|d| *d == 1.5));
         assert!(Preprocessor::new(&camera, InputConfig { height: 100, width: 512, crop_px: 0 }).is_err());

@@ -8,6 +8,7 @@
 //!   baseline).
 
 pub mod bundle;
+pub mod consensus;
 pub mod consistency;
 pub mod dba;
 pub mod flow;

@@ -179,14 +179,16 @@ impl TrackUncertainty {
     /// step on a fresh MUNet snapshot.
     pub fn train(&mut self, inputs: &TuaInputs<'_>) -> Result<TrainReport, EngineError> {
         let mut bootstrap_loss = None;
+        // MFC depends on the window's poses, depths and features, not on the networks: measured
+        // once for the gate, the bootstrap steps and the adapter's step.
+        let edges = self.adapter.edge_errors(inputs)?;
         if let Some(limit) = self.config.max_inconsistent
-            && inconsistent_fraction(&self.adapter.edge_errors(inputs)?) > f64::from(limit)
+            && inconsistent_fraction(&edges) > f64::from(limit)
         {
             let tua = TuaReport { loss: 0.0, sources: 0, valid_cells: 0, steps: self.adapter.steps() };
             return Ok(TrainReport { tua, bootstrap_loss: None, skipped: true });
         }
         if let Some(optimizer) = &mut self.bootstrap {
-            let edges = self.adapter.edge_errors(inputs)?;
             // Counted in optimiser steps, which checkpoints keep, so a resumed session goes on
             // where it was.
             let warming = optimizer.steps() < u64::from(self.config.warmup_calls) * u64::from(self.config.warmup_steps);
@@ -204,7 +206,7 @@ impl TrackUncertainty {
                 self.munet.set_parameters(&params)?;
             }
         }
-        let tua = self.adapter.train_step(&self.munet, inputs)?;
+        let tua = self.adapter.train_step_on(&self.munet, inputs, &edges)?;
         Ok(TrainReport { tua, bootstrap_loss, skipped: false })
     }
 

@@ -210,6 +210,16 @@ impl TrackingAdapter {
     /// with respect to the LoRA parameters (in [`Lora::parameters`] order).
     pub fn loss_and_gradient(&self, inputs: &TuaInputs<'_>) -> Result<(TuaReport, Vec<f32>), EngineError> {
         let edges = self.edge_errors(inputs)?;
+        self.loss_and_gradient_on(inputs, &edges)
+    }
+
+    /// [`Self::loss_and_gradient`] with the window's MFC already measured
+    /// ([`Self::edge_errors`] of the same inputs): MFC does not depend on the networks.
+    pub fn loss_and_gradient_on(
+        &self,
+        inputs: &TuaInputs<'_>,
+        edges: &[MfcEdge],
+    ) -> Result<(TuaReport, Vec<f32>), EngineError> {
         let mut sources: Vec<usize> = edges.iter().map(|e| e.source).collect();
         sources.sort_unstable();
         sources.dedup();
@@ -248,8 +258,19 @@ impl TrackingAdapter {
     /// the step. Without any valid (edge, cell) pair nothing is updated (the base is still
     /// refreshed).
     pub fn train_step(&mut self, munet: &Mlp, inputs: &TuaInputs<'_>) -> Result<TuaReport, EngineError> {
+        let edges = self.edge_errors(inputs)?;
+        self.train_step_on(munet, inputs, &edges)
+    }
+
+    /// [`Self::train_step`] with the window's MFC already measured ([`Self::edge_errors`]).
+    pub fn train_step_on(
+        &mut self,
+        munet: &Mlp,
+        inputs: &TuaInputs<'_>,
+        edges: &[MfcEdge],
+    ) -> Result<TuaReport, EngineError> {
         self.set_base(munet)?;
-        let (mut report, gradient) = self.loss_and_gradient(inputs)?;
+        let (mut report, gradient) = self.loss_and_gradient_on(inputs, edges)?;
         if report.valid_cells > 0 {
             let mut params = self.lora.parameters();
             self.optimizer.step(&mut params, &gradient)?;
