@@ -40,9 +40,11 @@ pub struct TrackUncertaintyConfig {
     pub tua: TuaConfig,
     /// MUNet's own optimiser while no mapper provides MUNet; `None` keeps the initial MUNet.
     pub bootstrap: Option<AdamWConfig>,
-    /// Bootstrap steps per BA call. 12: with forced keyframe candidates removed when redundant
-    /// the networks see fewer keyframes, and 2 steps left MUNet undertrained (dynamic_walk 11.3
-    /// → 7.6 mm, IoU 0.44 → 0.51; BENCHMARKS.md, session 6). Each step costs about 2 ms per source.
+    /// Bootstrap steps per BA call. 6: 2 steps left MUNet undertrained (dynamic_walk 11.3 →
+    /// 7.6 mm at 12, IoU 0.44 → 0.51; BENCHMARKS.md, session 6); with the motion consensus, 6
+    /// track as well as 12 (dynamic_walk / crowd / static_cam 4.3 / 1.2 / 7.4 mm against 4.1 /
+    /// 1.2 / 7.2, semi-real walk2 and mix3 3.3 / 3.8 cm against 3.2 / 3.9) for a quarter less
+    /// CPU per frame (session 9). Each step costs about 2 ms per source.
     pub bootstrap_steps: u32,
     /// Bootstrap steps per BA call during the first [`Self::warmup_calls`] calls: a fresh
     /// MUNet knows nothing, and the first windows are where a static camera watching people
@@ -106,7 +108,7 @@ impl Default for TrackUncertaintyConfig {
             confidence: ConfidenceConfig { rule: ConfidenceRule::Code, ..ConfidenceConfig::default() },
             tua: TuaConfig::default(),
             bootstrap: Some(AdamWConfig { learning_rate: 1e-2, weight_decay: 1e-4, ..AdamWConfig::default() }),
-            bootstrap_steps: 12,
+            bootstrap_steps: 6,
             warmup_steps: 2,
             warmup_calls: 0,
             train_sources: 4,
