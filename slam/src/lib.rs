@@ -20,6 +20,7 @@ pub mod io;
 pub mod map;
 pub mod memory;
 pub mod onnx;
+pub mod parallel;
 pub mod pipeline;
 pub mod synth;
 pub mod track;

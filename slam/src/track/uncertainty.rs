@@ -291,9 +291,9 @@ fn munet_nll_gradient(
     let mut sources: Vec<usize> = edges.iter().map(|e| e.source).collect();
     sources.sort_unstable();
     sources.dedup();
-    let mut gradient = vec![0.0f32; munet.parameter_count()];
-    let (mut loss, mut valid) = (0.0, 0);
-    for source in sources {
+    // One source's gradient does not depend on another's: computed in parallel, summed in
+    // source order (the same numbers as one thread).
+    let per_source = crate::parallel::map_ordered(&sources, |&source| -> Result<_, EngineError> {
         let features = inputs.patch_features[source];
         let resample = Resample::new(features.width, features.height, gw, gh)?;
         let forward = munet.forward_cached(&features.data)?;
@@ -301,12 +301,18 @@ fn munet_nll_gradient(
         let of_source: Vec<&MfcEdge> = edges.iter().filter(|e| e.source == source).collect();
         let nll = source_nll(&of_source, &u_grid)?;
         if nll.valid == 0 {
-            continue;
+            return Ok(None);
         }
-        loss += nll.value;
-        valid += nll.valid;
         let grad_patch = resample.adjoint(&nll.grad_u)?;
         let grad = munet.backward(&forward, &grad_patch)?.flatten();
+        Ok(Some((nll.value, nll.valid, grad)))
+    });
+    let mut gradient = vec![0.0f32; munet.parameter_count()];
+    let (mut loss, mut valid) = (0.0, 0);
+    for part in per_source {
+        let Some((value, cells, grad)) = part? else { continue };
+        loss += value;
+        valid += cells;
         gradient.iter_mut().zip(&grad).for_each(|(g, d)| *g += d);
     }
     Ok((loss, valid, gradient))

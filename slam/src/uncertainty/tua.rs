@@ -199,11 +199,12 @@ impl TrackingAdapter {
             camera_from_world: &inputs.camera_from_world[k],
             inverse_depth: &inputs.inverse_depth[k],
         };
-        inputs
-            .edges
-            .iter()
-            .map(|&(i, j)| edge_mfc(inputs.grid_camera, (i, j), &frame(i), &frame(j), &self.config.mfc))
-            .collect()
+        // One edge's MFC does not depend on another's.
+        crate::parallel::map_ordered(inputs.edges, |&(i, j)| {
+            edge_mfc(inputs.grid_camera, (i, j), &frame(i), &frame(j), &self.config.mfc)
+        })
+        .into_iter()
+        .collect()
     }
 
     /// The loss `Σ_i L_i` of the window under the current adapter and base, and its gradient
@@ -224,31 +225,32 @@ impl TrackingAdapter {
         sources.sort_unstable();
         sources.dedup();
         let (gw, gh) = (inputs.grid_camera.width as usize, inputs.grid_camera.height as usize);
-        let mut loss = 0.0f64;
-        let mut valid_cells = 0usize;
-        let mut gradient = vec![0.0f32; self.lora.parameter_count()];
-        let mut resample: Option<Resample> = None;
-        for &source in &sources {
+        // Sources are independent: their gradients are computed in parallel and summed in
+        // source order, the same numbers as one thread.
+        let per_source = crate::parallel::map_ordered(&sources, |&source| -> Result<_, EngineError> {
             let features = inputs.patch_features[source];
             self.check_features(features, "patch features")?;
-            let reuse =
-                resample.as_ref().is_some_and(|r| r.src_width == features.width && r.src_height == features.height);
-            if !reuse {
-                resample = Some(Resample::new(features.width, features.height, gw, gh)?);
-            }
-            let Some(resample) = resample.as_ref() else { continue };
+            let resample = Resample::new(features.width, features.height, gw, gh)?;
             let forward = self.lora.forward_cached(&self.base, &features.data)?;
             let u_grid = resample.apply(forward.u())?;
             let of_source: Vec<&MfcEdge> = edges.iter().filter(|e| e.source == source).collect();
             let nll = source_nll(&of_source, &u_grid)?;
-            loss += nll.value;
-            valid_cells += nll.valid;
             if nll.valid == 0 {
-                continue;
+                return Ok((nll.value, 0, None));
             }
             let grad_patch = resample.adjoint(&nll.grad_u)?;
-            let grad = self.lora.backward(&forward, &grad_patch)?;
-            gradient.iter_mut().zip(&grad).for_each(|(g, d)| *g += d);
+            Ok((nll.value, nll.valid, Some(self.lora.backward(&forward, &grad_patch)?)))
+        });
+        let mut loss = 0.0f64;
+        let mut valid_cells = 0usize;
+        let mut gradient = vec![0.0f32; self.lora.parameter_count()];
+        for part in per_source {
+            let (value, cells, grad) = part?;
+            loss += value;
+            valid_cells += cells;
+            if let Some(grad) = grad {
+                gradient.iter_mut().zip(&grad).for_each(|(g, d)| *g += d);
+            }
         }
         let report = TuaReport { loss, sources: sources.len(), valid_cells, steps: self.steps() };
         Ok((report, gradient))

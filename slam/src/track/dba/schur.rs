@@ -59,20 +59,24 @@ pub(crate) struct Workspace {
     pose_vars: usize,
     /// Edge indices grouped by source keyframe.
     edges_by_source: Vec<Vec<usize>>,
+    /// Each edge's slot: its position when the edges are grouped by source, so every per-edge
+    /// buffer below holds one source keyframe's edges contiguously (and its linearisation can
+    /// run on its own thread).
+    slot: Vec<usize>,
     /// Per source keyframe, where its `n²` pair blocks start in `pairs`.
     pair_offset: Vec<usize>,
     geometry: Vec<EdgeGeometry>,
-    /// Per edge `H = Σ J_jᵀ W J_j` (upper triangle).
+    /// Per edge slot `H = Σ J_jᵀ W J_j` (upper triangle).
     hessian: Vec<Block>,
-    /// Per edge `g = Σ J_jᵀ W r`.
+    /// Per edge slot `g = Σ J_jᵀ W r`.
     gradient: Vec<[f64; 6]>,
-    /// Per edge `Σ_p u(p) g_d(p) / C(p)`, the edge's share of `E C⁻¹ g_d`.
+    /// Per edge slot `Σ_p u(p) g_d(p) / C(p)`, the edge's share of `E C⁻¹ g_d`.
     reduced_gradient: Vec<[f64; 6]>,
     /// Per edge pair of a common source, `M_ab` (upper triangle for `a = b`).
     pairs: Vec<Block>,
-    /// Per edge and source pixel (`edge * pixels + pixel`), the coupling `u = J_jᵀ W ∂Π/∂d`.
+    /// Per edge slot and source pixel (`slot * pixels + pixel`), the coupling `u = J_jᵀ W ∂Π/∂d`.
     coupling: Vec<[f64; 6]>,
-    /// Per edge and source pixel, whether the pixel has a residual in the edge.
+    /// Per edge slot and source pixel, whether the pixel has a residual in the edge.
     coupled: Vec<bool>,
     /// Per keyframe pixel (`keyframe * pixels + pixel`), the damped depth diagonal `C`.
     depth_hessian: Vec<f64>,
@@ -98,6 +102,10 @@ impl Workspace {
         for (e, edge) in edges.iter().enumerate() {
             edges_by_source[edge.source].push(e);
         }
+        let mut slot = vec![0; edges.len()];
+        for (position, &e) in edges_by_source.iter().flatten().enumerate() {
+            slot[e] = position;
+        }
         let mut pair_offset = Vec::with_capacity(keyframes);
         let mut pair_count = 0;
         for list in &edges_by_source {
@@ -112,6 +120,7 @@ impl Workspace {
             pose_var,
             pose_vars,
             edges_by_source,
+            slot,
             pair_offset,
             geometry: Vec::with_capacity(edges.len()),
             hessian: vec![[[0.0; 6]; 6]; edges.len()],
@@ -135,14 +144,16 @@ impl Workspace {
     ///
     /// Per source keyframe, first each of its edges in turn over all pixels (so the edge's 6×6
     /// block and gradient stay in registers; the couplings `u` and the per-pixel `C`, `g_d` are
-    /// streamed to memory), then each pixel once over its edges for the Schur terms.
+    /// streamed to memory), then each pixel once over its edges for the Schur terms. Source
+    /// keyframes write disjoint parts of the buffers, so they are linearised in parallel; the
+    /// blocks do not depend on the order, and the cost is summed per source, then over sources
+    /// in order, so every thread count gives the same numbers.
     pub(crate) fn linearize(&mut self, estimate: &Estimate<'_>) -> Evaluation {
         let Self {
             pixels,
             with_depths,
             depth_damping,
             edges_by_source,
-            pair_offset,
             geometry,
             hessian,
             gradient,
@@ -154,70 +165,33 @@ impl Workspace {
             depth_gradient,
             ..
         } = self;
-        let pixels = *pixels;
-        let with_depths = *with_depths;
+        let (pixels, with_depths, depth_damping) = (*pixels, *with_depths, *depth_damping);
         let edges = estimate.edges;
         let poses = estimate.camera_from_world;
         geometry.clear();
         geometry.extend(edges.iter().map(|e| EdgeGeometry::new(&poses[e.source], &poses[e.target])));
         reduced_gradient.fill([0.0; 6]);
         pairs.fill([[0.0; 6]; 6]);
-        let mut evaluation = Evaluation { cost: 0.0, valid: 0 };
-        for (source, list) in edges_by_source.iter().enumerate() {
-            let depth = &estimate.inverse_depth[source];
-            let prior = estimate.depth_prior.get(source).and_then(Option::as_ref);
-            let keyframe = source * pixels..(source + 1) * pixels;
-            if with_depths {
-                let c = &mut depth_hessian[keyframe.clone()];
-                let gd = &mut depth_gradient[keyframe.clone()];
-                c.fill(*depth_damping);
-                gd.fill(0.0);
-                if let Some(prior) = prior {
-                    for p in 0..pixels {
-                        if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
-                            evaluation.cost += w * r * r;
-                            c[p] += w;
-                            gd[p] -= w * r;
-                        }
-                    }
-                }
-            } else if let Some(prior) = prior {
-                // The prior does not move anything in motion-only mode, but it is part of the cost.
-                for p in 0..pixels {
-                    if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
-                        evaluation.cost += w * r * r;
-                    }
-                }
-            }
-            for &e in list {
-                let range = e * pixels..(e + 1) * pixels;
-                let depth_terms = with_depths.then(|| DepthTerms {
-                    coupling: &mut coupling[range.clone()],
-                    coupled: &mut coupled[range.clone()],
-                    hessian: &mut depth_hessian[keyframe.clone()],
-                    gradient: &mut depth_gradient[keyframe.clone()],
-                });
-                let (h, g, edge_evaluation) = accumulate_edge(estimate, &edges[e], &geometry[e], depth, depth_terms);
-                hessian[e] = h;
-                gradient[e] = g;
-                evaluation.cost += edge_evaluation.cost;
-                evaluation.valid += edge_evaluation.valid;
-            }
-            if with_depths && !list.is_empty() {
-                let pair_base = pair_offset[source];
-                schur_terms(
-                    list,
-                    pixels,
-                    coupling,
-                    coupled,
-                    &depth_hessian[keyframe.clone()],
-                    &depth_gradient[keyframe],
-                    reduced_gradient,
-                    &mut pairs[pair_base..pair_base + list.len() * list.len()],
-                );
-            }
-        }
-        evaluation
+        let depth_pixels = if with_depths { pixels } else { 0 };
+        let mut rest =
+            Buffers { hessian, gradient, reduced_gradient, coupling, coupled, pairs, depth_hessian, depth_gradient };
+        let mut sources: Vec<SourceLinearization<'_>> = edges_by_source
+            .iter()
+            .enumerate()
+            .map(|(source, list)| SourceLinearization {
+                source,
+                list,
+                buffers: rest.split_source(list.len(), depth_pixels),
+            })
+            .collect();
+        let geometry: &[EdgeGeometry] = geometry;
+        let evaluations = crate::parallel::map_ordered_mut(&mut sources, |task| {
+            task.linearize(estimate, geometry, pixels, with_depths, depth_damping)
+        });
+        evaluations.into_iter().fold(Evaluation { cost: 0.0, valid: 0 }, |total, part| Evaluation {
+            cost: total.cost + part.cost,
+            valid: total.valid + part.valid,
+        })
     }
 
     /// The (undamped) reduced pose system `S δξ = y` of the last [`Self::linearize`]; without
@@ -227,8 +201,8 @@ impl Workspace {
         let mut s = DMatrix::zeros(n, n);
         let mut y = DVector::zeros(n);
         for (e, edge) in edges.iter().enumerate() {
-            let h = symmetric(&self.hessian[e]);
-            let g = Vector6::from(self.gradient[e]);
+            let h = symmetric(&self.hessian[self.slot[e]]);
+            let g = Vector6::from(self.gradient[self.slot[e]]);
             let a = &self.geometry[e].adjoint;
             let vi = self.pose_var[edge.source];
             let vj = self.pose_var[edge.target];
@@ -256,7 +230,7 @@ impl Workspace {
             for (a, &ea) in list.iter().enumerate() {
                 let va = self.pose_var[edges[ea].target];
                 let adj_a = &self.geometry[ea].adjoint;
-                let v = Vector6::from(self.reduced_gradient[ea]);
+                let v = Vector6::from(self.reduced_gradient[self.slot[ea]]);
                 if let Some(va) = va {
                     add_segment(&mut y, va, &-v);
                 }
@@ -313,16 +287,118 @@ impl Workspace {
                 let index = source * pixels + p;
                 let mut acc = self.depth_gradient[index];
                 for &e in list {
-                    if !self.coupled[e * pixels + p] {
+                    let slot = self.slot[e] * pixels + p;
+                    if !self.coupled[slot] {
                         continue;
                     }
-                    let u = &self.coupling[e * pixels + p];
+                    let u = &self.coupling[slot];
                     let r = &relative[e];
                     acc -= u[0] * r[0] + u[1] * r[1] + u[2] * r[2] + u[3] * r[3] + u[4] * r[4] + u[5] * r[5];
                 }
                 self.depth_step[index] = acc / self.depth_hessian[index];
             }
         }
+    }
+}
+
+/// Parts of the [`Workspace`] buffers: those of one source keyframe, or those not yet handed
+/// to one.
+struct Buffers<'a> {
+    hessian: &'a mut [Block],
+    gradient: &'a mut [[f64; 6]],
+    reduced_gradient: &'a mut [[f64; 6]],
+    coupling: &'a mut [[f64; 6]],
+    coupled: &'a mut [bool],
+    pairs: &'a mut [Block],
+    depth_hessian: &'a mut [f64],
+    depth_gradient: &'a mut [f64],
+}
+
+impl<'a> Buffers<'a> {
+    /// Splits off the buffers of the next source keyframe, which has `edges` edges;
+    /// `depth_pixels` is the grid size with depths and 0 without.
+    fn split_source(&mut self, edges: usize, depth_pixels: usize) -> Buffers<'a> {
+        let pairs = if depth_pixels > 0 { edges * edges } else { 0 };
+        Buffers {
+            hessian: take(&mut self.hessian, edges),
+            gradient: take(&mut self.gradient, edges),
+            reduced_gradient: take(&mut self.reduced_gradient, edges),
+            coupling: take(&mut self.coupling, edges * depth_pixels),
+            coupled: take(&mut self.coupled, edges * depth_pixels),
+            pairs: take(&mut self.pairs, pairs),
+            depth_hessian: take(&mut self.depth_hessian, depth_pixels),
+            depth_gradient: take(&mut self.depth_gradient, depth_pixels),
+        }
+    }
+}
+
+/// Splits the first `n` entries off `rest`.
+fn take<'a, T>(rest: &mut &'a mut [T], n: usize) -> &'a mut [T] {
+    let (head, tail) = std::mem::take(rest).split_at_mut(n);
+    *rest = tail;
+    head
+}
+
+/// One source keyframe's share of the linearisation: its edges (in slot order) and the parts of
+/// the buffers they write.
+struct SourceLinearization<'a> {
+    source: usize,
+    list: &'a [usize],
+    buffers: Buffers<'a>,
+}
+
+impl SourceLinearization<'_> {
+    /// The source's prior terms, its edges and (with depths) its Schur terms; its cost.
+    fn linearize(
+        &mut self,
+        estimate: &Estimate<'_>,
+        geometry: &[EdgeGeometry],
+        pixels: usize,
+        with_depths: bool,
+        depth_damping: f64,
+    ) -> Evaluation {
+        let source = self.source;
+        let depth = &estimate.inverse_depth[source];
+        let prior = estimate.depth_prior.get(source).and_then(Option::as_ref);
+        let mut evaluation = Evaluation { cost: 0.0, valid: 0 };
+        if with_depths {
+            self.buffers.depth_hessian.fill(depth_damping);
+            self.buffers.depth_gradient.fill(0.0);
+            if let Some(prior) = prior {
+                for p in 0..pixels {
+                    if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
+                        evaluation.cost += w * r * r;
+                        self.buffers.depth_hessian[p] += w;
+                        self.buffers.depth_gradient[p] -= w * r;
+                    }
+                }
+            }
+        } else if let Some(prior) = prior {
+            // The prior does not move anything in motion-only mode, but it is part of the cost.
+            for p in 0..pixels {
+                if let Some((w, r)) = prior_residual(prior, estimate.prior_weight, p, f64::from(depth[p])) {
+                    evaluation.cost += w * r * r;
+                }
+            }
+        }
+        for (a, &e) in self.list.iter().enumerate() {
+            let depth_terms = with_depths.then(|| DepthTerms {
+                coupling: &mut self.buffers.coupling[a * pixels..(a + 1) * pixels],
+                coupled: &mut self.buffers.coupled[a * pixels..(a + 1) * pixels],
+                hessian: &mut *self.buffers.depth_hessian,
+                gradient: &mut *self.buffers.depth_gradient,
+            });
+            let (h, g, edge_evaluation) =
+                accumulate_edge(estimate, &estimate.edges[e], &geometry[e], depth, depth_terms);
+            self.buffers.hessian[a] = h;
+            self.buffers.gradient[a] = g;
+            evaluation.cost += edge_evaluation.cost;
+            evaluation.valid += edge_evaluation.valid;
+        }
+        if with_depths && !self.list.is_empty() {
+            schur_terms(self.list.len(), pixels, &mut self.buffers);
+        }
+        evaluation
     }
 }
 
@@ -400,31 +476,22 @@ fn accumulate_edge(
     (h, g, evaluation)
 }
 
-/// The Schur terms of one source keyframe's pixels: `M_ab += u_a u_bᵀ / C` for its edge pairs
-/// `a ≤ b` and each edge's `Σ u g_d / C`.
+/// The Schur terms of one source keyframe's pixels: `M_ab += u_a u_bᵀ / C` for its `n` edge
+/// pairs `a ≤ b` and each edge's `Σ u g_d / C`, from and into that source's `buffers`.
 #[inline(never)]
-fn schur_terms(
-    list: &[usize],
-    pixels: usize,
-    coupling: &[[f64; 6]],
-    coupled: &[bool],
-    depth_hessian: &[f64],
-    depth_gradient: &[f64],
-    reduced_gradient: &mut [[f64; 6]],
-    pairs: &mut [Block],
-) {
-    let n = list.len();
+fn schur_terms(n: usize, pixels: usize, buffers: &mut Buffers<'_>) {
+    let Buffers { coupling, coupled, depth_hessian, depth_gradient, reduced_gradient, pairs, .. } = buffers;
     for p in 0..pixels {
         let inv_c = 1.0 / depth_hessian[p];
         let gd = depth_gradient[p];
         for a in 0..n {
-            let slot_a = list[a] * pixels + p;
+            let slot_a = a * pixels + p;
             if !coupled[slot_a] {
                 continue;
             }
             let ua = &coupling[slot_a];
             let sa = ua.map(|x| x * inv_c);
-            let rg = &mut reduced_gradient[list[a]];
+            let rg = &mut reduced_gradient[a];
             for r in 0..6 {
                 rg[r] += sa[r] * gd;
             }
@@ -435,7 +502,7 @@ fn schur_terms(
                 }
             }
             for b in a + 1..n {
-                let slot_b = list[b] * pixels + p;
+                let slot_b = b * pixels + p;
                 if !coupled[slot_b] {
                     continue;
                 }

@@ -1,0 +1,112 @@
+//! Deterministic data parallelism for the engine's independent per-item work (one keyframe's
+//! uncertainty gradient, one edge's MFC): the items are cut into contiguous chunks, one scoped
+//! thread each, and the results come back in item order.
+//!
+//! Callers fold the results sequentially in that order, so a parallel run gives bit-identical
+//! numbers to a single-threaded one: no reduction happens across threads. A session's work is
+//! a few milliseconds per call, so threads are scoped per call (tens of microseconds to start)
+//! rather than kept in a pool that every session would have to share.
+
+/// The most threads one call uses: a tracking session's calls are small, and a server runs
+/// several sessions at once.
+const MAX_THREADS: usize = 4;
+
+/// How many threads [`map_ordered`] uses for `items` items.
+pub fn threads_for(items: usize) -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get()).min(MAX_THREADS).min(items).max(1)
+}
+
+/// `items.iter().map(f).collect()`, with contiguous chunks of `items` on up to [`threads_for`]
+/// threads (the first chunk on the calling thread). A panic in `f` is re-raised on the caller.
+pub fn map_ordered<T, R, F>(items: &[T], f: F) -> Vec<R>
+where
+    T: Sync,
+    R: Send,
+    F: Fn(&T) -> R + Sync,
+{
+    let threads = threads_for(items.len());
+    if threads <= 1 {
+        return items.iter().map(&f).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    let mut chunks = items.chunks(chunk);
+    let Some(first) = chunks.next() else { return Vec::new() };
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = chunks.map(|part| scope.spawn(move || part.iter().map(f).collect::<Vec<R>>())).collect();
+        let mut out: Vec<R> = first.iter().map(f).collect();
+        out.reserve(items.len() - out.len());
+        for handle in handles {
+            match handle.join() {
+                Ok(part) => out.extend(part),
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+        out
+    })
+}
+
+/// [`map_ordered`] over mutable items: each chunk's items are borrowed mutably by its thread
+/// only.
+pub fn map_ordered_mut<T, R, F>(items: &mut [T], f: F) -> Vec<R>
+where
+    T: Send,
+    R: Send,
+    F: Fn(&mut T) -> R + Sync,
+{
+    let threads = threads_for(items.len());
+    if threads <= 1 {
+        return items.iter_mut().map(&f).collect();
+    }
+    let total = items.len();
+    let chunk = total.div_ceil(threads);
+    let mut chunks = items.chunks_mut(chunk);
+    let Some(first) = chunks.next() else { return Vec::new() };
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> =
+            chunks.map(|part| scope.spawn(move || part.iter_mut().map(f).collect::<Vec<R>>())).collect();
+        let mut out: Vec<R> = first.iter_mut().map(f).collect();
+        out.reserve(total - out.len());
+        for handle in handles {
+            match handle.join() {
+                Ok(part) => out.extend(part),
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+        out
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn results_come_back_in_item_order_for_every_length() {
+        for n in [0usize, 1, 2, 3, 7, 64] {
+            let items: Vec<usize> = (0..n).collect();
+            let squares = map_ordered(&items, |&i| i * i);
+            assert_eq!(squares, items.iter().map(|&i| i * i).collect::<Vec<_>>(), "n = {n}");
+        }
+    }
+
+    #[test]
+    fn mutable_items_are_each_visited_once() {
+        let mut items: Vec<usize> = (0..9).collect();
+        let old = map_ordered_mut(&mut items, |i| {
+            let old = *i;
+            *i *= 10;
+            old
+        });
+        assert_eq!(old, (0..9).collect::<Vec<_>>());
+        assert_eq!(items, (0..9).map(|i| i * 10).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn a_panic_in_a_helper_reaches_the_caller() {
+        let items: Vec<usize> = (0..16).collect();
+        let result = std::panic::catch_unwind(|| map_ordered(&items, |&i| if i == 15 { panic!("item 15") } else { i }));
+        assert!(result.is_err());
+    }
+}

@@ -1,0 +1,141 @@
+//! The tracker's side of the dual uncertainty: keyframe and current-frame features, the online
+//! training of MUNet and the TUA on the window, and the BA confidences they give.
+
+use nalgebra::Isometry3;
+
+use super::BundleTracker;
+use crate::EngineError;
+use crate::features::FeatureMap;
+use crate::track::input::PreparedFrame;
+use crate::track::uncertainty::has_features;
+use crate::uncertainty::tua::TuaInputs;
+
+/// The current frame's features and BA confidence (both ends weighted).
+pub(super) struct CurrentFrame {
+    pub(super) features: Option<FeatureMap>,
+    pub(super) patch_features: Option<FeatureMap>,
+    pub(super) confidence: Option<Vec<f32>>,
+}
+
+impl BundleTracker {
+    /// A keyframe's features, at the grid and at the extractor's resolution, when an extractor
+    /// is set.
+    pub(super) fn extract_features(
+        &mut self,
+        prepared: &PreparedFrame,
+    ) -> Result<(Option<FeatureMap>, Option<FeatureMap>), EngineError> {
+        let (Some(extractor), Some(color)) = (&mut self.extractor, &prepared.color) else {
+            return Ok((None, None));
+        };
+        let patch = extractor.extract(color)?;
+        let grid = patch.resized(self.grid.width as usize, self.grid.height as usize);
+        Ok((Some(grid), Some(patch)))
+    }
+
+    /// The current frame's features and BA confidence, when edges are weighted at both ends
+    /// ([`TrackUncertaintyConfig::target_confidence`]) or occlusions are detected
+    /// ([`TrackUncertaintyConfig::occluded_below`]); the features are kept for the keyframe
+    /// the frame may become. A confidence that fails to compute leaves the frame unweighted.
+    ///
+    /// [`TrackUncertaintyConfig::target_confidence`]: crate::track::uncertainty::TrackUncertaintyConfig::target_confidence
+    /// [`TrackUncertaintyConfig::occluded_below`]: crate::track::uncertainty::TrackUncertaintyConfig::occluded_below
+    pub(super) fn current_frame_uncertainty(
+        &mut self,
+        prepared: &PreparedFrame,
+    ) -> Result<Option<CurrentFrame>, EngineError> {
+        match &self.uncertainty {
+            Some(u) if u.config().target_confidence || u.config().occluded_below.is_some() => {}
+            _ => return Ok(None),
+        }
+        let (features, patch_features) = self.extract_features(prepared)?;
+        let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
+        let confidence = match (external, &self.uncertainty, &patch_features) {
+            (Some(external), _, _) => Some(external),
+            (None, Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((_, w)) => Some(w),
+                Err(error) => {
+                    tracing::warn!(%error, "u_track of the current frame failed; its pixels stay unweighted");
+                    None
+                }
+            },
+            _ => None,
+        };
+        Ok(Some(CurrentFrame { features, patch_features, confidence }))
+    }
+
+    /// One training call of the uncertainty networks on the window's edges from its newest
+    /// keyframes, then fresh `u_track` and confidences for those keyframes. A failure is logged
+    /// and leaves the previous confidences: uncertainty must never stop tracking.
+    pub(super) fn train_uncertainty(&mut self) {
+        let Some(uncertainty) = &mut self.uncertainty else { return };
+        let start = self.graph.window_start;
+        let newest = self.graph.len();
+        let first_source = newest.saturating_sub(uncertainty.config().train_sources).max(start);
+        let keyframes = &self.graph.keyframes;
+        // Local numbering over the window keyframes that have features.
+        let members: Vec<usize> = (start..newest).filter(|&k| has_features(&keyframes[k])).collect();
+        let local = |k: usize| members.binary_search(&k).ok();
+        let edges: Vec<(usize, usize)> = self
+            .graph
+            .active
+            .iter()
+            .filter(|e| e.edge.source >= first_source)
+            .filter_map(|e| Some((local(e.edge.source)?, local(e.edge.target)?)))
+            .collect();
+        let sources: Vec<usize> = (first_source..newest).filter(|&k| local(k).is_some()).collect();
+        if !edges.is_empty() {
+            let poses: Vec<Isometry3<f64>> = members.iter().map(|&k| keyframes[k].camera_from_world).collect();
+            let depths: Vec<Vec<f32>> = members.iter().map(|&k| keyframes[k].inverse_depth.clone()).collect();
+            let patch: Vec<&FeatureMap> =
+                members.iter().filter_map(|&k| keyframes[k].patch_features.as_ref()).collect();
+            let grid: Vec<&FeatureMap> = members.iter().filter_map(|&k| keyframes[k].features.as_ref()).collect();
+            let inputs = TuaInputs {
+                grid_camera: &self.grid,
+                camera_from_world: &poses,
+                inverse_depth: &depths,
+                patch_features: &patch,
+                grid_features: &grid,
+                edges: &edges,
+            };
+            match uncertainty.train(&inputs) {
+                Ok(report) => tracing::debug!(
+                    loss = report.tua.loss,
+                    bootstrap = report.bootstrap_loss,
+                    sources = report.tua.sources,
+                    "uncertainty training step"
+                ),
+                Err(error) => tracing::warn!(%error, "uncertainty training failed; keeping the previous confidences"),
+            }
+        }
+        for k in sources {
+            let Some(patch) = &self.graph.keyframes[k].patch_features else { continue };
+            match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((u, w)) => {
+                    let keyframe = &mut self.graph.keyframes[k];
+                    keyframe.u_track = Some(u);
+                    keyframe.confidence = Some(w);
+                }
+                Err(error) => tracing::warn!(%error, "u_track failed"),
+            }
+        }
+    }
+
+    /// Recomputes `u_track` and the BA confidence of keyframes `from..` with the current
+    /// networks. A keyframe's confidence is otherwise frozen once it leaves the newest
+    /// training sources, at whatever the networks knew then: the first keyframes of a session
+    /// were weighted by networks that had seen one or two windows. The final optimisation
+    /// refreshes them all, so every keyframe is weighted by the best estimate of what moves.
+    pub(super) fn refresh_confidences(&mut self, from: usize) {
+        let Some(uncertainty) = &self.uncertainty else { return };
+        for keyframe in &mut self.graph.keyframes[from..] {
+            let Some(patch) = &keyframe.patch_features else { continue };
+            match uncertainty.u_track_and_confidence(patch, &self.grid) {
+                Ok((u, w)) => {
+                    keyframe.u_track = Some(u);
+                    keyframe.confidence = Some(w);
+                }
+                Err(error) => tracing::warn!(%error, "u_track failed"),
+            }
+        }
+    }
+}
