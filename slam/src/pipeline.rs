@@ -2,9 +2,9 @@
 //!
 //! [`Pipeline`] is the single entry point that the server's session actor and `scout run` call.
 //! It validates each frame before touching any state, then tracks it with the configured
-//! tracker ([`TrackerKind`]): the dense direct odometry ([`DirectOdometry`], frame to keyframe)
-//! or the bundle-adjustment tracker ([`BundleTracker`], keyframe graph + dense BA, RGB-D or
-//! monocular), and records a [`FrameResult`] per frame. Memory stays bounded: the odometry keeps
+//! tracker ([`TrackerKind`]), one of two peers that own their bookkeeping: the dense direct
+//! odometry ([`OdometryTracker`], frame to keyframe) or the bundle-adjustment tracker
+//! ([`BundleTracker`], keyframe graph + dense BA, RGB-D or monocular), and records a [`FrameResult`] per frame. Memory stays bounded: the odometry keeps
 //! one keyframe; the BA tracker keeps its window dense and a compact history; plus a small
 //! result per frame.
 
@@ -17,17 +17,17 @@ use crate::EngineError;
 use crate::compute::{SharedGate, inline_gate};
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
-use crate::geom::se3::renormalized;
 use crate::gpu::{GpuContext, GpuRasterizer, Rasterizer};
-use crate::image::undistort::Undistorter;
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
-pub use crate::track::bundle::TrackingStatus;
+use crate::track::OdometryConfig;
 use crate::track::bundle::{BundleConfig, BundleTracker};
-use crate::track::{DirectOdometry, OdometryConfig};
+use crate::track::odometry_tracker::OdometryTracker;
+use crate::track::tracked::TrackedFrame;
+pub use crate::track::tracked::TrackingStatus;
 
 mod checkpoint;
 pub use checkpoint::PipelineCheckpoint;
@@ -196,6 +196,24 @@ impl FrameResult {
             tracking: TrackingStatus::Ok,
         }
     }
+
+    /// The result of a frame a tracker gave `tracked` for, in `compute_ms`.
+    fn tracked(frame: &InputFrame, tracked: TrackedFrame, compute_ms: f64) -> Self {
+        Self {
+            sequence: frame.sequence,
+            timestamp_s: frame.timestamp_s,
+            world_from_camera: tracked.world_from_camera,
+            is_keyframe: tracked.keyframe.is_some(),
+            keyframe_index: tracked.reference_keyframe as u32,
+            iterations: tracked.iterations,
+            inlier_ratio: tracked.inlier_ratio,
+            mean_flow_px: tracked.mean_flow_px,
+            compute_ms,
+            u_track: tracked.u_track,
+            u_map: None,
+            tracking: tracked.tracking,
+        }
+    }
 }
 
 impl From<&FrameResult> for crate::io::TrajectoryEntry {
@@ -204,16 +222,19 @@ impl From<&FrameResult> for crate::io::TrajectoryEntry {
     }
 }
 
+/// The session's tracker: one of two peers that each take a validated frame and give its pose.
+enum Tracker {
+    /// SCOUT-SLAM's bundle-adjustment tracker (RGB-D or monocular).
+    Bundle(Box<BundleTracker>),
+    /// The dense odometry (the `fast` profile, RGB-D only).
+    Odometry(Box<OdometryTracker>),
+}
+
 /// One session's tracking state.
 pub struct Pipeline {
     camera: PinholeCamera,
     config: PipelineConfig,
-    bundle: Option<BundleTracker>,
-    odometry: DirectOdometry,
-    /// The odometry's remap of distorted frames to the rectified camera (the BA tracker
-    /// undistorts in its own input preparation).
-    odometry_undistorter: Option<Undistorter>,
-    world_from_keyframe: Isometry3<f64>,
+    tracker: Tracker,
     keyframe_count: usize,
     trajectory: Vec<FrameResult>,
     /// The metric depth network of a monocular session, when configured.
@@ -252,7 +273,8 @@ impl Pipeline {
         map_checkpoint: Option<&std::path::Path>,
     ) -> Result<Self, EngineError> {
         camera.validate()?;
-        let odometry = DirectOdometry::new(config.odometry.clone())?;
+        // Checked whichever tracker runs: a config is valid or not on its own.
+        config.odometry.validate()?;
         let runtime = OnnxRuntimeConfig { library_path: config.models.onnxruntime_library.clone(), intra_threads: 0 };
         let depth_model = match (&config.models.metric_depth, config.monocular) {
             (Some(path), true) => {
@@ -271,7 +293,7 @@ impl Pipeline {
             }
             _ => None,
         };
-        let bundle = if config.tracker == TrackerKind::Bundle || config.monocular {
+        let tracker = if config.tracker == TrackerKind::Bundle || config.monocular {
             // With a depth network the tracker gets metric depth priors: it runs as RGB-D.
             let scale_free = config.monocular && depth_model.is_none();
             let mut bundle_config = config.bundle.clone();
@@ -293,12 +315,10 @@ impl Pipeline {
                     None => tracing::info!("keyframe features: classical descriptor (no DINOv2 model configured)"),
                 }
             }
-            Some(bundle)
+            Tracker::Bundle(Box::new(bundle))
         } else {
-            None
+            Tracker::Odometry(Box::new(OdometryTracker::new(&camera, config.odometry.clone())?))
         };
-        // The odometry tracks rectified frames, as the BA tracker's input preparation does.
-        let odometry_undistorter = if bundle.is_none() { Undistorter::new(&camera)? } else { None };
         let (mut mapper, mut final_refine_iterations, mut wait_for_mapper, mut munet_warmup_steps) =
             (None, 0, false, 0);
         if let Some(settings) = &config.mapping {
@@ -307,7 +327,10 @@ impl Pipeline {
             final_refine_iterations = map_config.final_refine_iterations;
             munet_warmup_steps = map_config.munet.warmup_steps;
             wait_for_mapper = settings.wait_for_mapper;
-            let map_camera = bundle.as_ref().map_or(camera, BundleTracker::processing_camera);
+            let map_camera = match &tracker {
+                Tracker::Bundle(bundle) => bundle.processing_camera(),
+                Tracker::Odometry(odometry) => odometry.tracking_camera(),
+            };
             // Undistorted either way: the odometry's keyframes are rectified like the BA's.
             let map_camera = PinholeCamera { distortion: None, ..map_camera };
             let map = match map_checkpoint {
@@ -333,10 +356,7 @@ impl Pipeline {
         Ok(Self {
             camera,
             config,
-            bundle,
-            odometry,
-            odometry_undistorter,
-            world_from_keyframe: Isometry3::identity(),
+            tracker,
             keyframe_count: 0,
             trajectory: Vec::new(),
             depth_model,
@@ -362,81 +382,35 @@ impl Pipeline {
     /// strictly greater than the last one, finite timestamp) BEFORE touching state, so a bad frame
     /// never corrupts the session; then tracks it.
     pub fn process(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
-        if self.bundle.is_some() {
-            return self.process_bundle(frame);
+        match self.tracker {
+            Tracker::Bundle(_) => self.process_bundle(frame),
+            Tracker::Odometry(_) => self.process_odometry(frame),
         }
+    }
+
+    fn process_odometry(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
         let depth = self
             .validate(&frame)?
             .ok_or_else(|| EngineError::InvalidInput("frame has no depth; the RGB-D tracker needs it".into()))?;
         let started = Instant::now();
-        // Everything fallible happens before the first mutation below.
-        let rectified;
-        let (camera, color, depth) = match &self.odometry_undistorter {
-            Some(undistorter) => {
-                rectified = (undistorter.undistort_rgb(&frame.color)?, undistorter.undistort_depth(depth)?);
-                (undistorter.rectified_camera(), &rectified.0, &rectified.1)
-            }
-            None => (self.camera, &frame.color, depth),
+        let Tracker::Odometry(odometry) = &mut self.tracker else {
+            return Err(EngineError::InvalidInput("the session's tracker is not the odometry".into()));
         };
-        let pyramid = self.odometry.build_pyramid(&camera, color, depth)?;
-        let result = if self.trajectory.is_empty() {
-            self.odometry.set_keyframe(&pyramid);
-            self.world_from_keyframe = Isometry3::identity();
-            self.keyframe_count = 1;
-            FrameResult {
-                sequence: frame.sequence,
-                timestamp_s: frame.timestamp_s,
-                world_from_camera: Isometry3::identity(),
-                is_keyframe: true,
-                keyframe_index: 0,
-                iterations: 0,
-                inlier_ratio: 1.0,
-                mean_flow_px: 0.0,
-                compute_ms: 0.0,
-                u_track: None,
-                u_map: None,
-                tracking: TrackingStatus::Ok,
-            }
-        } else {
-            let world_from_predicted = self.predict();
-            let initial = world_from_predicted.inverse() * self.world_from_keyframe;
-            let tracked = self.odometry.track(&pyramid, &initial)?;
-            let world_from_camera = renormalized(self.world_from_keyframe * tracked.camera_from_keyframe.inverse());
-            let mut keyframe_index = self.keyframe_count as u32 - 1;
-            if tracked.wants_keyframe {
-                self.odometry.set_keyframe_tracked(&pyramid, &tracked.camera_from_keyframe);
-                self.world_from_keyframe = world_from_camera;
-                keyframe_index = self.keyframe_count as u32;
-                self.keyframe_count += 1;
-            }
-            FrameResult {
-                sequence: frame.sequence,
-                timestamp_s: frame.timestamp_s,
-                world_from_camera,
-                is_keyframe: tracked.wants_keyframe,
-                keyframe_index,
-                iterations: tracked.iterations,
-                inlier_ratio: tracked.inlier_ratio,
-                mean_flow_px: tracked.mean_flow_px,
-                compute_ms: 0.0,
-                u_track: None,
-                u_map: None,
-                tracking: TrackingStatus::Ok,
-            }
-        };
-        if result.is_keyframe {
+        let (tracked, keyframe_images) = odometry.track(&frame.color, depth, self.mapper.is_some())?;
+        self.keyframe_count = odometry.keyframe_count();
+        if let Some((color, depth_m)) = keyframe_images {
             let data = KeyframeData {
-                index: result.keyframe_index,
+                index: tracked.reference_keyframe as u32,
                 timestamp_s: frame.timestamp_s,
-                camera_from_world: result.world_from_camera.inverse(),
-                color: color.clone(),
-                depth_m: Some(depth.clone()),
+                camera_from_world: tracked.world_from_camera.inverse(),
+                color,
+                depth_m: Some(depth_m),
                 patch_features: None,
                 tua_confidence: None,
             };
             self.submit_keyframe(data)?;
         }
-        let result = FrameResult { compute_ms: started.elapsed().as_secs_f64() * 1e3, ..result };
+        let result = FrameResult::tracked(&frame, tracked, started.elapsed().as_secs_f64() * 1e3);
         tracing::debug!(
             sequence = result.sequence,
             keyframe = result.is_keyframe,
@@ -453,8 +427,8 @@ impl Pipeline {
     fn process_bundle(&mut self, frame: InputFrame) -> Result<FrameResult, EngineError> {
         let depth = self.validate(&frame)?;
         let started = Instant::now();
-        let Some(bundle) = self.bundle.as_mut() else {
-            return Err(EngineError::InvalidInput("no bundle tracker configured".into()));
+        let Tracker::Bundle(bundle) = &mut self.tracker else {
+            return Err(EngineError::InvalidInput("the session's tracker is not the BA tracker".into()));
         };
         let predicted;
         // A monocular session with a depth network ignores any sensor depth and uses the network's.
@@ -467,7 +441,6 @@ impl Pipeline {
         };
         let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
         self.keyframe_count = bundle.keyframe_count();
-        let u_track = tracked.u_track;
         let mut keyframe_data = None;
         if let (Some(k), Some(_)) = (tracked.keyframe, &self.mapper) {
             let (color, depth_m) = bundle.prepare_for_map(&frame.color, depth)?;
@@ -483,20 +456,7 @@ impl Pipeline {
             });
         }
         let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
-        let mut result = FrameResult {
-            sequence: frame.sequence,
-            timestamp_s: frame.timestamp_s,
-            world_from_camera: tracked.world_from_camera,
-            is_keyframe: tracked.keyframe.is_some(),
-            keyframe_index: tracked.reference_keyframe as u32,
-            iterations: tracked.iterations,
-            inlier_ratio: tracked.inlier_ratio,
-            mean_flow_px: tracked.mean_flow_px,
-            compute_ms: started.elapsed().as_secs_f64() * 1e3,
-            u_track,
-            u_map: None,
-            tracking: tracked.tracking,
-        };
+        let mut result = FrameResult::tracked(&frame, tracked, started.elapsed().as_secs_f64() * 1e3);
         if let Some(data) = keyframe_data {
             result.u_map = self.u_map(&data);
             // BA moved the window: the mapper deforms their Gaussians first, then maps the new one.
@@ -545,10 +505,10 @@ impl Pipeline {
     /// [`Self::final_refine_iterations`], which a host with a compute gate must wait for outside
     /// its own jobs (the refinement's units need permits of their own).
     pub fn finish_tracking(&mut self) -> Result<(), EngineError> {
-        if let Some(bundle) = self.bundle.as_mut() {
+        if let Tracker::Bundle(bundle) = &mut self.tracker {
             bundle.finish()?;
         }
-        if let (Some(handle), Some(bundle)) = (self.map_handle(), &self.bundle) {
+        if let (Some(handle), Some(bundle)) = (self.map_handle(), self.bundle()) {
             handle.update_poses(bundle.keyframe_poses(true));
         }
         Ok(())
@@ -573,7 +533,8 @@ impl Pipeline {
 
     /// Hands the tracker's adapter the MUNet the mapper trained (when it trained a newer one).
     fn share_munet(&mut self) -> Result<(), EngineError> {
-        let (Some(handle), Some(bundle)) = (self.map_handle(), self.bundle.as_mut()) else { return Ok(()) };
+        let handle = self.map_handle();
+        let (Some(handle), Tracker::Bundle(bundle)) = (handle, &mut self.tracker) else { return Ok(()) };
         let status = handle.status();
         if let Some(munet) = status.munet
             && status.version != self.munet_version
@@ -588,7 +549,7 @@ impl Pipeline {
     /// Every processed frame, in order, with its current best pose (the BA tracker refines poses
     /// of earlier frames as its keyframes move).
     pub fn trajectory(&self) -> Vec<FrameResult> {
-        let Some(bundle) = &self.bundle else {
+        let Some(bundle) = self.bundle() else {
             return self.trajectory.clone();
         };
         self.trajectory
@@ -661,16 +622,11 @@ impl Pipeline {
         Ok(Some(depth))
     }
 
-    /// Constant-velocity prediction of the new frame's `world_from_camera`: the last relative
-    /// motion applied once more (identity motion after a single frame).
-    fn predict(&self) -> Isometry3<f64> {
-        match self.trajectory.as_slice() {
-            [.., before, last] => {
-                let last_from_before = last.world_from_camera.inverse() * before.world_from_camera;
-                renormalized(last.world_from_camera * last_from_before.inverse())
-            }
-            [last] => last.world_from_camera,
-            [] => Isometry3::identity(),
+    /// The BA tracker, when the session runs it.
+    fn bundle(&self) -> Option<&BundleTracker> {
+        match &self.tracker {
+            Tracker::Bundle(bundle) => Some(bundle),
+            Tracker::Odometry(_) => None,
         }
     }
 }
@@ -871,7 +827,7 @@ mod tests {
         }
         let keyframe = keyframe.ok_or_else(|| EngineError::InvalidInput("no second keyframe".into()))?;
         let u_map = keyframe.u_map.as_ref().ok_or_else(|| EngineError::InvalidInput("no u_map".into()))?;
-        let bundle = pipeline.bundle.as_ref().ok_or_else(|| EngineError::InvalidInput("no tracker".into()))?;
+        let bundle = pipeline.bundle().ok_or_else(|| EngineError::InvalidInput("no tracker".into()))?;
         let (features, _) = bundle.keyframe_uncertainty_inputs(keyframe.keyframe_index as usize);
         let features = features.ok_or_else(|| EngineError::InvalidInput("no features".into()))?;
         assert_eq!((u_map.width as usize, u_map.height as usize), (features.width, features.height), "patch size");

@@ -14,7 +14,7 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use super::{FrameResult, Pipeline, PipelineConfig, TrackingStatus};
+use super::{FrameResult, Pipeline, PipelineConfig, Tracker, TrackingStatus};
 use crate::EngineError;
 use crate::geom::PinholeCamera;
 use crate::image::pyramid::RgbdPyramid;
@@ -47,7 +47,7 @@ impl PipelineCheckpoint {
 }
 
 fn tracker_kind(pipeline: &Pipeline) -> u8 {
-    u8::from(pipeline.bundle.is_some())
+    u8::from(matches!(pipeline.tracker, Tracker::Bundle(_)))
 }
 
 impl Pipeline {
@@ -74,10 +74,10 @@ impl Pipeline {
         }
         let mut needed = Vec::new();
         let mut new_keyframes = Vec::new();
-        match &self.bundle {
+        match &self.tracker {
             // Before the first frame the tracker has nothing to save.
-            Some(_) if self.trajectory.is_empty() => {}
-            Some(bundle) => {
+            Tracker::Bundle(_) if self.trajectory.is_empty() => {}
+            Tracker::Bundle(bundle) => {
                 bundle.encode_state(&mut e);
                 for k in bundle.checkpoint_keyframes() {
                     let index = k as u32;
@@ -90,10 +90,10 @@ impl Pipeline {
                     }
                 }
             }
-            None => {
-                e.pose(&self.world_from_keyframe);
-                if let (Some(reference), Some(index)) = (self.odometry.reference(), self.keyframe_count.checked_sub(1))
-                {
+            Tracker::Odometry(odometry) => {
+                let (world_from_keyframe, reference) = odometry.checkpoint_state();
+                e.pose(&world_from_keyframe);
+                if let (Some(reference), Some(index)) = (reference, self.keyframe_count.checked_sub(1)) {
                     let index = index as u32;
                     needed.push(index);
                     if !held.contains(&index) {
@@ -130,8 +130,9 @@ impl Pipeline {
                 .keyframe_count
                 .checked_sub(1)
                 .ok_or_else(|| EngineError::InvalidInput("no keyframe to attach a restored frame to".into()))?;
-            if let Some(bundle) = &mut self.bundle {
-                bundle.append_restored_frame(frame.timestamp_s, &frame.world_from_camera)?;
+            match &mut self.tracker {
+                Tracker::Bundle(bundle) => bundle.append_restored_frame(frame.timestamp_s, &frame.world_from_camera)?,
+                Tracker::Odometry(odometry) => odometry.append_restored_frame(&frame.world_from_camera),
             }
             self.trajectory.push(FrameResult {
                 is_keyframe: false,
@@ -209,16 +210,17 @@ impl Pipeline {
             }
             trajectory.push(result);
         }
-        match &mut pipeline.bundle {
-            Some(_) if trajectory.is_empty() => {}
-            Some(bundle) => {
+        match &mut pipeline.tracker {
+            Tracker::Bundle(_) if trajectory.is_empty() => {}
+            Tracker::Bundle(bundle) => {
                 bundle.restore_state(&mut d, &mut |k| keyframe(k as u32))?;
                 if bundle.keyframe_count() != keyframe_count || bundle.frame_count() != trajectory.len() {
                     return Err(invalid("the tracker's frames or keyframes disagree with the trajectory"));
                 }
             }
-            None => {
-                pipeline.world_from_keyframe = d.pose()?;
+            Tracker::Odometry(odometry) => {
+                let world_from_keyframe = d.pose()?;
+                let mut reference = None;
                 if let Some(index) = keyframe_count.checked_sub(1) {
                     let bytes = keyframe(index as u32)?;
                     let mut k =
@@ -228,13 +230,18 @@ impl Pipeline {
                     }
                     let gray = k.image("keyframe intensity")?;
                     let depth = k.image("keyframe depth")?;
-                    let levels = pipeline.odometry.config().pyramid_levels;
-                    let pyramid = RgbdPyramid::new(&camera, gray, depth, levels)
+                    let pyramid = RgbdPyramid::new(&odometry.tracking_camera(), gray, depth, odometry.pyramid_levels())
                         .map_err(|e| invalid(format!("odometry keyframe: {e}")))?;
-                    pipeline.odometry.set_keyframe(&pyramid);
+                    reference = Some(pyramid);
                 } else if !trajectory.is_empty() {
                     return Err(invalid("frames without a keyframe"));
                 }
+                let last_poses = match trajectory.as_slice() {
+                    [.., before, last] => [Some(before.world_from_camera), Some(last.world_from_camera)],
+                    [last] => [None, Some(last.world_from_camera)],
+                    [] => [None, None],
+                };
+                odometry.restore(world_from_keyframe, keyframe_count, reference.as_ref(), last_poses);
             }
         }
         if !d.is_done() {
@@ -400,7 +407,7 @@ mod tests {
             "bundle+uncertainty ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B"
         );
         assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
-        assert!(pipeline.bundle.as_ref().and_then(|b| b.munet()).is_some());
+        assert!(pipeline.bundle().and_then(|b| b.munet()).is_some());
     }
 
     #[test]

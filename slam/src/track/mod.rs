@@ -4,8 +4,10 @@
 //! - [`bundle`]: the SCOUT/DROID-style tracker — a keyframe graph ([`graph`]) optimised by dense
 //!   bundle adjustment ([`dba`]) over flow targets from an update operator ([`flow`]), on frames
 //!   prepared by [`input`]; RGB-D or monocular.
-//! - [`odometry`]: dense direct RGB-D odometry, frame to keyframe (the first tracker, kept as a
-//!   baseline).
+//! - [`odometry`]: dense direct RGB-D odometry, frame to keyframe (the first tracker, kept as the
+//!   `fast` profile), run as a session's tracker by [`odometry_tracker`].
+//!
+//! Both predict each frame's pose with the same [`motion_model`].
 
 pub mod bundle;
 pub mod consensus;
@@ -16,8 +18,11 @@ pub mod graph;
 pub mod input;
 pub mod jacobian;
 pub mod keyframe;
+pub mod motion_model;
 pub mod odometry;
+pub mod odometry_tracker;
 pub mod robust;
+pub mod tracked;
 pub mod uncertainty;
 
 pub use keyframe::Keyframe;

@@ -22,6 +22,7 @@ use crate::io::codec::{Decoder, Encoder, invalid};
 use crate::track::dba::{self, BaEdge, DepthPrior};
 use crate::track::flow::FlowImage;
 use crate::track::graph::{ActiveEdge, KeyframeNode};
+use crate::track::motion_model::ConstantVelocity;
 
 /// First bytes of a keyframe blob.
 const KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTBKF";
@@ -63,7 +64,7 @@ impl BundleTracker {
             reference_at_tracking: reference_pose,
             keyframe: None,
         });
-        self.last_poses = [self.last_poses[1], Some(camera_from_world)];
+        self.motion.push(camera_from_world);
         self.frames_since_keyframe += 1;
         Ok(())
     }
@@ -140,8 +141,9 @@ impl BundleTracker {
             e.bool(f.keyframe.is_some());
             e.size(f.keyframe.unwrap_or(0));
         }
-        e.opt_pose(self.last_poses[0].as_ref());
-        e.opt_pose(self.last_poses[1].as_ref());
+        let [before, last] = self.motion.poses();
+        e.opt_pose(before.as_ref());
+        e.opt_pose(last.as_ref());
         e.size(self.frames_since_keyframe);
         e.size(self.keyframes_since_global);
         e.size(self.occluded_frames);
@@ -289,7 +291,7 @@ impl BundleTracker {
                 dba::reproject(&self.grid, &s.camera_from_world, &t.camera_from_world, &s.inverse_depth);
         }
         self.frames = frames;
-        self.last_poses = last_poses;
+        self.motion = ConstantVelocity::from_poses(last_poses);
         self.frames_since_keyframe = frames_since_keyframe;
         self.keyframes_since_global = keyframes_since_global;
         self.occluded_frames = occluded_frames;

@@ -24,6 +24,7 @@ mod trajectory;
 mod weights;
 mod window;
 
+pub use super::tracked::{TrackedFrame, TrackingStatus};
 pub use config::{BundleConfig, PhotometricRefinement};
 pub use weights::{DEFAULT_TUKEY_SIGMAS, MIN_ROBUST_SIGMA_PX};
 
@@ -36,6 +37,7 @@ use super::dba;
 use super::flow::{ClassicalOperator, FlowImage, UpdateOperator};
 use super::graph::{FrameGraph, KeyframeNode};
 use super::input::{PreparedFrame, Preprocessor};
+use super::motion_model::ConstantVelocity;
 use super::odometry::DirectOdometry;
 use super::uncertainty::TrackUncertainty;
 use crate::EngineError;
@@ -66,48 +68,12 @@ const OCCLUSION_CLEARS: f32 = 2.5;
 /// what any uncertainty estimate can give, or a segmentation model's masks.
 pub type ConfidenceOverride = Box<dyn Fn(usize) -> Option<Vec<f32>> + Send>;
 
-/// What tracking one frame produced.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BundleResult {
-    /// The frame's pose now.
-    pub world_from_camera: Isometry3<f64>,
-    /// Index of the keyframe the frame became, if it did.
-    pub keyframe: Option<usize>,
-    /// Index of the keyframe it was tracked against (or is).
-    pub reference_keyframe: usize,
-    /// Mean flow to the last keyframe, grid pixels.
-    pub mean_flow_px: f64,
-    /// Fraction of the reference keyframe's grid pixels with a confident flow target.
-    pub inlier_ratio: f64,
-    /// BA iterations run for this frame (motion-only plus local BA).
-    pub iterations: u32,
-    /// The frame's `u_track` (patch resolution) when it was a keyframe candidate that trained
-    /// the uncertainty: a new keyframe's, or a removed candidate's (a still camera's map of
-    /// people keeps updating though its keyframe does not change). `None` otherwise.
-    pub u_track: Option<ImageF32>,
-    /// Whether the frame was measured with enough support.
-    pub tracking: TrackingStatus,
-}
-
 /// Fraction of confident flow targets (both directions above 0.5) below which a measured frame
 /// counts as lost: its pose rests on almost nothing of the view. The fraction is small on
 /// real and synthetic frames even when tracking is fine (median about 3 %; 0.7 % at the 1st
 /// percentile on dynamic_walk, 0.2 % on a semi-real 7-Scenes sequence), so only a near-total
 /// loss counts; a failed solve reports 0.
 pub const LOST_INLIER_RATIO: f64 = 0.002;
-
-/// Whether a frame's pose is a measurement.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum TrackingStatus {
-    /// Measured with enough support.
-    #[default]
-    Ok,
-    /// Not measured reliably (too few confident correspondences, the solve failed, or the view
-    /// was occluded): the pose is the constant-velocity prediction or a weak estimate.
-    Lost,
-    /// Measured again after lost frames.
-    Relocalized,
-}
 
 /// The tracker's state for one session.
 pub struct BundleTracker {
@@ -118,7 +84,7 @@ pub struct BundleTracker {
     operator: Box<dyn UpdateOperator>,
     frames: Vec<FrameRecord>,
     /// `camera_from_world` of the last two frames, for the constant-velocity prediction.
-    last_poses: [Option<Isometry3<f64>>; 2],
+    motion: ConstantVelocity,
     frames_since_keyframe: usize,
     keyframes_since_global: usize,
     monocular: bool,
@@ -170,7 +136,7 @@ impl BundleTracker {
             graph: FrameGraph::default(),
             operator,
             frames: Vec::new(),
-            last_poses: [None, None],
+            motion: ConstantVelocity::default(),
             frames_since_keyframe: 0,
             keyframes_since_global: 0,
             monocular,
@@ -283,7 +249,7 @@ impl BundleTracker {
         timestamp_s: f64,
         color: &RgbImage,
         depth: Option<&DepthImage>,
-    ) -> Result<BundleResult, EngineError> {
+    ) -> Result<TrackedFrame, EngineError> {
         let depth = if self.monocular { None } else { depth };
         let prepared = self.prep.prepare(color, depth, self.extractor.is_some())?;
         let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
@@ -294,7 +260,7 @@ impl BundleTracker {
             }
             return self.first_keyframe(timestamp_s, &prepared, image);
         }
-        let predicted = self.predict();
+        let predicted = self.motion.predict();
         let current = self.current_frame_uncertainty(&prepared)?;
         let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
         let current_depth = match (&self.config.consensus, &prepared.depth) {
@@ -375,8 +341,8 @@ impl BundleTracker {
             reference_at_tracking: reference_pose,
             keyframe,
         });
-        self.last_poses = [self.last_poses[1], Some(pose)];
-        Ok(BundleResult {
+        self.motion.push(pose);
+        Ok(TrackedFrame {
             world_from_camera: renormalized(pose.inverse()),
             keyframe,
             reference_keyframe: reference,
@@ -393,7 +359,7 @@ impl BundleTracker {
         timestamp_s: f64,
         prepared: &PreparedFrame,
         image: FlowImage,
-    ) -> Result<BundleResult, EngineError> {
+    ) -> Result<TrackedFrame, EngineError> {
         let (features, patch_features) = self.extract_features(prepared)?;
         let (inverse_depth, depth_prior) = self.initial_depth(prepared, None, &Isometry3::identity());
         self.graph.keyframes.push(KeyframeNode {
@@ -416,17 +382,8 @@ impl BundleTracker {
             reference_at_tracking: Isometry3::identity(),
             keyframe: Some(0),
         });
-        self.last_poses = [None, Some(Isometry3::identity())];
-        Ok(BundleResult {
-            world_from_camera: Isometry3::identity(),
-            keyframe: Some(0),
-            reference_keyframe: 0,
-            mean_flow_px: 0.0,
-            inlier_ratio: 1.0,
-            iterations: 0,
-            u_track: None,
-            tracking: TrackingStatus::Ok,
-        })
+        self.motion.restart_at(Isometry3::identity());
+        Ok(TrackedFrame::first())
     }
 
     /// The frame as the dense aligner needs it, when the photometric refinement is on and the

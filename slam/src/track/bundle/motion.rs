@@ -57,15 +57,6 @@ impl VisibleConfidence {
 }
 
 impl BundleTracker {
-    /// Constant-velocity prediction of the new frame's `camera_from_world`.
-    pub(super) fn predict(&self) -> Isometry3<f64> {
-        match self.last_poses {
-            [Some(before), Some(last)] => renormalized(last * before.inverse() * last),
-            [_, Some(last)] => last,
-            _ => Isometry3::identity(),
-        }
-    }
-
     /// Motion-only BA of the frame against the newest keyframes of the window.
     pub(super) fn track_motion(
         &mut self,
@@ -132,7 +123,7 @@ impl BundleTracker {
             }
             if let (Some(config), Some(current_depth)) = (&self.config.consensus, current_inverse_depth) {
                 let correspondences = correspondences(&self.grid, &edges, &poses, &depths, current_depth);
-                let candidates = [pose, self.last_poses[1].unwrap_or(pose)];
+                let candidates = [pose, self.motion.poses()[1].unwrap_or(pose)];
                 let seed = self.frames.len() as u64 ^ (iterations as u64) << 32;
                 if let Some(found) = find_consensus(&self.grid, &correspondences, &candidates, config, seed) {
                     pose = found.camera_from_world;
