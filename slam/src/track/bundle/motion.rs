@@ -4,7 +4,7 @@
 
 use nalgebra::Isometry3;
 
-use super::weights::{reweight_edges, sample_grid};
+use super::weights::{biweight, reweight_edges, sample_grid};
 use super::{BundleTracker, MAX_OCCLUDED_FRAMES, OCCLUSION_CLEARS};
 use crate::EngineError;
 use crate::geom::PinholeCamera;
@@ -237,8 +237,7 @@ pub(super) fn keep_explained(
 ) {
     let predicted = dba::reproject(grid, source_from_world, target_from_world, source_inverse_depth);
     for ((w, t), p) in edge.weight.iter_mut().zip(&edge.target_px).zip(&predicted) {
-        let r = (t[0] - p[0]).hypot(t[1] - p[1]) / cutoff;
-        let keep = if r.is_finite() && r < 1.0 { (1.0 - r * r).powi(2) } else { 0.0 };
+        let keep = biweight((t[0] - p[0]).hypot(t[1] - p[1]) / cutoff);
         *w = [w[0] * keep, w[1] * keep];
     }
 }

@@ -115,6 +115,12 @@ pub(super) fn sample_grid(values: &[f32], width: usize, height: usize, u: f32, v
     (1.0 - ty) * ((1.0 - tx) * at(x0, y0) + tx * at(x1, y0)) + ty * ((1.0 - tx) * at(x0, y1) + tx * at(x1, y1))
 }
 
+/// Tukey's biweight `(1 − r²)²` of a distance `r` in units of the cut-off; 0 beyond it and for
+/// a non-finite distance.
+pub(super) fn biweight(r: f32) -> f32 {
+    if r.is_finite() && r < 1.0 { (1.0 - r * r).powi(2) } else { 0.0 }
+}
+
 /// Reweights every edge of a problem against the reprojection under the given estimate: Huber
 /// at `threshold_px`, then (with `tukey_sigmas`) Tukey's biweight at that many robust standard
 /// deviations of the problem's distances.
@@ -156,9 +162,8 @@ pub(super) fn reweight_edges(
     let cutoff = sigmas * sigma;
     for ((edge, p), out) in edges.iter().zip(&predicted).zip(&mut reweighted) {
         for ((t, p), w) in edge.target_px.iter().zip(p).zip(&mut out.weight) {
-            let r = distance(t, p) / cutoff;
-            let biweight = if r.is_finite() && r < 1.0 { (1.0 - r * r).powi(2) } else { 0.0 };
-            *w = [w[0] * biweight, w[1] * biweight];
+            let keep = biweight(distance(t, p) / cutoff);
+            *w = [w[0] * keep, w[1] * keep];
         }
     }
     reweighted
