@@ -1,6 +1,8 @@
 //! The tracker's side of the dual uncertainty: keyframe and current-frame features, the online
 //! training of MUNet and the TUA on the window, and the BA confidences they give.
 
+use std::ops::Range;
+
 use nalgebra::Isometry3;
 
 use super::BundleTracker;
@@ -82,7 +84,6 @@ impl BundleTracker {
             .filter(|e| e.edge.source >= first_source)
             .filter_map(|e| Some((local(e.edge.source)?, local(e.edge.target)?)))
             .collect();
-        let sources: Vec<usize> = (first_source..newest).filter(|&k| local(k).is_some()).collect();
         if !edges.is_empty() {
             let poses: Vec<Isometry3<f64>> = members.iter().map(|&k| keyframes[k].camera_from_world).collect();
             let depths: Vec<Vec<f32>> = members.iter().map(|&k| keyframes[k].inverse_depth.clone()).collect();
@@ -107,35 +108,28 @@ impl BundleTracker {
                 Err(error) => tracing::warn!(%error, "uncertainty training failed; keeping the previous confidences"),
             }
         }
-        for k in sources {
-            let Some(patch) = &self.graph.keyframes[k].patch_features else { continue };
-            match uncertainty.u_track_and_confidence(patch, &self.grid) {
-                Ok((u, w)) => {
-                    let keyframe = &mut self.graph.keyframes[k];
-                    keyframe.u_track = Some(u);
-                    keyframe.confidence = Some(w);
-                }
-                Err(error) => tracing::warn!(%error, "u_track failed"),
-            }
-        }
+        self.refresh_confidences(first_source..newest);
     }
 
-    /// Recomputes `u_track` and the BA confidence of keyframes `from..` with the current
-    /// networks. A keyframe's confidence is otherwise frozen once it leaves the newest
-    /// training sources, at whatever the networks knew then: the first keyframes of a session
-    /// were weighted by networks that had seen one or two windows. The final optimisation
-    /// refreshes them all, so every keyframe is weighted by the best estimate of what moves.
-    pub(super) fn refresh_confidences(&mut self, from: usize) {
+    /// Recomputes `u_track` and the BA confidence of the keyframes in `range` (those with
+    /// features) with the current networks, each keyframe on its own thread's share. After a
+    /// training call that is its newest sources. A keyframe's confidence is otherwise frozen once
+    /// it leaves the newest training sources, at whatever the networks knew then: the first
+    /// keyframes of a session were weighted by networks that had seen one or two windows. The
+    /// final optimisation refreshes them all, so every keyframe is weighted by the best estimate
+    /// of what moves.
+    pub(super) fn refresh_confidences(&mut self, range: Range<usize>) {
         let Some(uncertainty) = &self.uncertainty else { return };
-        for keyframe in &mut self.graph.keyframes[from..] {
-            let Some(patch) = &keyframe.patch_features else { continue };
-            match uncertainty.u_track_and_confidence(patch, &self.grid) {
+        let grid = &self.grid;
+        crate::parallel::map_ordered_mut(&mut self.graph.keyframes[range], |keyframe| {
+            let Some(patch) = &keyframe.patch_features else { return };
+            match uncertainty.u_track_and_confidence(patch, grid) {
                 Ok((u, w)) => {
                     keyframe.u_track = Some(u);
                     keyframe.confidence = Some(w);
                 }
                 Err(error) => tracing::warn!(%error, "u_track failed"),
             }
-        }
+        });
     }
 }

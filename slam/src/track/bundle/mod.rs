@@ -402,7 +402,7 @@ impl BundleTracker {
     /// The final optimisation at session close: global BA with, then without, the depth prior.
     pub fn finish(&mut self) -> Result<(), EngineError> {
         let (with, without) = self.config.final_iterations;
-        self.refresh_confidences(self.graph.history_start);
+        self.refresh_confidences(self.graph.history_start..self.graph.len());
         self.sweep_ba(with, true)?;
         self.sweep_ba(without, !self.config.final_without_prior)?;
         Ok(())
