@@ -12,9 +12,9 @@ use crate::track::input::PreparedFrame;
 use crate::track::uncertainty::has_features;
 use crate::uncertainty::tua::TuaInputs;
 
-/// The current frame's features and BA confidence (both ends weighted).
+/// The current frame's features and BA confidence (both ends weighted). Only the extractor's
+/// map: the grid-resolution one is made when the frame becomes a keyframe candidate.
 pub(super) struct CurrentFrame {
-    pub(super) features: Option<FeatureMap>,
     pub(super) patch_features: Option<FeatureMap>,
     pub(super) confidence: Option<Vec<f32>>,
 }
@@ -26,12 +26,19 @@ impl BundleTracker {
         &mut self,
         prepared: &PreparedFrame,
     ) -> Result<(Option<FeatureMap>, Option<FeatureMap>), EngineError> {
-        let (Some(extractor), Some(color)) = (&mut self.extractor, &prepared.color) else {
-            return Ok((None, None));
-        };
-        let patch = extractor.extract(color)?;
-        let grid = patch.resized(self.grid.width as usize, self.grid.height as usize);
-        Ok((Some(grid), Some(patch)))
+        let Some(patch) = self.extract_patch_features(prepared)? else { return Ok((None, None)) };
+        Ok((Some(self.grid_features(&patch)), Some(patch)))
+    }
+
+    /// The extractor's feature map of a frame, when an extractor is set.
+    fn extract_patch_features(&mut self, prepared: &PreparedFrame) -> Result<Option<FeatureMap>, EngineError> {
+        let (Some(extractor), Some(color)) = (&mut self.extractor, &prepared.color) else { return Ok(None) };
+        Ok(Some(extractor.extract(color)?))
+    }
+
+    /// A feature map resized to the BA grid (what MFC compares).
+    pub(super) fn grid_features(&self, patch: &FeatureMap) -> FeatureMap {
+        patch.resized(self.grid.width as usize, self.grid.height as usize)
     }
 
     /// The current frame's features and BA confidence, when edges are weighted at both ends
@@ -49,7 +56,7 @@ impl BundleTracker {
             Some(u) if u.config().target_confidence || u.config().occluded_below.is_some() => {}
             _ => return Ok(None),
         }
-        let (features, patch_features) = self.extract_features(prepared)?;
+        let patch_features = self.extract_patch_features(prepared)?;
         let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
         let confidence = match (external, &self.uncertainty, &patch_features) {
             (Some(external), _, _) => Some(external),
@@ -62,7 +69,7 @@ impl BundleTracker {
             },
             _ => None,
         };
-        Ok(Some(CurrentFrame { features, patch_features, confidence }))
+        Ok(Some(CurrentFrame { patch_features, confidence }))
     }
 
     /// One training call of the uncertainty networks on the window's edges from its newest

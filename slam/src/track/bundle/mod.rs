@@ -311,7 +311,7 @@ impl BundleTracker {
         let mut pose = camera_from_world;
         // An occluded frame's pose is a prediction, not a measurement: no keyframe from it.
         if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
-            let features = current.map(|c| (c.features, c.patch_features));
+            let features = current.map(|c| c.patch_features);
             let CandidateOutcome { kept, camera_from_world: refined, iterations: local_iterations, u_track: map } =
                 self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced, features)?;
             iterations += local_iterations;

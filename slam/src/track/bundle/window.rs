@@ -31,7 +31,8 @@ pub(super) struct CandidateOutcome {
 
 impl BundleTracker {
     /// Adds a keyframe candidate, connects it, runs local BA and removes it again if it is
-    /// redundant.
+    /// redundant. `patch_features` are the frame's extractor features when they were already
+    /// extracted (`Some(None)`: no extractor).
     pub(super) fn add_keyframe(
         &mut self,
         timestamp_s: f64,
@@ -39,11 +40,12 @@ impl BundleTracker {
         image: FlowImage,
         camera_from_world: Isometry3<f64>,
         forced: bool,
-        features: Option<(Option<FeatureMap>, Option<FeatureMap>)>,
+        patch_features: Option<Option<FeatureMap>>,
     ) -> Result<CandidateOutcome, EngineError> {
         let previous = self.graph.len() - 1;
-        let (features, patch_features) = match features {
-            Some(features) => features,
+        // The current frame's extractor map when the occlusion test already made it.
+        let (features, patch_features) = match patch_features {
+            Some(patch) => (patch.as_ref().map(|p| self.grid_features(p)), patch),
             None => self.extract_features(prepared)?,
         };
         let (inverse_depth, depth_prior) =
