@@ -96,7 +96,7 @@ pub async fn open_session(
     options: &SessionOptions,
 ) -> anyhow::Result<v1::Session> {
     let camera = source.camera();
-    let (pipeline, tracker) = options.pipeline.to_request_fields();
+    let (pipeline, tracker) = scout_server::wire::options_to_proto(&options.pipeline);
     let request = v1::CreateSessionRequest {
         name: name.to_string(),
         intrinsics: Some(scout_proto::convert::camera_to_proto(&camera)),

@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
 
+pub use scout_slam::uncertainty::confidence::ConfidenceRule;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -150,7 +151,7 @@ pub struct PipelineSection {
     pub profile: Profile,
 }
 
-/// `[tracker]`: the `scout` profile's bundle-adjustment tracker (DESIGN §4.4). Sessions may
+/// `[tracker]`: the `scout` profile's bundle-adjustment tracker (docs/DESIGN.md §4.4). Sessions may
 /// override every key (CreateSession `pipeline.tracker`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -239,7 +240,7 @@ impl<'de> Deserialize<'de> for MappingMode {
     }
 }
 
-/// 3DGS mapping (DESIGN §4.6).
+/// 3DGS mapping (docs/DESIGN.md §4.6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MappingConfig {
@@ -307,7 +308,7 @@ impl Default for MappingConfig {
     }
 }
 
-/// Uncertainty-weighted bundle adjustment (DESIGN §4.5).
+/// Uncertainty-weighted bundle adjustment (docs/DESIGN.md §4.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UncertaintyConfig {
@@ -316,17 +317,7 @@ pub struct UncertaintyConfig {
     pub enabled: bool,
     /// How `u_track` becomes a weight: `code` (the SCOUT code's rule, default) or `paper`
     /// (`clamp(1/u², ε, 1)`).
-    pub confidence: ConfidenceChoice,
-}
-
-/// The confidence rule (see `scout_slam::uncertainty::confidence`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ConfidenceChoice {
-    /// `clamp(1/u², ε, 1)`.
-    Paper,
-    /// `clamp(0.5/clamp(45u − 35.5, 0.1)², 0.01, 1)`.
-    Code,
+    pub confidence: ConfidenceRule,
 }
 
 /// Learned models. An empty path means "not configured", and the engine falls back: the classical
@@ -344,7 +335,7 @@ pub struct ModelsConfig {
 
 impl Default for UncertaintyConfig {
     fn default() -> Self {
-        Self { enabled: true, confidence: ConfidenceChoice::Code }
+        Self { enabled: true, confidence: ConfidenceRule::Code }
     }
 }
 
@@ -529,8 +520,8 @@ impl Config {
         if !(self.scheduler.quantum_ms.is_finite() && self.scheduler.quantum_ms > 0.0) {
             return Err(ConfigError::Invalid("scheduler.quantum_ms must be positive".into()));
         }
-        crate::options::check_tracker(&self.tracker).map_err(ConfigError::Invalid)?;
-        crate::options::check_odometry(&self.odometry).map_err(ConfigError::Invalid)?;
+        self.tracker.check().map_err(ConfigError::Invalid)?;
+        self.odometry.check().map_err(ConfigError::Invalid)?;
         if self.auth.enabled && self.auth.tokens.is_empty() {
             return Err(ConfigError::Invalid("auth.enabled is true but auth.tokens is empty".into()));
         }
@@ -616,6 +607,38 @@ fn set_key(value: &mut toml::Value, key: &str, raw: &str) -> Result<(), ConfigEr
     };
     table.insert(last.to_string(), parsed);
     Ok(())
+}
+
+impl TrackerConfig {
+    /// Checks the settings against their ranges (the text names the key).
+    pub fn check(&self) -> Result<(), String> {
+        let t = self;
+        in_range("tracker.keyframe_flow_px", t.keyframe_flow_px, 0.5, 32.0)?;
+        in_range("tracker.max_frames_between_keyframes", f64::from(t.max_frames_between_keyframes), 1.0, 300.0)?;
+        in_range("tracker.window", f64::from(t.window), 3.0, 100.0)?;
+        in_range("tracker.motion_iterations", f64::from(t.motion_iterations), 1.0, 50.0)?;
+        in_range("tracker.pyramid_levels", f64::from(t.pyramid_levels), 1.0, 5.0)?;
+        in_range("tracker.max_depth_m", t.max_depth_m, 0.5, 100.0)
+    }
+}
+
+impl OdometrySection {
+    /// Checks the settings against their ranges (the text names the key).
+    pub fn check(&self) -> Result<(), String> {
+        let o = self;
+        in_range("odometry.keyframe_flow_px", o.keyframe_flow_px, 1.0, 500.0)?;
+        in_range("odometry.max_depth_m", o.max_depth_m, 0.5, 100.0)?;
+        in_range("odometry.pyramid_levels", f64::from(o.pyramid_levels), 1.0, 6.0)?;
+        in_range("odometry.iterations_per_level", f64::from(o.iterations_per_level), 1.0, 100.0)
+    }
+}
+
+fn in_range(key: &str, value: f64, low: f64, high: f64) -> Result<(), String> {
+    if value.is_finite() && (low..=high).contains(&value) {
+        Ok(())
+    } else {
+        Err(format!("{key} = {value} is outside its range [{low}, {high}]"))
+    }
 }
 
 #[cfg(test)]

@@ -1,20 +1,28 @@
 //! `scout-server`: the Scout gRPC service.
 //!
-//! [`server::start`] binds and runs everything; the pieces, each in its own module:
-//! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides,
-//! - [`auth`]: bearer tokens to tenants,
-//! - [`options`]: what a session runs (profile, uncertainty, mapping, tracker settings),
-//! - [`manager`] and [`session`]: the session manager and one actor per session,
-//! - [`checkpoint`]: session checkpoints on disk, so a restarted server resumes its sessions,
+//! [`server::start`] binds and runs everything; the pieces, each in its own module, listed so
+//! that each uses only those above it (a test checks that the modules form no cycle):
+//! - [`clock`]: wall-clock milliseconds as the API records them,
+//! - [`config`]: one TOML file with `SCOUT_*` environment and flag overrides, and the ranges of
+//!   its settings,
+//! - [`metrics`]: Prometheus metrics and their endpoint,
 //! - [`scheduler`]: the shared compute scheduler (priorities, fair share, concurrency limit),
-//! - [`budget`]: device memory admission (each session reserves its estimate),
-//! - [`service`]: the `scout.v1.ScoutService` handlers, including the Track stream,
 //! - [`error`]: engine and server errors mapped to `tonic::Status` in one place,
-//! - [`metrics`]: Prometheus metrics and their endpoint.
+//! - [`auth`]: bearer tokens to tenants,
+//! - [`budget`]: device memory admission (each session reserves its estimate),
+//! - [`options`]: what a session runs (profile, uncertainty, mapping, tracker settings),
+//! - [`spec`]: a session in domain terms (settings, spec, description),
+//! - [`wire`]: every proto↔domain conversion,
+//! - [`checkpoint`]: session checkpoints on disk (manifest, journal, store),
+//! - [`session`]: one session's handle and its actor, which owns the engine pipeline,
+//! - [`manager`]: creates, finds, lists, closes and restores sessions,
+//! - [`api`]: the `scout.v1.ScoutService` handlers, including the Track stream.
 
+pub mod api;
 pub mod auth;
 pub mod budget;
 pub mod checkpoint;
+pub mod clock;
 pub mod config;
 pub mod error;
 pub mod manager;
@@ -22,8 +30,9 @@ pub mod metrics;
 pub mod options;
 pub mod scheduler;
 pub mod server;
-pub mod service;
 pub mod session;
+pub mod spec;
+pub mod wire;
 
 pub use config::Config;
 pub use server::{RunningServer, ServeError, start};

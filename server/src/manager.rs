@@ -5,22 +5,21 @@ use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
-use scout_proto::v1;
 use scout_slam::memory::estimate_session_memory;
 use tokio::sync::broadcast;
 
 use crate::budget::{DeviceProfile, MemoryBudget};
+use crate::clock::unix_ms;
 use crate::config::{Config, MappingMode};
 use crate::error::ServerError;
 use crate::metrics::Metrics;
 use crate::options::{Device, ResolvedPipeline, SessionOptions};
 use crate::scheduler::Scheduler;
-use crate::session::{ActorContext, OwnedEvent, SessionHandle, SessionInfo, SessionSpec, unix_ms};
+use crate::session::{ActorContext, OwnedEvent, SessionHandle};
+use crate::spec::{InputKind, SessionInfo, SessionRequest, SessionSettings, SessionSpec};
+use crate::wire;
 
 mod restore;
-
-/// Depth units per metre when a request leaves `depth_scale` at 0 (the TUM convention).
-pub const DEFAULT_DEPTH_SCALE: f64 = 5000.0;
 
 /// Capacity of the event broadcast; a watcher that falls further behind skips events.
 const EVENT_BUFFER: usize = 1024;
@@ -55,7 +54,6 @@ impl SessionManager {
                 if removed {
                     metrics.sessions_active.dec();
                 }
-                metrics.forget_session(id);
                 scheduler.forget_session(id);
             })
         };
@@ -72,8 +70,8 @@ impl SessionManager {
     }
 
     /// Opens a session owned by `owner`.
-    pub fn create(&self, owner: &str, request: v1::CreateSessionRequest) -> Result<SessionInfo, ServerError> {
-        let spec = self.spec_from_request(request)?;
+    pub fn create(&self, owner: &str, request: SessionRequest) -> Result<SessionInfo, ServerError> {
+        let spec = self.spec(request.settings, &request.options)?;
         let mut sessions = write(&self.sessions);
         if sessions.len() >= self.config.sessions.max_sessions {
             self.context.metrics.sessions_created.with_label_values(&["refused"]).inc();
@@ -97,48 +95,21 @@ impl SessionManager {
         drop(sessions);
         self.context.metrics.sessions_active.inc();
         self.context.metrics.sessions_created.with_label_values(&["created"]).inc();
-        let event = v1::SessionEvent {
-            session_id: info.id.clone(),
-            unix_ms: unix_ms(),
-            kind: Some(v1::session_event::Kind::Created(v1::SessionCreated { session: Some(info.to_proto()) })),
-        };
+        let event = wire::created_event(&info, unix_ms());
         let _ = self.events.send(OwnedEvent { owner: owner.to_string(), event });
         Ok(info)
     }
 
-    fn spec_from_request(&self, request: v1::CreateSessionRequest) -> Result<SessionSpec, ServerError> {
-        let camera =
-            scout_proto::convert::camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
-        let input_kind = match v1::InputKind::try_from(request.input_kind) {
-            Ok(v1::InputKind::Rgbd) => v1::InputKind::Rgbd,
-            Ok(v1::InputKind::Rgb) => v1::InputKind::Rgb,
-            _ => return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into())),
-        };
-        let depth_scale = if request.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { request.depth_scale };
-        if !(depth_scale.is_finite() && depth_scale > 0.0) {
-            return Err(ServerError::InvalidArgument(format!("depth_scale must be positive, got {depth_scale}")));
-        }
-        let uncertainty_encoding = match v1::MapEncoding::try_from(request.uncertainty_encoding) {
-            Ok(v1::MapEncoding::Unspecified) => v1::MapEncoding::Png8,
-            Ok(encoding) => encoding,
-            Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
-        };
-        let options = SessionOptions::from_request(&request)?;
+    /// What a session with `settings` asking for `options` runs on this server (new, or
+    /// resumed from a checkpoint with its resolved pipeline as the options).
+    fn spec(&self, settings: SessionSettings, options: &SessionOptions) -> Result<SessionSpec, ServerError> {
         let device = Device { gpu: self.budget.profile().gpu };
-        let resolved = ResolvedPipeline::resolve(&self.config, &options, input_kind == v1::InputKind::Rgb, device)?;
+        let monocular = settings.input_kind == InputKind::Rgb;
+        let resolved = ResolvedPipeline::resolve(&self.config, options, monocular, device)?;
         let pipeline = resolved.pipeline_config(&self.config);
         let mapper = pipeline.mapping.as_ref().and_then(|m| m.config.clone());
-        let memory = estimate_session_memory(&camera, &pipeline, mapper.as_ref());
-        Ok(SessionSpec {
-            name: request.name,
-            camera,
-            input_kind,
-            depth_scale,
-            uncertainty_encoding,
-            resolved,
-            pipeline,
-            memory,
-        })
+        let memory = estimate_session_memory(&settings.camera, &pipeline, mapper.as_ref());
+        Ok(SessionSpec { settings, resolved, pipeline, memory })
     }
 
     /// The session `id` if `owner` owns it; another tenant's session is not found.

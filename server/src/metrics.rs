@@ -123,13 +123,6 @@ impl Metrics {
         }
         String::from_utf8_lossy(&buffer).into_owned()
     }
-
-    /// Drops the per-session series of a closed session so label cardinality stays bounded.
-    pub fn forget_session(&self, session_id: &str) {
-        for class in crate::scheduler::Priority::ALL {
-            let _ = self.session_compute_us.remove_label_values(&[session_id, class.label()]);
-        }
-    }
 }
 
 /// Serves `GET /metrics` on `addr` until `shutdown` resolves.

@@ -17,15 +17,11 @@
 
 use std::path::PathBuf;
 
-use scout_proto::v1;
 use scout_slam::map::MapperConfig;
 use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
-use scout_slam::uncertainty::confidence::ConfidenceRule;
 
-use crate::config::{
-    ConfidenceChoice, Config, MapperPresetChoice, MappingMode, OdometrySection, Profile, TrackerConfig,
-};
+use crate::config::{ConfidenceRule, Config, MapperPresetChoice, MappingMode, OdometrySection, Profile, TrackerConfig};
 use crate::error::ServerError;
 
 /// Overrides of the `scout` profile's tracker; `None` keeps the server's value.
@@ -59,7 +55,8 @@ pub struct OdometryOverrides {
 }
 
 impl OdometryOverrides {
-    fn is_empty(&self) -> bool {
+    /// True when nothing is overridden.
+    pub fn is_empty(&self) -> bool {
         *self == Self::default()
     }
 }
@@ -72,7 +69,7 @@ pub struct SessionOptions {
     /// Uncertainty-weighted BA (`scout` only).
     pub uncertainty: Option<bool>,
     /// How `u_track` becomes a weight.
-    pub confidence: Option<ConfidenceChoice>,
+    pub confidence: Option<ConfidenceRule>,
     /// Build a map.
     pub mapping: Option<bool>,
     /// The mapper's preset.
@@ -119,8 +116,8 @@ impl SessionOptions {
             "uncertainty.enabled" => self.uncertainty = Some(flag()?),
             "uncertainty.confidence" => {
                 self.confidence = Some(match value {
-                    "code" => ConfidenceChoice::Code,
-                    "paper" => ConfidenceChoice::Paper,
+                    "code" => ConfidenceRule::Code,
+                    "paper" => ConfidenceRule::Paper,
                     _ => return Err(bad("expected code or paper")),
                 })
             }
@@ -151,110 +148,6 @@ impl SessionOptions {
             }
         }
         Ok(())
-    }
-
-    /// The options of a CreateSession request (its `pipeline` and `tracker` fields).
-    pub fn from_request(request: &v1::CreateSessionRequest) -> Result<Self, ServerError> {
-        let mut options = Self::default();
-        if let Some(p) = &request.pipeline {
-            options.profile = match v1::PipelineProfile::try_from(p.profile) {
-                Ok(v1::PipelineProfile::Unspecified) => None,
-                Ok(v1::PipelineProfile::Scout) => Some(Profile::Scout),
-                Ok(v1::PipelineProfile::Fast) => Some(Profile::Fast),
-                Err(_) => return Err(ServerError::InvalidArgument("unknown pipeline.profile".into())),
-            };
-            options.uncertainty = p.uncertainty;
-            options.confidence = match v1::ConfidenceRule::try_from(p.confidence) {
-                Ok(v1::ConfidenceRule::Unspecified) => None,
-                Ok(v1::ConfidenceRule::Code) => Some(ConfidenceChoice::Code),
-                Ok(v1::ConfidenceRule::Paper) => Some(ConfidenceChoice::Paper),
-                Err(_) => return Err(ServerError::InvalidArgument("unknown pipeline.confidence".into())),
-            };
-            options.mapping = p.mapping;
-            options.mapping_preset = match v1::MapperPreset::try_from(p.mapping_preset) {
-                Ok(v1::MapperPreset::Unspecified) => None,
-                Ok(v1::MapperPreset::Paper) => Some(MapperPresetChoice::Paper),
-                Ok(v1::MapperPreset::Cpu) => Some(MapperPresetChoice::Cpu),
-                Err(_) => return Err(ServerError::InvalidArgument("unknown pipeline.mapping_preset".into())),
-            };
-            if let Some(t) = &p.tracker {
-                options.tracker = BundleOverrides {
-                    keyframe_flow_px: t.keyframe_flow_px,
-                    max_frames_between_keyframes: t.max_frames_between_keyframes,
-                    window: t.window,
-                    motion_iterations: t.motion_iterations,
-                    pyramid_levels: t.pyramid_levels,
-                    max_depth_m: t.max_depth_m,
-                };
-            }
-        }
-        if let Some(t) = &request.tracker {
-            options.odometry = OdometryOverrides {
-                keyframe_flow_px: t.keyframe_flow_px,
-                max_depth_m: t.max_depth_m,
-                pyramid_levels: t.pyramid_levels,
-                iterations_per_level: t.iterations_per_level,
-            };
-            let kind_profile = match v1::TrackerKind::try_from(t.kind) {
-                Ok(v1::TrackerKind::Unspecified) => None,
-                Ok(v1::TrackerKind::Odometry) => Some(Profile::Fast),
-                Ok(v1::TrackerKind::BundleAdjustment) => Some(Profile::Scout),
-                Err(_) => return Err(ServerError::InvalidArgument("unknown tracker.kind".into())),
-            };
-            match (options.profile, kind_profile) {
-                (Some(a), Some(b)) if a != b => {
-                    return Err(ServerError::InvalidArgument(format!(
-                        "tracker.kind says the {} profile but pipeline.profile says {}",
-                        b.as_str(),
-                        a.as_str()
-                    )));
-                }
-                (None, Some(b)) => options.profile = Some(b),
-                _ => {}
-            }
-        }
-        Ok(options)
-    }
-
-    /// The request fields that carry these options (the inverse of [`Self::from_request`]).
-    pub fn to_request_fields(&self) -> (Option<v1::PipelineOptions>, Option<v1::TrackerOverrides>) {
-        let t = &self.tracker;
-        let pipeline = v1::PipelineOptions {
-            profile: match self.profile {
-                None => v1::PipelineProfile::Unspecified,
-                Some(Profile::Scout) => v1::PipelineProfile::Scout,
-                Some(Profile::Fast) => v1::PipelineProfile::Fast,
-            } as i32,
-            uncertainty: self.uncertainty,
-            confidence: match self.confidence {
-                None => v1::ConfidenceRule::Unspecified,
-                Some(ConfidenceChoice::Code) => v1::ConfidenceRule::Code,
-                Some(ConfidenceChoice::Paper) => v1::ConfidenceRule::Paper,
-            } as i32,
-            mapping: self.mapping,
-            mapping_preset: match self.mapping_preset {
-                None => v1::MapperPreset::Unspecified,
-                Some(MapperPresetChoice::Paper) => v1::MapperPreset::Paper,
-                Some(MapperPresetChoice::Cpu) => v1::MapperPreset::Cpu,
-            } as i32,
-            tracker: Some(v1::BundleOverrides {
-                keyframe_flow_px: t.keyframe_flow_px,
-                max_frames_between_keyframes: t.max_frames_between_keyframes,
-                window: t.window,
-                motion_iterations: t.motion_iterations,
-                pyramid_levels: t.pyramid_levels,
-                max_depth_m: t.max_depth_m,
-            }),
-        };
-        let o = &self.odometry;
-        let tracker = (!o.is_empty()).then_some(v1::TrackerOverrides {
-            keyframe_flow_px: o.keyframe_flow_px,
-            max_depth_m: o.max_depth_m,
-            pyramid_levels: o.pyramid_levels,
-            iterations_per_level: o.iterations_per_level,
-            kind: v1::TrackerKind::Unspecified as i32,
-        });
-        (Some(pipeline), tracker)
     }
 }
 
@@ -296,22 +189,27 @@ impl Device {
     }
 }
 
-/// What a session runs, every choice made.
-#[derive(Debug, Clone, PartialEq)]
+/// What a session runs, every choice made (checkpoints keep it as it is).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ResolvedPipeline {
     /// The profile.
     pub profile: Profile,
     /// Colour only (always `scout`).
     pub monocular: bool,
     /// Uncertainty-weighted BA with this confidence rule; `None`: uniform weights (or `fast`).
-    pub uncertainty: Option<ConfidenceChoice>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<ConfidenceRule>,
     /// The mapper preset when the session maps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mapping: Option<MapperPresetChoice>,
     /// The `scout` tracker's settings.
     pub tracker: TrackerConfig,
     /// The `fast` odometry's settings.
     pub odometry: OdometrySection,
-    /// DINOv2 is configured (else the classical descriptor).
+    /// DINOv2 is configured (else the classical descriptor): the server's models, not the
+    /// session's choice, so a checkpoint does not keep it.
+    #[serde(skip)]
     pub dinov2: bool,
 }
 
@@ -404,8 +302,8 @@ impl ResolvedPipeline {
             }
             _ => {}
         }
-        check_tracker(&tracker).map_err(ServerError::InvalidArgument)?;
-        check_odometry(&odometry).map_err(ServerError::InvalidArgument)?;
+        tracker.check().map_err(ServerError::InvalidArgument)?;
+        odometry.check().map_err(ServerError::InvalidArgument)?;
         Ok(Self {
             profile,
             monocular,
@@ -442,12 +340,9 @@ impl ResolvedPipeline {
         bundle.motion_iterations = t.motion_iterations;
         bundle.pyramid_levels = t.pyramid_levels as usize;
         bundle.max_depth_m = t.max_depth_m as f32;
-        bundle.uncertainty = self.uncertainty.map(|choice| {
+        bundle.uncertainty = self.uncertainty.map(|rule| {
             let mut u = TrackUncertaintyConfig::default();
-            u.confidence.rule = match choice {
-                ConfidenceChoice::Paper => ConfidenceRule::Paper,
-                ConfidenceChoice::Code => ConfidenceRule::Code,
-            };
+            u.confidence.rule = rule;
             u
         });
         let o = &self.odometry;
@@ -520,40 +415,14 @@ impl ResolvedPipeline {
                         "dual uncertainty ({} features, {} confidence rule)",
                         if self.dinov2 { "DINOv2" } else { "classical" },
                         match rule {
-                            ConfidenceChoice::Code => "code",
-                            ConfidenceChoice::Paper => "paper",
+                            ConfidenceRule::Code => "code",
+                            ConfidenceRule::Paper => "paper",
                         }
                     ),
                 };
                 format!("SCOUT-SLAM ({input} bundle adjustment, {uncertainty}; {mapping})")
             }
         }
-    }
-}
-
-/// Checks the `scout` tracker's settings against their ranges (the text names the key).
-pub fn check_tracker(t: &TrackerConfig) -> Result<(), String> {
-    in_range("tracker.keyframe_flow_px", t.keyframe_flow_px, 0.5, 32.0)?;
-    in_range("tracker.max_frames_between_keyframes", f64::from(t.max_frames_between_keyframes), 1.0, 300.0)?;
-    in_range("tracker.window", f64::from(t.window), 3.0, 100.0)?;
-    in_range("tracker.motion_iterations", f64::from(t.motion_iterations), 1.0, 50.0)?;
-    in_range("tracker.pyramid_levels", f64::from(t.pyramid_levels), 1.0, 5.0)?;
-    in_range("tracker.max_depth_m", t.max_depth_m, 0.5, 100.0)
-}
-
-/// Checks the `fast` odometry's settings against their ranges (the text names the key).
-pub fn check_odometry(o: &OdometrySection) -> Result<(), String> {
-    in_range("odometry.keyframe_flow_px", o.keyframe_flow_px, 1.0, 500.0)?;
-    in_range("odometry.max_depth_m", o.max_depth_m, 0.5, 100.0)?;
-    in_range("odometry.pyramid_levels", f64::from(o.pyramid_levels), 1.0, 6.0)?;
-    in_range("odometry.iterations_per_level", f64::from(o.iterations_per_level), 1.0, 100.0)
-}
-
-fn in_range(key: &str, value: f64, low: f64, high: f64) -> Result<(), String> {
-    if value.is_finite() && (low..=high).contains(&value) {
-        Ok(())
-    } else {
-        Err(format!("{key} = {value} is outside its range [{low}, {high}]"))
     }
 }
 
@@ -574,7 +443,7 @@ mod tests {
         let config = Config::default();
         let cpu = resolve(&config, &SessionOptions::default(), CPU).unwrap();
         assert_eq!(cpu.profile, Profile::Scout);
-        assert_eq!(cpu.uncertainty, Some(ConfidenceChoice::Code));
+        assert_eq!(cpu.uncertainty, Some(ConfidenceRule::Code));
         assert_eq!(cpu.mapping, None);
         let pipeline = cpu.pipeline_config(&config);
         assert_eq!(pipeline.tracker, TrackerKind::Bundle);
@@ -645,22 +514,5 @@ mod tests {
         assert!(resolved.describe().contains("monocular"));
         let fast = SessionOptions { profile: Some(Profile::Fast), ..Default::default() };
         assert!(ResolvedPipeline::resolve(&config, &fast, true, CPU).is_err());
-    }
-
-    #[test]
-    fn options_survive_the_request_round_trip() {
-        let config = Config::default();
-        for profile in ["scout", "fast"] {
-            let mut options = SessionOptions::default();
-            options.set("pipeline.profile", profile).unwrap();
-            options.set("mapping.enabled", "true").unwrap();
-            let resolved = resolve(&config, &options, CPU).unwrap();
-            let explicit = resolved.to_options();
-            let (pipeline, tracker) = explicit.to_request_fields();
-            let request = v1::CreateSessionRequest { pipeline, tracker, ..Default::default() };
-            let back = SessionOptions::from_request(&request).unwrap();
-            assert_eq!(back, explicit);
-            assert_eq!(resolve(&config, &back, GPU).unwrap(), resolved);
-        }
     }
 }

@@ -229,8 +229,12 @@ impl Scheduler {
         Ok(())
     }
 
-    /// Forgets a closed session's cost history.
+    /// Forgets a closed session's cost history and its metrics series.
     pub fn forget_session(&self, session: &str) {
+        // The per-session series go with the session, so label cardinality stays bounded.
+        for class in Priority::ALL {
+            let _ = self.inner.metrics.session_compute_us.remove_label_values(&[session, class.label()]);
+        }
         let mut state = self.lock();
         for class in &mut state.classes {
             if class.sessions.get(session).is_some_and(|q| q.jobs.is_empty()) {

@@ -13,12 +13,12 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 
+use crate::api::ScoutApi;
 use crate::auth::Authenticator;
 use crate::config::{Config, ConfigError};
 use crate::manager::SessionManager;
 use crate::metrics::Metrics;
 use crate::scheduler::Scheduler;
-use crate::service::ScoutApi;
 
 /// The server could not start or failed while running.
 #[derive(Debug, Error)]

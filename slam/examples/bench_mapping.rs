@@ -1,6 +1,6 @@
 //! Mapping benchmark: maps synthetic sequences with ground-truth poses and sensor depth (no
 //! tracker), with the uncertainty on and off, and scores the renders at the keyframe poses
-//! against the static views (DESIGN §6).
+//! against the static views (docs/DESIGN.md §6).
 //!
 //! ```text
 //! cargo run --release -p scout-slam --example bench_mapping -- [frames] [keyframe_every] [sequences] [backend]

@@ -22,6 +22,7 @@ pub mod memory;
 pub mod onnx;
 pub mod parallel;
 pub mod pipeline;
+pub mod rng;
 pub mod synth;
 pub mod track;
 pub mod uncertainty;

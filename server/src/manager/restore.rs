@@ -1,7 +1,8 @@
 //! Turning checkpoints on and resuming the sessions they hold when the server starts.
 //!
-//! Each session directory is read, its spec rebuilt from the manifest (the settings it was
-//! created with win over today's config), its pipeline resumed on the blocking pool, its journal
+//! Each session directory is read, its spec rebuilt from the manifest (the settings and
+//! pipeline it was created with, resolved again under today's config so that a server that
+//! forbids what it runs refuses it), its pipeline resumed on the blocking pool, its journal
 //! replayed, and its actor started with the same id, owner and durable sequence. A directory
 //! that cannot be restored is logged and left on disk for inspection; it never stops the server.
 
@@ -10,7 +11,8 @@ use scout_slam::pipeline::Pipeline;
 use super::{SessionManager, write};
 use crate::checkpoint::{CheckpointStore, LoadedSession};
 use crate::error::ServerError;
-use crate::session::{SessionHandle, SessionInfo, SessionSpec};
+use crate::session::SessionHandle;
+use crate::spec::{SessionInfo, SessionSpec};
 
 impl SessionManager {
     /// Sessions checkpoint into `store` from now on (call before creating any).
@@ -62,9 +64,9 @@ impl SessionManager {
                 self.config.sessions.max_sessions
             )));
         }
-        let mut spec: SessionSpec = self.spec_from_request(manifest.request()?)?;
+        let mut spec: SessionSpec = self.spec(manifest.settings.clone(), &manifest.pipeline.to_options())?;
         manifest.apply(&mut spec);
-        let (camera, config) = (spec.camera, spec.pipeline.clone());
+        let (camera, config) = (spec.settings.camera, spec.pipeline.clone());
         // A restored session holds its memory like a new one; the budget may have shrunk since.
         self.budget.reserve(&manifest.id, &spec.memory)?;
         let id = manifest.id.clone();

@@ -1,5 +1,5 @@
 //! Render quality: PSNR and SSIM between two RGB images, optionally over a subset of pixels
-//! (DESIGN §6: renders against the input views with dynamic pixels left out, and on synthetic
+//! (docs/DESIGN.md §6: renders against the input views with dynamic pixels left out, and on synthetic
 //! data against the static views where the moving objects stood).
 //!
 //! - PSNR `= 10 log10(1 / MSE)` on values in `[0, 1]` (8-bit values / 255), MSE over the three

@@ -36,7 +36,7 @@ use super::{FeatureExtractor, FeatureMap};
 use crate::EngineError;
 use crate::image::resize::resize_f32;
 use crate::image::{ImageF32, RgbImage};
-use crate::uncertainty::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// Cell size in pixels of the resized image (DINOv2 ViT-S/14's patch size).
 pub const DEFAULT_CELL_PX: u32 = 14;

@@ -1,6 +1,6 @@
 //! DINOv2 ViT-S/14 (with registers, optionally FiT3D fine-tuned) features through ONNX Runtime.
 //!
-//! The recipe is WildGS-SLAM's (DESIGN §4.2): the image is resized bilinearly so each side is a
+//! The recipe is WildGS-SLAM's (docs/DESIGN.md §4.2): the image is resized bilinearly so each side is a
 //! multiple of the 14-pixel patch, rounding down (384×512 → 378×504 → 27×36 patches; 360×640 →
 //! 350×630 → 25×45), normalised with the ImageNet mean and standard deviation, run through the
 //! network, and the last layer's patch tokens are L2-normalised into a [`FeatureMap`] (27×36×384

@@ -1,6 +1,6 @@
 //! Per-keyframe feature maps: the [`FeatureExtractor`] interface and the [`FeatureMap`] it returns.
 //!
-//! Features feed two consumers (DESIGN §4.2): the multi-view feature consistency (MFC) that trains
+//! Features feed two consumers (docs/DESIGN.md §4.2): the multi-view feature consistency (MFC) that trains
 //! the tracking adapter, at the 1/8 bundle-adjustment grid, and MUNet, at the extractor's own patch
 //! resolution. Every extractor returns L2-normalised vectors so a dot product is a cosine.
 

@@ -5,7 +5,8 @@ use nalgebra::{Matrix2, Matrix2x3, Point2, Point3, Vector2};
 use crate::EngineError;
 
 /// Radial (k1, k2, k3) and tangential (p1, p2) distortion coefficients, OpenCV's order.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Distortion {
     /// Radial coefficient of r².
     pub k1: f64,
@@ -116,7 +117,8 @@ impl Distortion {
 }
 
 /// A pinhole camera: focal lengths and principal point in pixels, image size, distortion.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PinholeCamera {
     /// Focal length along x, pixels.
     pub fx: f64,
@@ -131,6 +133,7 @@ pub struct PinholeCamera {
     /// Image height, pixels.
     pub height: u32,
     /// Lens distortion of the raw images; `None` for rectified input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub distortion: Option<Distortion>,
 }
 

@@ -1,4 +1,4 @@
-//! Compute pipelines built from `shaders/*.wgsl`, and the plumbing every kernel's host code
+//! Compute pipelines built from `shaders/*.wgsl` (beside this file), and the plumbing every kernel's host code
 //! shares: grow-only buffers, per-dispatch uniforms, dispatch geometry and readback.
 //!
 //! Each kernel is compiled from a generated `const` block (the constants of
@@ -31,8 +31,8 @@ const UNIFORM_SLOT_BYTES: u64 = 256;
 /// Most workgroups along one dispatch dimension (WebGPU's guaranteed limit).
 const MAX_GROUPS_PER_DIM: u32 = 65_535;
 
-const COMMON: &str = include_str!("../../../shaders/common.wgsl");
-const SPLAT_GEOMETRY: &str = include_str!("../../../shaders/splat_geometry.wgsl");
+const COMMON: &str = include_str!("shaders/common.wgsl");
+const SPLAT_GEOMETRY: &str = include_str!("shaders/splat_geometry.wgsl");
 
 /// The `const` block every kernel starts with.
 fn constants() -> String {
@@ -79,25 +79,25 @@ impl KernelName {
     /// The full WGSL source of the kernel.
     pub(crate) fn source(self) -> String {
         let (helpers, body): (&[&str], String) = match self {
-            Self::Project => (&[SPLAT_GEOMETRY], include_str!("../../../shaders/project.wgsl").into()),
-            Self::PrefixSumScan => (&[], include_str!("../../../shaders/prefix_sum_scan.wgsl").into()),
-            Self::PrefixSumAdd => (&[], include_str!("../../../shaders/prefix_sum_add.wgsl").into()),
-            Self::RadixCount => (&[], include_str!("../../../shaders/radix_count.wgsl").into()),
-            Self::RadixScatter => (&[], include_str!("../../../shaders/radix_scatter.wgsl").into()),
-            Self::Gather => (&[], include_str!("../../../shaders/gather.wgsl").into()),
-            Self::MapIntersections => (&[], include_str!("../../../shaders/map_intersections.wgsl").into()),
-            Self::TileRanges => (&[], include_str!("../../../shaders/tile_ranges.wgsl").into()),
-            Self::RasterizeForward => (&[], include_str!("../../../shaders/rasterize_forward.wgsl").into()),
+            Self::Project => (&[SPLAT_GEOMETRY], include_str!("shaders/project.wgsl").into()),
+            Self::PrefixSumScan => (&[], include_str!("shaders/prefix_sum_scan.wgsl").into()),
+            Self::PrefixSumAdd => (&[], include_str!("shaders/prefix_sum_add.wgsl").into()),
+            Self::RadixCount => (&[], include_str!("shaders/radix_count.wgsl").into()),
+            Self::RadixScatter => (&[], include_str!("shaders/radix_scatter.wgsl").into()),
+            Self::Gather => (&[], include_str!("shaders/gather.wgsl").into()),
+            Self::MapIntersections => (&[], include_str!("shaders/map_intersections.wgsl").into()),
+            Self::TileRanges => (&[], include_str!("shaders/tile_ranges.wgsl").into()),
+            Self::RasterizeForward => (&[], include_str!("shaders/rasterize_forward.wgsl").into()),
             Self::RasterizeBackward { native_atomics } => {
                 let accumulate = if native_atomics {
-                    include_str!("../../../shaders/atomic_native.wgsl")
+                    include_str!("shaders/atomic_native.wgsl")
                 } else {
-                    include_str!("../../../shaders/atomic_cas.wgsl")
+                    include_str!("shaders/atomic_cas.wgsl")
                 };
-                (&[], include_str!("../../../shaders/rasterize_backward.wgsl").replace("//ACCUMULATE", accumulate))
+                (&[], include_str!("shaders/rasterize_backward.wgsl").replace("//ACCUMULATE", accumulate))
             }
-            Self::ProjectBackward => (&[SPLAT_GEOMETRY], include_str!("../../../shaders/project_backward.wgsl").into()),
-            Self::Adam => (&[], include_str!("../../../shaders/adam.wgsl").into()),
+            Self::ProjectBackward => (&[SPLAT_GEOMETRY], include_str!("shaders/project_backward.wgsl").into()),
+            Self::Adam => (&[], include_str!("shaders/adam.wgsl").into()),
         };
         let mut source = constants();
         source.push_str(COMMON);

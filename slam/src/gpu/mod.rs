@@ -1,7 +1,7 @@
-//! The differentiable 3D Gaussian Splatting rasteriser (DESIGN.md §4.6).
+//! The differentiable 3D Gaussian Splatting rasteriser (docs/DESIGN.md §4.6).
 //!
 //! Two backends behind one API, [`Rasterizer`]: WGSL compute kernels on wgpu
-//! ([`GpuRasterizer`], kernels in `shaders/`, one per stage), and the `f64` CPU reference they
+//! ([`GpuRasterizer`], kernels in `gpu/shaders/`, one per stage), and the `f64` CPU reference they
 //! are tested against ([`CpuRasterizer`], stages in [`reference`]). A call is
 //! `forward(gaussians, camera, camera_from_world)` → RGB, unnormalised expected depth and alpha;
 //! `backward(per-pixel cotangents)` → gradients for every Gaussian parameter and the 6-DoF camera

@@ -45,9 +45,9 @@ use crate::EngineError;
 use crate::features::FeatureMap;
 use crate::geom::PinholeCamera;
 use crate::gpu::{GAUSSIAN_PARAMS, Gaussian, Rasterizer};
+use crate::rng::SplitMix64;
 use crate::uncertainty::adamw::AdamW;
 use crate::uncertainty::mlp::Mlp;
-use crate::uncertainty::rng::SplitMix64;
 
 /// The file's first eight bytes.
 pub const CHECKPOINT_MAGIC: [u8; 8] = *b"SCOUTMAP";

@@ -1,4 +1,4 @@
-//! The mapper's settings and its two presets: [`MapperConfig::paper`] (DESIGN §4.6, the
+//! The mapper's settings and its two presets: [`MapperConfig::paper`] (docs/DESIGN.md §4.6, the
 //! WildGS-SLAM / SCOUT-SLAM numbers) and [`MapperConfig::cpu`] (a reduced budget that maps a
 //! 200-frame synthetic sequence in minutes on two CPU cores).
 
@@ -35,7 +35,7 @@ pub struct DensifyConfig {
     pub min_age_iterations: u64,
 }
 
-/// How MUNet is trained online from the render residuals (DESIGN §4.6, `L_uncer + μ_reg L_reg`).
+/// How MUNet is trained online from the render residuals (docs/DESIGN.md §4.6, `L_uncer + μ_reg L_reg`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MunetTrainingConfig {
     /// AdamW on MUNet's weights (SCOUT-SLAM: lr 1e-4, weight decay 1e-4).
@@ -65,33 +65,33 @@ pub struct MunetTrainingConfig {
 pub struct MapperConfig {
     /// Mapping resolution as a fraction of the processing camera (1 = full size).
     pub mapping_scale: f64,
-    /// Optimisation iterations after each new keyframe (DESIGN: 450).
+    /// Optimisation iterations after each new keyframe (docs/DESIGN.md: 450).
     pub iterations_per_keyframe: usize,
-    /// Iterations of the initial optimisation once the warm-up keyframes are in (DESIGN: 1050).
+    /// Iterations of the initial optimisation once the warm-up keyframes are in (docs/DESIGN.md: 1050).
     pub init_iterations: usize,
     /// Keyframes collected before the first optimisation (WildGS-SLAM code 12, paper 15); they
     /// are initialised as they arrive and optimised together.
     pub warmup_keyframes: usize,
-    /// Fraction of a warm-up keyframe's valid depth pixels that become Gaussians (DESIGN: 1/16).
+    /// Fraction of a warm-up keyframe's valid depth pixels that become Gaussians (docs/DESIGN.md: 1/16).
     pub init_pixel_fraction_warmup: f64,
-    /// Fraction of a later keyframe's valid depth pixels that become Gaussians (DESIGN: 1/32).
+    /// Fraction of a later keyframe's valid depth pixels that become Gaussians (docs/DESIGN.md: 1/32).
     pub init_pixel_fraction: f64,
-    /// Opacity of new Gaussians (DESIGN: 0.5).
+    /// Opacity of new Gaussians (docs/DESIGN.md: 0.5).
     pub init_opacity: f32,
     /// A new Gaussian's standard deviation, as a multiple of its depth pixel's footprint times the
     /// sampling spacing `1/√fraction`.
     pub init_scale_factor: f32,
-    /// Most recent keyframes forming the local window (DESIGN: 10).
+    /// Most recent keyframes forming the local window (docs/DESIGN.md: 10).
     pub window_size: usize,
     /// Probability that an iteration's keyframe is drawn from the window rather than from the
-    /// history (DESIGN: half and half).
+    /// history (docs/DESIGN.md: half and half).
     pub window_probability: f64,
     /// Default number of iterations of [`super::Mapper::refine`] at session close (WildGS-SLAM:
     /// 20,000).
     pub final_refine_iterations: usize,
-    /// `μ_rgb`: weight of the colour term against the depth term (DESIGN: 0.8 on TUM).
+    /// `μ_rgb`: weight of the colour term against the depth term (docs/DESIGN.md: 0.8 on TUM).
     pub rgb_weight: f32,
-    /// Weight of D-SSIM inside `L_color = (1 − λ) L1 + λ D-SSIM` (DESIGN: 0.2).
+    /// Weight of D-SSIM inside `L_color = (1 − λ) L1 + λ D-SSIM` (docs/DESIGN.md: 0.2).
     pub dssim_weight: f32,
     /// `μ_iso`, weight of the isotropic regulariser on the scales (WildGS-SLAM: 10).
     pub iso_weight: f32,
@@ -154,7 +154,7 @@ fn munet_training(learning_rate: f64, warmup_steps: u64, regulariser_cells: usiz
 }
 
 impl MapperConfig {
-    /// DESIGN §4.6 / WildGS-SLAM: full processing resolution, 450 iterations per keyframe,
+    /// docs/DESIGN.md §4.6 / WildGS-SLAM: full processing resolution, 450 iterations per keyframe,
     /// 1,050 at initialisation after 12 warm-up keyframes, 1/16 then 1/32 of the pixels,
     /// window 10 with half the iterations from history, densify/prune every 1,500 iterations at
     /// offset 500 (gradient 0.0004, opacity 0.7, radius 20 px), 20,000 final iterations,

@@ -1,4 +1,4 @@
-//! Adaptive density control (3DGS §5 with WildGS-SLAM's thresholds, DESIGN §4.6).
+//! Adaptive density control (3DGS §5 with WildGS-SLAM's thresholds, docs/DESIGN.md §4.6).
 //!
 //! At each scheduled step, over the Gaussians as they are:
 //!
@@ -21,7 +21,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use super::config::DensifyConfig;
 use super::store::GaussianStore;
 use crate::gpu::Gaussian;
-use crate::uncertainty::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// What one densification step did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -121,7 +121,7 @@ pub(crate) fn weighted_dssim(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::uncertainty::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     fn random_image(rng: &mut SplitMix64, n: usize) -> Vec<f32> {
         (0..3 * n).map(|_| rng.uniform(0.1, 0.9) as f32).collect()

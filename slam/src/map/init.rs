@@ -1,4 +1,4 @@
-//! New Gaussians from a keyframe's depth (DESIGN §4.6): a random subset of the valid depth
+//! New Gaussians from a keyframe's depth (docs/DESIGN.md §4.6): a random subset of the valid depth
 //! pixels (1/16 of them during warm-up, 1/32 afterwards) is back-projected to the surface, each
 //! point becoming an isotropic Gaussian with the pixel's colour and opacity 0.5.
 //!
@@ -12,7 +12,7 @@ use nalgebra::Isometry3;
 
 use crate::geom::PinholeCamera;
 use crate::gpu::Gaussian;
-use crate::uncertainty::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// What to initialise from: one keyframe at the mapping resolution.
 #[derive(Debug, Clone, Copy)]

@@ -1,4 +1,4 @@
-//! The render loss of one mapping iteration and its per-pixel cotangents (DESIGN §4.6):
+//! The render loss of one mapping iteration and its per-pixel cotangents (docs/DESIGN.md §4.6):
 //!
 //! ```text
 //! L = (1/N) Σ_p w_p [ μ_rgb ((1 − λ) L1_p + λ D-SSIM_p) + (1 − μ_rgb) v_p |D̂_p − D̃_p| ]  +  μ_iso L_iso
@@ -193,7 +193,7 @@ pub(crate) fn normalize_weights(weights: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::uncertainty::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     fn inputs_fixture(seed: u64, w: u32, h: u32) -> (RenderOutput, Vec<f32>, Vec<f32>, Vec<f32>) {
         let n = (w * h) as usize;

@@ -25,8 +25,8 @@ use crate::geom::PinholeCamera;
 use crate::gpu::reference::{Splat, project_splat};
 use crate::gpu::{Gaussian, Rasterizer, RenderOutput};
 use crate::image::{DepthImage, ImageF32, RgbImage};
+use crate::rng::SplitMix64;
 use crate::uncertainty::mlp::Mlp;
-use crate::uncertainty::rng::SplitMix64;
 
 /// Below this accumulated opacity a rendered pixel has no depth (0 in [`RenderedView::depth_m`]).
 pub const RENDER_DEPTH_MIN_ALPHA: f32 = 0.5;

@@ -1,5 +1,5 @@
 //! Mapping: the 3D Gaussian Splatting map of a session, optimised online from keyframes with
-//! MUNet's uncertainty down-weighting distractors (DESIGN §4.5–4.6; WildGS-SLAM's mapper with
+//! MUNet's uncertainty down-weighting distractors (docs/DESIGN.md §4.5–4.6; WildGS-SLAM's mapper with
 //! SCOUT-SLAM's adaptive prior).
 //!
 //! [`Mapper`] is synchronous: [`Mapper::add_keyframe`] initialises Gaussians from the keyframe's

@@ -100,7 +100,7 @@ mod tests {
     use super::*;
     use crate::gpu::reference::{AdamState, adam_step};
     use crate::gpu::{flatten, unflatten};
-    use crate::uncertainty::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     fn random_gaussians(rng: &mut SplitMix64, n: usize) -> Vec<Gaussian> {
         (0..n).map(|_| Gaussian::from_array(&std::array::from_fn(|_| rng.normal() as f32))).collect()

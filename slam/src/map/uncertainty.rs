@@ -1,5 +1,5 @@
 //! MUNet inside the mapper: its prediction `u_map` for a keyframe, the per-pixel weights the
-//! render loss takes from it, and its online training from the render residuals (DESIGN §4.6).
+//! render loss takes from it, and its online training from the render residuals (docs/DESIGN.md §4.6).
 //!
 //! One training step, on the keyframe of the current iteration, after its render:
 //!
@@ -23,10 +23,10 @@ use super::config::MunetTrainingConfig;
 use crate::EngineError;
 use crate::features::FeatureMap;
 use crate::image::ImageF32;
+use crate::rng::SplitMix64;
 use crate::uncertainty::adamw::AdamW;
 use crate::uncertainty::loss::{UncerInputs, uncertainty_loss, variance_regulariser};
 use crate::uncertainty::mlp::{Mlp, MlpForward};
-use crate::uncertainty::rng::SplitMix64;
 use crate::uncertainty::ssim::{SsimConfig, modified_ssim, to_feature_grid};
 use crate::uncertainty::upsample::Resample;
 

@@ -1,5 +1,5 @@
 //! A metric monocular depth network over ONNX Runtime: the depth prior D̃ of monocular sessions
-//! (DESIGN §4.3; Metric3D v2 in the paper).
+//! (docs/DESIGN.md §4.3; Metric3D v2 in the paper).
 //!
 //! Contract of the ONNX file (`tools/export_metric3d.py` writes one): one input, an RGB batch
 //! `[1, 3, H, W]` normalised with the ImageNet mean/std; its first output (or the configured one)

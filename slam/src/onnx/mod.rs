@@ -1,6 +1,6 @@
 //! ONNX Runtime: loading the runtime library once per process, and running `f32` models.
 //!
-//! The learned parts of the engine that have public weights — DINOv2 features (DESIGN §4.2) and
+//! The learned parts of the engine that have public weights — DINOv2 features (docs/DESIGN.md §4.2) and
 //! the metric depth prior of monocular sessions (§4.3) — run through ONNX Runtime. The runtime is
 //! not linked at build time: `ort`'s `load-dynamic` feature opens `libonnxruntime.so` when the first
 //! model is loaded, so the engine builds and runs without it and only sessions that configure a

@@ -70,7 +70,7 @@ pub(crate) fn to_rgb8(color: &[[f32; 3]], width: u32, height: u32, sigma: f32, s
     for (i, c) in color.iter().enumerate() {
         let mut rng = SplitMix64::new(frame_seed ^ (i as u64).wrapping_mul(GOLDEN));
         for &channel in c {
-            let noise = if sigma > 0.0 { sigma * rng.next_gaussian() as f32 } else { 0.0 };
+            let noise = if sigma > 0.0 { sigma * rng.portable_normal() as f32 } else { 0.0 };
             data.push(((channel + noise) * 255.0).round().clamp(0.0, 255.0) as u8);
         }
     }
@@ -121,7 +121,7 @@ pub(crate) fn to_sensor_depth(
                 continue;
             }
             let mut rng = SplitMix64::new(frame_seed ^ (i as u64).wrapping_mul(GOLDEN));
-            let (drop_draw, noise) = (rng.next_f64(), rng.next_gaussian());
+            let (drop_draw, noise) = (rng.next_f64(), rng.portable_normal());
             if cos_incidence[i] < GRAZING_COS || drop_draw < RANDOM_DROPOUT {
                 continue;
             }

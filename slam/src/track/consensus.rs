@@ -17,7 +17,7 @@ use nalgebra::{Isometry3, Point3};
 
 use crate::geom::PinholeCamera;
 use crate::geom::umeyama::umeyama;
-use crate::uncertainty::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// One correspondence between a keyframe pixel and the current frame.
 #[derive(Debug, Clone, Copy, PartialEq)]

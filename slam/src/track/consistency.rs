@@ -1,4 +1,4 @@
-//! The multi-view depth-consistency mask `M_i` of the depth prior (DESIGN §4.4, WildGS-SLAM):
+//! The multi-view depth-consistency mask `M_i` of the depth prior (docs/DESIGN.md §4.4, WildGS-SLAM):
 //! a keyframe's prior inverse depth is used by bundle adjustment only where other keyframes'
 //! priors agree with it.
 //!

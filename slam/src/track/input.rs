@@ -1,4 +1,4 @@
-//! Input preparation (DESIGN §4.1): undistort, resize and crop each frame to the processing
+//! Input preparation (docs/DESIGN.md §4.1): undistort, resize and crop each frame to the processing
 //! size, with the intrinsics scaled to match, and the 1/8 bundle-adjustment grid camera.
 
 use crate::EngineError;

@@ -1,4 +1,4 @@
-//! The tracker's side of the dual uncertainty (DESIGN §4.5): the MUNet snapshot, the tracking
+//! The tracker's side of the dual uncertainty (docs/DESIGN.md §4.5): the MUNet snapshot, the tracking
 //! uncertainty adapter (TUA) trained at every local BA call, and the per-keyframe BA confidence
 //! `w = confidence(u_track)` that multiplies the flow weights of the keyframe's outgoing edges.
 //!

@@ -13,8 +13,9 @@ use crate::image::ImageF32;
 /// Default lower clamp `ε` of the paper's rule.
 pub const DEFAULT_EPSILON: f32 = 1e-3;
 
-/// Which map from `u` to `w`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which map from `u` to `w` (configs spell it `paper` or `code`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum ConfidenceRule {
     /// `clamp(1/u², ε, 1)`.
     #[default]

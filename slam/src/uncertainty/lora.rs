@@ -13,8 +13,8 @@
 use nalgebra::DMatrix;
 
 use super::mlp::{Mlp, MlpForward};
-use super::rng::SplitMix64;
 use crate::EngineError;
+use crate::rng::SplitMix64;
 
 /// The TUA's rank (SCOUT code and paper).
 pub const DEFAULT_RANK: usize = 8;

@@ -15,10 +15,10 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::rng::SplitMix64;
 use crate::EngineError;
 use crate::features::FeatureMap;
 use crate::image::ImageF32;
+use crate::rng::SplitMix64;
 
 /// MUNet's input width (DINOv2 ViT-S channels).
 pub const MUNET_INPUT: usize = 384;

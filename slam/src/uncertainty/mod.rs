@@ -1,6 +1,6 @@
 //! Uncertainty: MUNet, the tracking uncertainty adapter (TUA), multi-view feature consistency
 //! (MFC), AdamW, the BA confidence, and MUNet's training loss with the spatially-adaptive prior
-//! (DESIGN §4.5, §4.6; SCOUT-SLAM §3).
+//! (docs/DESIGN.md §4.5, §4.6; SCOUT-SLAM §3).
 //!
 //! How the pieces connect:
 //!
@@ -39,7 +39,6 @@ pub mod lora;
 pub mod loss;
 pub mod mfc;
 pub mod mlp;
-pub mod rng;
 pub mod spatial;
 pub mod ssim;
 pub mod tua;

@@ -304,9 +304,9 @@ fn validate(inputs: &TuaInputs<'_>) -> Result<(), EngineError> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::rng::SplitMix64;
     use crate::uncertainty::mfc::tests::{moving_object_pair, object_cell, pair_features};
     use crate::uncertainty::mlp::tests::random_batch;
-    use crate::uncertainty::rng::SplitMix64;
     use nalgebra::{Translation3, UnitQuaternion};
 
     #[test]

@@ -1,4 +1,4 @@
-//! The bundle-adjustment tracker's settings and their defaults (the constants of DESIGN §4.4).
+//! The bundle-adjustment tracker's settings and their defaults (the constants of docs/DESIGN.md §4.4).
 
 use super::weights::DEFAULT_TUKEY_SIGMAS;
 use crate::track::consensus::ConsensusConfig;
@@ -9,7 +9,7 @@ use crate::track::input::InputConfig;
 use crate::track::odometry::OdometryConfig;
 use crate::track::uncertainty::TrackUncertaintyConfig;
 
-/// Tuning of the tracker; the defaults are the constants of DESIGN §4.4.
+/// Tuning of the tracker; the defaults are the constants of docs/DESIGN.md §4.4.
 #[derive(Debug, Clone)]
 pub struct BundleConfig {
     /// Processing size.
@@ -24,7 +24,7 @@ pub struct BundleConfig {
     /// `redundant_flow_px` of the previous keyframe has still run its local BA (and trained the
     /// uncertainty), but is removed again, and the next is forced `max_frames_between_keyframes`
     /// frames later. A camera standing still then keeps the keyframe it has instead of chaining
-    /// keyframes with no baseline between them (DESIGN §4.4: any candidate within 3 px is
+    /// keyframes with no baseline between them (docs/DESIGN.md §4.4: any candidate within 3 px is
     /// removed). On (default), with [`Self::max_keyframe_age`] 30, uniform weights: the still
     /// synthetic camera's ATE went from 12.8 to 6.3 mm, dynamic_static_cam's from 17.3 to 8.2,
     /// dynamic_walk's from 30.4 to 13.9 (BENCHMARKS.md, session 6). Off keeps every forced
@@ -61,7 +61,7 @@ pub struct BundleConfig {
     pub history_keyframes: usize,
     /// Iterations of the final global BA: with the depth prior, then (if `final_without_prior`) without.
     pub final_iterations: (u32, u32),
-    /// Drop the depth prior in the second final stage (DESIGN: "depth prior off at the end").
+    /// Drop the depth prior in the second final stage (docs/DESIGN.md: "depth prior off at the end").
     pub final_without_prior: bool,
     /// Keyframes each frame is tracked against (motion-only BA).
     pub motion_sources: usize,

@@ -1,4 +1,4 @@
-//! The bundle-adjustment tracker (DESIGN §4.4): every frame is tracked by motion-only BA
+//! The bundle-adjustment tracker (docs/DESIGN.md §4.4): every frame is tracked by motion-only BA
 //! against the newest keyframes; keyframes join a graph whose 25-keyframe window is optimised
 //! by dense BA (poses and per-pixel inverse depths) after each new keyframe; a global BA runs
 //! every 20 keyframes and at the end.

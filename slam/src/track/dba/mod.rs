@@ -1,4 +1,4 @@
-//! Dense bundle adjustment (DBA) over a keyframe graph, DROID-SLAM style (DESIGN §4.4).
+//! Dense bundle adjustment (DBA) over a keyframe graph, DROID-SLAM style (docs/DESIGN.md §4.4).
 //!
 //! Keyframe `i` has a pose `T_i` (camera from world) and an inverse-depth map `d_i` on the BA
 //! grid; edge `(i, j)` gives, per source pixel `p`, a flow target `f̃_ij(p)` in keyframe `j`'s grid

@@ -6,7 +6,7 @@
 //! classical implementation ([`ClassicalOperator`]): coarse-to-fine, inverse-compositional
 //! Lucas–Kanade alignment of a patch around every grid cell, starting at the geometric
 //! reprojection the caller computed, with a confidence from the alignment residual, the patch
-//! texture and forward–backward consistency (DESIGN.md §4.4).
+//! texture and forward–backward consistency (docs/DESIGN.md §4.4).
 //!
 //! Coordinates: full-resolution ("processing image") pixel centres are integers; grid pixel
 //! `(u, v)` is centred on full-resolution `(8u + 3.5, 8v + 3.5)`, which is what
@@ -121,7 +121,7 @@ pub struct FlowTargets {
 }
 
 /// Turns geometric flow predictions into measured flow targets with confidences (DROID's update
-/// operator, in the role DESIGN.md §4.4 gives it).
+/// operator, in the role docs/DESIGN.md §4.4 gives it).
 pub trait UpdateOperator: Send {
     /// Refines `initial` (grid coords in the target; NaN = no prediction → weight 0) into targets
     /// with confidences. `initial` has `grid_width * grid_height` entries, row-major; missing

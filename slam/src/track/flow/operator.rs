@@ -116,7 +116,7 @@ enum Reject {
     ForwardBackward,
 }
 
-/// The classical [`UpdateOperator`] of DESIGN.md §4.4: coarse-to-fine inverse-compositional
+/// The classical [`UpdateOperator`] of docs/DESIGN.md §4.4: coarse-to-fine inverse-compositional
 /// Lucas–Kanade of a patch around each source grid cell, started at the caller's geometric
 /// prediction, with gain/offset-invariant residuals and a forward–backward check.
 ///

@@ -14,6 +14,32 @@ struct Camera {
     num_splats: u32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
+// The uniform of a kernel over `n` elements with nothing else to know (gather, prefix sums, tile
+// ranges); 16 bytes like every uniform.
+struct CountParams {
+    n: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// The uniform of one radix-sort pass: `n` keys, the digit's bit `shift`, `num_blocks` blocks of
+// per-workgroup counts.
+struct RadixParams {
+    n: u32,
+    shift: u32,
+    num_blocks: u32,
+    _pad: u32,
+}
+
+// The uniform of the per-pixel rasteriser kernels: image and tile-grid size.
+struct ImageParams {
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+}
+
 // WGSL has no isnan/isinf, and a compiler may assume arithmetic never produces NaN, so test the
 // exponent bits directly.
 fn is_finite(x: f32) -> bool {

@@ -4,14 +4,7 @@
 // `ranges` first, so tiles without intersections read [0, 0).
 // CPU reference: bin_tiles in slam/src/gpu/reference/tiles.rs.
 
-struct Params {
-    n: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: CountParams;
 @group(0) @binding(1) var<storage, read> tile_ids: array<u32>;
 @group(0) @binding(2) var<storage, read_write> ranges: array<u32>;
 

@@ -5,14 +5,7 @@
 // workgroup memory: no subgroup operations, so no assumption about the subgroup size.
 // CPU reference: an exclusive running sum (slam/src/gpu/sort.rs tests).
 
-struct Params {
-    n: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: CountParams;
 @group(0) @binding(1) var<storage, read_write> data: array<u32>;
 @group(0) @binding(2) var<storage, read_write> block_sums: array<u32>;
 

@@ -2,14 +2,7 @@
 // workgroup (2D grid, see global_index). Puts the per-splat tile counts into depth order before
 // their prefix sum, so intersections come out front to back within every tile.
 
-struct Params {
-    n: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: CountParams;
 @group(0) @binding(1) var<storage, read> src: array<u32>;
 @group(0) @binding(2) var<storage, read> index: array<u32>;
 @group(0) @binding(3) var<storage, read_write> out: array<u32>;

@@ -2,14 +2,7 @@
 // WORKGROUP_SIZE (256) per workgroup, one workgroup per block of prefix_sum_scan: adds the
 // scanned total of all earlier blocks to each element of the block.
 
-struct Params {
-    n: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: CountParams;
 @group(0) @binding(1) var<storage, read_write> data: array<u32>;
 @group(0) @binding(2) var<storage, read> block_offsets: array<u32>;
 

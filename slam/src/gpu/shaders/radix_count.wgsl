@@ -5,14 +5,7 @@
 // sum of `counts` the scatter offset of every (digit, block) pair.
 // CPU reference: a stable sort by key (slam/src/gpu/sort.rs tests).
 
-struct Params {
-    n: u32,
-    shift: u32,
-    num_blocks: u32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: RadixParams;
 @group(0) @binding(1) var<storage, read> keys: array<u32>;
 @group(0) @binding(2) var<storage, read_write> counts: array<u32>;
 

@@ -9,14 +9,7 @@
 // alpha, final transmittance; last[p] = one past the intersection index of the last splat that
 // contributed (the backward pass starts there).
 
-struct Params {
-    width: u32,
-    height: u32,
-    tiles_x: u32,
-    tiles_y: u32,
-}
-
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: ImageParams;
 @group(0) @binding(1) var<storage, read> ranges: array<u32>;
 @group(0) @binding(2) var<storage, read> splat_ids: array<u32>;
 @group(0) @binding(3) var<storage, read> proj: array<f32>;

@@ -6,16 +6,9 @@
 // word d / 2, half d % 2); a block has at most 256 keys, so no counter overflows. No subgroup
 // operations, so no assumption about the subgroup size.
 
-struct Params {
-    n: u32,
-    shift: u32,
-    num_blocks: u32,
-    _pad: u32,
-}
-
 const WORDS: u32 = 8u;
 
-@group(0) @binding(0) var<uniform> u: Params;
+@group(0) @binding(0) var<uniform> u: RadixParams;
 @group(0) @binding(1) var<storage, read> keys_in: array<u32>;
 @group(0) @binding(2) var<storage, read> values_in: array<u32>;
 @group(0) @binding(3) var<storage, read> offsets: array<u32>;

@@ -1,0 +1,439 @@
+//! The server's proto edge: every conversion between `scout.v1` messages and the server's
+//! domain types ([`crate::spec`], [`crate::options`], engine results), in one place.
+//!
+//! Handlers in [`crate::api`] call these on the way in (requests become domain values, checked
+//! once) and on the way out (descriptions, updates, trajectories, renders). The value-level
+//! conversions that the client shares (poses, intrinsics, decoder enums, per-pixel maps) are
+//! `scout_proto::convert`'s; this module builds on them.
+
+use nalgebra::Isometry3;
+use scout_proto::convert::{ConversionError, camera_from_proto, camera_to_proto, pixel_map};
+use scout_proto::v1;
+use scout_slam::geom::PinholeCamera;
+use scout_slam::image::{ImageF32, decode_color, decode_depth};
+use scout_slam::map::RenderedView;
+use scout_slam::pipeline::{FrameResult, InputFrame, TrackingStatus};
+
+use crate::config::{ConfidenceRule, MapperPresetChoice, Profile};
+use crate::error::ServerError;
+use crate::options::{BundleOverrides, OdometryOverrides, SessionOptions};
+use crate::spec::{InputKind, MapEncoding, SessionInfo, SessionRequest, SessionSettings, SessionState};
+
+/// Depth units per metre when a request leaves `depth_scale` at 0 (the TUM convention).
+pub const DEFAULT_DEPTH_SCALE: f64 = 5000.0;
+
+/// A CreateSession request as domain values, every field checked.
+pub fn session_request(request: v1::CreateSessionRequest) -> Result<SessionRequest, ServerError> {
+    let camera = camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+    let input_kind = match v1::InputKind::try_from(request.input_kind) {
+        Ok(v1::InputKind::Rgbd) => InputKind::Rgbd,
+        Ok(v1::InputKind::Rgb) => InputKind::Rgb,
+        _ => return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into())),
+    };
+    let depth_scale = if request.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { request.depth_scale };
+    if !(depth_scale.is_finite() && depth_scale > 0.0) {
+        return Err(ServerError::InvalidArgument(format!("depth_scale must be positive, got {depth_scale}")));
+    }
+    let uncertainty_encoding = match v1::MapEncoding::try_from(request.uncertainty_encoding) {
+        Ok(v1::MapEncoding::Unspecified | v1::MapEncoding::Png8) => MapEncoding::Png8,
+        Ok(v1::MapEncoding::F16) => MapEncoding::F16,
+        Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
+    };
+    let options = session_options(&request)?;
+    let settings = SessionSettings { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding };
+    Ok(SessionRequest { settings, options })
+}
+
+/// A proto enum field whose zero value means "not set": `None` or the domain value that `known`
+/// gives, or INVALID_ARGUMENT naming `field` for a value this build does not know.
+fn optional_enum<P: TryFrom<i32>, D>(
+    raw: i32,
+    field: &str,
+    known: impl FnOnce(P) -> Option<D>,
+) -> Result<Option<D>, ServerError> {
+    P::try_from(raw).map(known).map_err(|_| ServerError::InvalidArgument(format!("unknown {field}")))
+}
+
+/// The options of a CreateSession request (its `pipeline` and `tracker` fields).
+pub fn session_options(request: &v1::CreateSessionRequest) -> Result<SessionOptions, ServerError> {
+    let mut options = SessionOptions::default();
+    if let Some(p) = &request.pipeline {
+        options.profile = optional_enum(p.profile, "pipeline.profile", |profile| match profile {
+            v1::PipelineProfile::Unspecified => None,
+            v1::PipelineProfile::Scout => Some(Profile::Scout),
+            v1::PipelineProfile::Fast => Some(Profile::Fast),
+        })?;
+        options.uncertainty = p.uncertainty;
+        options.confidence = optional_enum(p.confidence, "pipeline.confidence", |rule| match rule {
+            v1::ConfidenceRule::Unspecified => None,
+            v1::ConfidenceRule::Code => Some(ConfidenceRule::Code),
+            v1::ConfidenceRule::Paper => Some(ConfidenceRule::Paper),
+        })?;
+        options.mapping = p.mapping;
+        options.mapping_preset = optional_enum(p.mapping_preset, "pipeline.mapping_preset", |preset| match preset {
+            v1::MapperPreset::Unspecified => None,
+            v1::MapperPreset::Paper => Some(MapperPresetChoice::Paper),
+            v1::MapperPreset::Cpu => Some(MapperPresetChoice::Cpu),
+        })?;
+        if let Some(t) = &p.tracker {
+            options.tracker = BundleOverrides {
+                keyframe_flow_px: t.keyframe_flow_px,
+                max_frames_between_keyframes: t.max_frames_between_keyframes,
+                window: t.window,
+                motion_iterations: t.motion_iterations,
+                pyramid_levels: t.pyramid_levels,
+                max_depth_m: t.max_depth_m,
+            };
+        }
+    }
+    if let Some(t) = &request.tracker {
+        options.odometry = OdometryOverrides {
+            keyframe_flow_px: t.keyframe_flow_px,
+            max_depth_m: t.max_depth_m,
+            pyramid_levels: t.pyramid_levels,
+            iterations_per_level: t.iterations_per_level,
+        };
+        let kind_profile = optional_enum(t.kind, "tracker.kind", |kind| match kind {
+            v1::TrackerKind::Unspecified => None,
+            v1::TrackerKind::Odometry => Some(Profile::Fast),
+            v1::TrackerKind::BundleAdjustment => Some(Profile::Scout),
+        })?;
+        match (options.profile, kind_profile) {
+            (Some(a), Some(b)) if a != b => {
+                return Err(ServerError::InvalidArgument(format!(
+                    "tracker.kind says the {} profile but pipeline.profile says {}",
+                    b.as_str(),
+                    a.as_str()
+                )));
+            }
+            (None, Some(b)) => options.profile = Some(b),
+            _ => {}
+        }
+    }
+    Ok(options)
+}
+
+/// The request fields that carry `options` (the inverse of [`session_options`]).
+pub fn options_to_proto(options: &SessionOptions) -> (Option<v1::PipelineOptions>, Option<v1::TrackerOverrides>) {
+    let t = &options.tracker;
+    let pipeline = v1::PipelineOptions {
+        profile: match options.profile {
+            None => v1::PipelineProfile::Unspecified,
+            Some(Profile::Scout) => v1::PipelineProfile::Scout,
+            Some(Profile::Fast) => v1::PipelineProfile::Fast,
+        } as i32,
+        uncertainty: options.uncertainty,
+        confidence: match options.confidence {
+            None => v1::ConfidenceRule::Unspecified,
+            Some(ConfidenceRule::Code) => v1::ConfidenceRule::Code,
+            Some(ConfidenceRule::Paper) => v1::ConfidenceRule::Paper,
+        } as i32,
+        mapping: options.mapping,
+        mapping_preset: match options.mapping_preset {
+            None => v1::MapperPreset::Unspecified,
+            Some(MapperPresetChoice::Paper) => v1::MapperPreset::Paper,
+            Some(MapperPresetChoice::Cpu) => v1::MapperPreset::Cpu,
+        } as i32,
+        tracker: Some(v1::BundleOverrides {
+            keyframe_flow_px: t.keyframe_flow_px,
+            max_frames_between_keyframes: t.max_frames_between_keyframes,
+            window: t.window,
+            motion_iterations: t.motion_iterations,
+            pyramid_levels: t.pyramid_levels,
+            max_depth_m: t.max_depth_m,
+        }),
+    };
+    let o = &options.odometry;
+    let tracker = (!o.is_empty()).then_some(v1::TrackerOverrides {
+        keyframe_flow_px: o.keyframe_flow_px,
+        max_depth_m: o.max_depth_m,
+        pyramid_levels: o.pyramid_levels,
+        iterations_per_level: o.iterations_per_level,
+        kind: v1::TrackerKind::Unspecified as i32,
+    });
+    (Some(pipeline), tracker)
+}
+
+fn map_encoding(encoding: MapEncoding) -> v1::MapEncoding {
+    match encoding {
+        MapEncoding::F16 => v1::MapEncoding::F16,
+        MapEncoding::Png8 => v1::MapEncoding::Png8,
+    }
+}
+
+/// The proto description of a session.
+pub fn session(info: &SessionInfo) -> v1::Session {
+    let settings = &info.spec.settings;
+    v1::Session {
+        id: info.id.clone(),
+        name: settings.name.clone(),
+        intrinsics: Some(camera_to_proto(&settings.camera)),
+        width: settings.camera.width,
+        height: settings.camera.height,
+        input_kind: match settings.input_kind {
+            InputKind::Rgb => v1::InputKind::Rgb,
+            InputKind::Rgbd => v1::InputKind::Rgbd,
+        } as i32,
+        depth_scale: settings.depth_scale,
+        state: match info.state {
+            SessionState::Active => v1::SessionState::Active,
+            SessionState::Closed => v1::SessionState::Closed,
+        } as i32,
+        frames_tracked: info.frames_tracked,
+        keyframes: info.keyframes,
+        last_durable_sequence: info.last_durable_sequence,
+        created_unix_ms: info.created_unix_ms,
+        last_activity_unix_ms: info.last_activity_unix_ms,
+        streaming: info.streaming,
+        uncertainty_encoding: map_encoding(settings.uncertainty_encoding) as i32,
+        reserved_memory_bytes: info.spec.memory.total_bytes(),
+        pipeline: options_to_proto(&info.spec.resolved.to_options()).0,
+        pipeline_description: info.spec.resolved.describe(),
+        tracking: tracking_state(info.tracking) as i32,
+    }
+}
+
+/// Decodes a proto frame for a session. The images' sizes, the timestamp and the sequence
+/// order are the engine's to check ([`scout_slam::pipeline::Pipeline::process`]), once.
+pub fn decode_frame(frame: v1::Frame, settings: &SessionSettings) -> Result<InputFrame, ServerError> {
+    let (width, height) = (settings.camera.width, settings.camera.height);
+    let color_encoding = scout_proto::convert::color_encoding(frame.color_encoding)?;
+    let color = decode_color(&frame.color, color_encoding, width, height)?;
+    let depth = match settings.input_kind {
+        InputKind::Rgbd => {
+            if frame.depth.is_empty() {
+                return Err(ServerError::InvalidArgument(format!(
+                    "frame {}: depth is required in an RGBD session",
+                    frame.sequence
+                )));
+            }
+            let depth_encoding = scout_proto::convert::depth_encoding(frame.depth_encoding)?;
+            Some(decode_depth(&frame.depth, depth_encoding, width, height, settings.depth_scale)?)
+        }
+        InputKind::Rgb => None,
+    };
+    Ok(InputFrame { sequence: frame.sequence, timestamp_s: frame.timestamp_s, color, depth })
+}
+
+/// The proto spelling of a frame's tracking status (`UNSPECIFIED` before the first frame).
+pub fn tracking_state(status: Option<TrackingStatus>) -> v1::TrackingState {
+    match status {
+        None => v1::TrackingState::Unspecified,
+        Some(TrackingStatus::Ok) => v1::TrackingState::Ok,
+        Some(TrackingStatus::Lost) => v1::TrackingState::Lost,
+        Some(TrackingStatus::Relocalized) => v1::TrackingState::Relocalized,
+    }
+}
+
+/// The proto update of a tracked frame; a keyframe's `u_track` and `u_map` in `encoding`.
+pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: MapEncoding) -> v1::TrackUpdate {
+    let encode = |map: Option<&ImageF32>, name: &str| {
+        map.and_then(|u| match pixel_map(u, map_encoding(encoding)) {
+            Ok(map) => Some(map),
+            Err(error) => {
+                tracing::warn!(%error, map = name, "an uncertainty map could not be encoded; sending the update without it");
+                None
+            }
+        })
+    };
+    v1::TrackUpdate {
+        sequence: result.sequence,
+        timestamp_s: result.timestamp_s,
+        world_from_camera: Some(v1::Pose::from(&result.world_from_camera)),
+        is_keyframe: result.is_keyframe,
+        keyframe_index: result.keyframe_index,
+        last_durable_sequence: Some(result.sequence),
+        stats: Some(v1::TrackStats {
+            latency_ms,
+            compute_ms: result.compute_ms,
+            iterations: result.iterations,
+            inlier_ratio: result.inlier_ratio,
+            mean_flow_px: result.mean_flow_px,
+        }),
+        u_track: encode(result.u_track.as_ref(), "u_track"),
+        u_map: encode(result.u_map.as_ref(), "u_map"),
+        tracking: tracking_state(Some(result.tracking)) as i32,
+    }
+}
+
+/// The proto trajectory of a session's frames.
+pub fn trajectory(session_id: &str, results: &[FrameResult], keyframes_only: bool) -> v1::Trajectory {
+    let points = results
+        .iter()
+        .filter(|r| !keyframes_only || r.is_keyframe)
+        .map(|r| v1::TrajectoryPoint {
+            sequence: r.sequence,
+            timestamp_s: r.timestamp_s,
+            world_from_camera: Some(v1::Pose::from(&r.world_from_camera)),
+            is_keyframe: r.is_keyframe,
+        })
+        .collect();
+    v1::Trajectory { session_id: session_id.to_string(), points }
+}
+
+/// The event of a session's creation.
+pub fn created_event(info: &SessionInfo, unix_ms: i64) -> v1::SessionEvent {
+    v1::SessionEvent {
+        session_id: info.id.clone(),
+        unix_ms,
+        kind: Some(v1::session_event::Kind::Created(v1::SessionCreated { session: Some(session(info)) })),
+    }
+}
+
+/// The event of a session's end.
+pub fn closed_event(info: &SessionInfo, reason: &str, unix_ms: i64) -> v1::SessionEvent {
+    v1::SessionEvent {
+        session_id: info.id.clone(),
+        unix_ms,
+        kind: Some(v1::session_event::Kind::Closed(v1::SessionClosed {
+            session: Some(session(info)),
+            reason: reason.to_string(),
+        })),
+    }
+}
+
+/// The event of a tracked frame.
+pub fn frame_event(session_id: &str, update: &v1::TrackUpdate, unix_ms: i64) -> v1::SessionEvent {
+    v1::SessionEvent {
+        session_id: session_id.to_string(),
+        unix_ms,
+        kind: Some(v1::session_event::Kind::FrameTracked(v1::FrameTracked { update: Some(update.clone()) })),
+    }
+}
+
+/// A Render request, checked: the virtual camera, its pose, the outputs (RGB when none are
+/// named) and their encoding.
+pub struct RenderQuery {
+    /// The virtual camera.
+    pub camera: PinholeCamera,
+    /// Its pose.
+    pub world_from_camera: Isometry3<f64>,
+    /// What to render.
+    pub outputs: Vec<v1::RenderOutput>,
+    /// How images are encoded.
+    pub encoding: v1::ImageEncoding,
+}
+
+/// Checks a Render request against the server's size limit.
+pub fn render_query(request: &v1::RenderRequest, max_pixels: u64) -> Result<RenderQuery, ServerError> {
+    let pixels = u64::from(request.width) * u64::from(request.height);
+    if pixels == 0 || pixels > max_pixels {
+        return Err(ServerError::InvalidArgument(format!(
+            "render size {}x{} must be non-empty and at most {max_pixels} pixels (mapping.max_render_pixels)",
+            request.width, request.height
+        )));
+    }
+    let camera = camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+    let pose = request.world_from_camera.as_ref().ok_or(ConversionError::MissingField("world_from_camera"))?;
+    let world_from_camera = Isometry3::<f64>::try_from(pose)?;
+    let mut outputs = Vec::new();
+    for &raw in &request.outputs {
+        match v1::RenderOutput::try_from(raw) {
+            Ok(v1::RenderOutput::Unspecified) | Err(_) => {
+                return Err(ServerError::InvalidArgument(format!("unknown render output {raw}")));
+            }
+            Ok(output) => outputs.push(output),
+        }
+    }
+    if outputs.is_empty() {
+        outputs.push(v1::RenderOutput::Rgb);
+    }
+    let encoding = match v1::ImageEncoding::try_from(request.encoding) {
+        Ok(v1::ImageEncoding::Unspecified) => v1::ImageEncoding::Png,
+        Ok(encoding) => encoding,
+        Err(_) => return Err(ServerError::InvalidArgument(format!("unknown image encoding {}", request.encoding))),
+    };
+    Ok(RenderQuery { camera, world_from_camera, outputs, encoding })
+}
+
+/// Encodes the requested outputs of a render. A novel view has no features for MUNet, so its
+/// `u_map` is not available and asking for it is an error that says so.
+pub fn render_response(
+    view: &RenderedView,
+    map_version: u64,
+    outputs: &[v1::RenderOutput],
+    encoding: v1::ImageEncoding,
+) -> Result<v1::RenderResponse, ServerError> {
+    use scout_slam::image::decode::{encode_png_rgb, encode_png_u16};
+    let mut response = v1::RenderResponse { map_version, ..Default::default() };
+    let (w, h) = (view.color.width, view.color.height);
+    let raw = encoding == v1::ImageEncoding::Raw;
+    for output in outputs {
+        match output {
+            v1::RenderOutput::Rgb => {
+                response.rgb = if raw { view.color.data.clone() } else { encode_png_rgb(&view.color)? };
+            }
+            v1::RenderOutput::Depth => {
+                response.depth = if raw {
+                    view.depth_m.data.iter().flat_map(|d| d.to_le_bytes()).collect()
+                } else {
+                    let mm: Vec<u16> =
+                        view.depth_m.data.iter().map(|d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
+                    encode_png_u16(w, h, &mm)?
+                };
+            }
+            v1::RenderOutput::UMap => {
+                let u = view.u_map.as_ref().ok_or_else(|| {
+                    ServerError::FailedPrecondition(
+                        "u_map exists only for keyframe views (MUNet needs the view's features); ask for RGB or depth"
+                            .into(),
+                    )
+                })?;
+                response.u_map = if raw {
+                    u.data.iter().flat_map(|v| v.to_le_bytes()).collect()
+                } else {
+                    pixel_map(u, v1::MapEncoding::Png8)?.data
+                };
+            }
+            v1::RenderOutput::Unspecified => {}
+        }
+    }
+    Ok(response)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::options::{Device, ResolvedPipeline};
+
+    #[test]
+    fn options_survive_the_request_round_trip() {
+        let config = Config::default();
+        let cpu = Device { gpu: false };
+        for profile in ["scout", "fast"] {
+            let mut options = SessionOptions::default();
+            options.set("pipeline.profile", profile).unwrap();
+            options.set("mapping.enabled", "true").unwrap();
+            let resolved = ResolvedPipeline::resolve(&config, &options, false, cpu).unwrap();
+            let explicit = resolved.to_options();
+            let (pipeline, tracker) = options_to_proto(&explicit);
+            let request = v1::CreateSessionRequest { pipeline, tracker, ..Default::default() };
+            let back = session_options(&request).unwrap();
+            assert_eq!(back, explicit);
+            assert_eq!(ResolvedPipeline::resolve(&config, &back, false, Device { gpu: true }).unwrap(), resolved);
+        }
+    }
+
+    #[test]
+    fn a_request_becomes_checked_settings() {
+        let camera = PinholeCamera::new(500.0, 500.0, 32.0, 24.0, 64, 48).unwrap();
+        let request = v1::CreateSessionRequest {
+            name: "desk".into(),
+            intrinsics: Some(camera_to_proto(&camera)),
+            width: 64,
+            height: 48,
+            input_kind: v1::InputKind::Rgbd as i32,
+            ..Default::default()
+        };
+        let domain = session_request(request.clone()).unwrap();
+        assert_eq!(domain.settings.camera, camera);
+        assert_eq!(domain.settings.depth_scale, DEFAULT_DEPTH_SCALE);
+        assert_eq!(domain.settings.uncertainty_encoding, MapEncoding::Png8);
+        let bad = v1::CreateSessionRequest { depth_scale: -1.0, ..request.clone() };
+        assert!(matches!(session_request(bad), Err(ServerError::InvalidArgument(_))));
+        let no_kind = v1::CreateSessionRequest { input_kind: 0, ..request };
+        assert!(matches!(session_request(no_kind), Err(ServerError::InvalidArgument(_))));
+    }
+}
