@@ -456,7 +456,13 @@ impl Pipeline {
             });
         }
         let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
+        // The pose as the trajectory computes it, to the last bit, so an update and a later
+        // GetTrajectory agree exactly.
+        let newest_pose = bundle.newest_pose();
         let mut result = FrameResult::tracked(&frame, tracked, started.elapsed().as_secs_f64() * 1e3);
+        if let Some(pose) = newest_pose {
+            result.world_from_camera = pose;
+        }
         if let Some(data) = keyframe_data {
             result.u_map = self.u_map(&data);
             // BA moved the window: the mapper deforms their Gaussians first, then maps the new one.
@@ -549,18 +555,35 @@ impl Pipeline {
     /// Every processed frame, in order, with its current best pose (the BA tracker refines poses
     /// of earlier frames as its keyframes move).
     pub fn trajectory(&self) -> Vec<FrameResult> {
+        self.trajectory_from(0)
+    }
+
+    /// [`Self::trajectory`] of frames `first..` only (empty past the end).
+    pub fn trajectory_from(&self, first: usize) -> Vec<FrameResult> {
+        let first = first.min(self.trajectory.len());
         let Some(bundle) = self.bundle() else {
-            return self.trajectory.clone();
+            return self.trajectory[first..].to_vec();
         };
-        self.trajectory
+        self.trajectory[first..]
             .iter()
-            .zip(bundle.trajectory())
+            .zip(bundle.trajectory_from(first))
             .map(|(result, (_, world_from_camera, keyframe))| FrameResult {
                 world_from_camera,
                 is_keyframe: keyframe.is_some(),
                 ..result.clone()
             })
             .collect()
+    }
+
+    /// The first frame whose pose changed since the last call (the BA tracker moves earlier
+    /// poses when it refines its keyframes), `None` when frames were only added: a host that
+    /// mirrors the trajectory replaces [`Self::trajectory_from`] that frame on, and otherwise
+    /// appends the new frames.
+    pub fn take_moved_from(&mut self) -> Option<usize> {
+        match &mut self.tracker {
+            Tracker::Bundle(bundle) => bundle.take_moved_from(),
+            Tracker::Odometry(_) => None,
+        }
     }
 
     /// Number of frames processed successfully.
@@ -768,6 +791,31 @@ mod tests {
         }
         assert!(keyframe_maps >= 1, "no keyframe carried u_track");
         assert!(pipeline.trajectory().iter().all(|r| r.u_track.is_none()), "the trajectory keeps no maps");
+        Ok(())
+    }
+
+    #[test]
+    fn a_mirror_kept_by_moved_tails_equals_the_trajectory_after_every_frame() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, bundle_config())?;
+        let mut mirror: Vec<FrameResult> = Vec::new();
+        let mut earlier_moves = 0;
+        for i in 0..12u64 {
+            let result = pipeline.process(frame(i, &moved(i))?)?;
+            let newest = i as usize;
+            match pipeline.take_moved_from() {
+                Some(first) => {
+                    let first = first.min(newest);
+                    earlier_moves += usize::from(first < newest);
+                    mirror.truncate(first);
+                    mirror.extend(pipeline.trajectory_from(first));
+                }
+                None => mirror.push(FrameResult { u_track: None, u_map: None, ..result }),
+            }
+            assert_eq!(mirror, pipeline.trajectory(), "frame {i}");
+        }
+        assert!(earlier_moves > 0, "bundle adjustment never moved an earlier pose");
+        assert_eq!(pipeline.take_moved_from(), None, "taking resets it");
+        assert!(pipeline.trajectory_from(100).is_empty());
         Ok(())
     }
 

@@ -43,9 +43,9 @@ pub(super) struct Actor {
 /// What a Track job hands back besides the pipeline.
 struct Tracked {
     result: FrameResult,
-    /// The whole trajectory when the frame was a keyframe (bundle adjustment may have moved
-    /// earlier poses).
-    refreshed: Option<Vec<FrameResult>>,
+    /// The frames from the first whose pose bundle adjustment moved, when it moved any (the
+    /// mirror replaces its tail with them; otherwise it appends the new frame).
+    refreshed: Option<(usize, Vec<FrameResult>)>,
     checkpoint: Option<PipelineCheckpoint>,
 }
 
@@ -198,7 +198,10 @@ impl Actor {
     async fn final_optimisation(&mut self) -> Result<(), ServerError> {
         let (trajectory, iterations) = self
             .with_pipeline(Priority::Map, |pipeline| {
-                pipeline.finish_tracking().map(|()| (pipeline.trajectory(), pipeline.final_refine_iterations()))
+                pipeline.finish_tracking()?;
+                // Global BA moved every pose: the whole trajectory is published below.
+                pipeline.take_moved_from();
+                Ok::<_, scout_slam::EngineError>((pipeline.trajectory(), pipeline.final_refine_iterations()))
             })
             .await??;
         lock(&self.handle.mirror).trajectory = trajectory;
@@ -249,7 +252,12 @@ impl Actor {
                 let _entered = span.enter();
                 let frame = wire::decode_frame(raw.frame, &spec.settings)?;
                 let result = pipeline.process(frame).map_err(ServerError::from)?;
-                let refreshed = result.is_keyframe.then(|| pipeline.trajectory());
+                // Bundle adjustment may have moved earlier poses: those frames on are refreshed.
+                let newest = pipeline.frames_tracked().saturating_sub(1) as usize;
+                let refreshed = pipeline.take_moved_from().map(|first| {
+                    let first = first.min(newest);
+                    (first, pipeline.trajectory_from(first))
+                });
                 let checkpoint =
                     disk.and_then(|disk| super::durability::journal_and_serialise(&disk, pipeline, &result, &metrics));
                 Ok::<_, ServerError>(Tracked { result, refreshed, checkpoint })
@@ -273,7 +281,10 @@ impl Actor {
             info.last_activity_unix_ms = unix_ms();
             info.tracking = Some(result.tracking);
             match refreshed {
-                Some(trajectory) => mirror.trajectory = trajectory,
+                Some((first, tail)) => {
+                    mirror.trajectory.truncate(first);
+                    mirror.trajectory.extend(tail);
+                }
                 None => mirror.trajectory.push(FrameResult { u_track: None, u_map: None, ..result }),
             }
         }

@@ -57,7 +57,7 @@ impl BundleTracker {
             _ => return Ok(None),
         }
         let patch_features = self.extract_patch_features(prepared)?;
-        let external = self.confidence_override.as_ref().and_then(|source| source(self.frames.len()));
+        let external = self.external_confidence(self.frames.len());
         let confidence = match (external, &self.uncertainty, &patch_features) {
             (Some(external), _, _) => Some(external),
             (None, Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {

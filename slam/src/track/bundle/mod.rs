@@ -65,7 +65,9 @@ const OCCLUSION_CLEARS: f32 = 2.5;
 
 /// BA confidences from outside the networks, by frame index (grid resolution, one per grid
 /// pixel; `None` for a frame it does not know): ground-truth masks in a benchmark, which bound
-/// what any uncertainty estimate can give, or a segmentation model's masks.
+/// what any uncertainty estimate can give. A research hook: only in test builds and with the
+/// `research` feature (the benchmark programs), never in the server.
+#[cfg(any(test, feature = "research"))]
 pub type ConfidenceOverride = Box<dyn Fn(usize) -> Option<Vec<f32>> + Send>;
 
 /// Fraction of confident flow targets (both directions above 0.5) below which a measured frame
@@ -95,6 +97,7 @@ pub struct BundleTracker {
     /// MUNet and the TUA, when uncertainty weighting is on.
     uncertainty: Option<TrackUncertainty>,
     /// Confidences that replace the networks' ([`BundleTracker::set_confidence_override`]).
+    #[cfg(any(test, feature = "research"))]
     confidence_override: Option<ConfidenceOverride>,
     /// Frames in a row whose view was occluded (coasting stops after [`MAX_OCCLUDED_FRAMES`]).
     occluded_frames: usize,
@@ -103,6 +106,9 @@ pub struct BundleTracker {
     /// The newest records that coasted on the prediction, re-interpolated by the next measured
     /// frame. Not checkpointed: a session resumed mid-occlusion keeps those predictions.
     coasted_run: usize,
+    /// The first frame whose pose may have changed since the host last asked
+    /// ([`BundleTracker::take_moved_from`]).
+    moved_from: Option<usize>,
 }
 
 impl BundleTracker {
@@ -126,10 +132,12 @@ impl BundleTracker {
             refiner,
             extractor,
             uncertainty,
+            #[cfg(any(test, feature = "research"))]
             confidence_override: None,
             occluded_frames: 0,
             last_status: TrackingStatus::Ok,
             coasted_run: 0,
+            moved_from: None,
             config,
             prep,
             grid,
@@ -177,8 +185,21 @@ impl BundleTracker {
     /// Takes BA confidences from `source` instead of the networks' `u_track` (the networks
     /// still train and `u_track` is still reported); `None` returns to the networks. Only an
     /// uncertainty-weighted tracker applies confidences at all.
+    #[cfg(any(test, feature = "research"))]
     pub fn set_confidence_override(&mut self, source: Option<ConfidenceOverride>) {
         self.confidence_override = source;
+    }
+
+    /// The override's confidences of frame `frame_index`, when one is set and knows the frame.
+    #[cfg(any(test, feature = "research"))]
+    pub(super) fn external_confidence(&self, frame_index: usize) -> Option<Vec<f32>> {
+        self.confidence_override.as_ref().and_then(|source| source(frame_index))
+    }
+
+    /// Without the research hook there is never an override.
+    #[cfg(not(any(test, feature = "research")))]
+    pub(super) fn external_confidence(&self, _frame_index: usize) -> Option<Vec<f32>> {
+        None
     }
 
     /// The MUNet the tracker's adapter currently adapts, when uncertainty is on.

@@ -32,6 +32,7 @@ impl BundleTracker {
             return;
         }
         let Some(before) = self.frames.len().checked_sub(run + 1) else { return };
+        self.poses_moved_from(before + 1);
         let world_from = |record: &FrameRecord| record.reference_at_tracking.inverse() * record.reference_from_camera;
         let start = &self.frames[before];
         let (t0, start_pose) = (start.timestamp_s, world_from(start));
@@ -44,18 +45,42 @@ impl BundleTracker {
         }
     }
 
+    /// Notes that the poses of frames `first..` may have changed (a solve, a re-interpolation).
+    pub(super) fn poses_moved_from(&mut self, first: usize) {
+        self.moved_from = Some(self.moved_from.map_or(first, |moved| moved.min(first)));
+    }
+
+    /// The first frame whose pose may have changed since the last call, if any did; a host that
+    /// mirrors the trajectory refreshes [`Self::trajectory_from`] that frame on.
+    pub fn take_moved_from(&mut self) -> Option<usize> {
+        self.moved_from.take()
+    }
+
     /// `world_from_camera` of every frame under the current keyframe estimates: keyframes
     /// directly; other frames through their reference keyframe, with the BA corrections of the
     /// keyframes before and after them interpolated on SE(3) by time.
     pub fn trajectory(&self) -> Vec<(f64, Isometry3<f64>, Option<usize>)> {
+        self.trajectory_from(0)
+    }
+
+    /// The newest frame's pose as [`Self::trajectory`] gives it.
+    pub fn newest_pose(&self) -> Option<Isometry3<f64>> {
+        let newest = self.frames.len().checked_sub(1)?;
+        self.trajectory_from(newest).first().map(|(_, pose, _)| *pose)
+    }
+
+    /// [`Self::trajectory`] of frames `first..` only (empty past the end).
+    pub fn trajectory_from(&self, first: usize) -> Vec<(f64, Isometry3<f64>, Option<usize>)> {
         // World-frame correction of keyframe k since `at_tracking`: now · then⁻¹ (world from world).
         let correction = |k: usize, then: &Isometry3<f64>| -> Isometry3<f64> {
             self.graph.keyframes[k].camera_from_world.inverse() * *then
         };
-        let mut next_keyframe: Vec<Option<usize>> = vec![None; self.frames.len()];
+        let first = first.min(self.frames.len());
+        // The next keyframe of each frame from `first` on (it lies after the frame).
+        let mut next_keyframe: Vec<Option<usize>> = vec![None; self.frames.len() - first];
         let mut upcoming = None;
-        for (i, frame) in self.frames.iter().enumerate().rev() {
-            next_keyframe[i] = upcoming;
+        for (i, frame) in self.frames.iter().enumerate().skip(first).rev() {
+            next_keyframe[i - first] = upcoming;
             if frame.keyframe.is_some() {
                 upcoming = Some(i);
             }
@@ -63,6 +88,7 @@ impl BundleTracker {
         self.frames
             .iter()
             .enumerate()
+            .skip(first)
             .map(|(i, frame)| {
                 if let Some(k) = frame.keyframe {
                     return (
@@ -73,7 +99,7 @@ impl BundleTracker {
                 }
                 let tracked = frame.reference_at_tracking.inverse() * frame.reference_from_camera;
                 let before = correction(frame.reference, &frame.reference_at_tracking);
-                let corrected = match next_keyframe[i].and_then(|n| self.frames[n].keyframe.map(|k| (n, k))) {
+                let corrected = match next_keyframe[i - first].and_then(|n| self.frames[n].keyframe.map(|k| (n, k))) {
                     Some((n, k)) if k != frame.reference => {
                         let next = &self.frames[n];
                         let after = correction(k, &next.reference_at_tracking);

@@ -68,7 +68,7 @@ impl BundleTracker {
     pub(super) fn own_confidence(&self, index: usize) -> Option<Cow<'_, [f32]>> {
         self.uncertainty.as_ref()?;
         let keyframe = self.graph.keyframes.get(index)?;
-        if let Some(external) = self.confidence_override.as_ref().and_then(|source| source(keyframe.frame_index)) {
+        if let Some(external) = self.external_confidence(keyframe.frame_index) {
             return Some(Cow::Owned(external));
         }
         keyframe.confidence.as_deref().map(Cow::Borrowed)

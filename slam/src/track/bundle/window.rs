@@ -369,6 +369,9 @@ impl BundleTracker {
             keyframe.camera_from_world = renormalized(pose);
             keyframe.inverse_depth = depth;
         }
+        // The last held keyframe did not move; the frames after it follow the ones that did.
+        let held = &self.graph.keyframes[start + fixed - 1];
+        self.poses_moved_from(held.frame_index + 1);
         Ok(report.iterations)
     }
 }

@@ -2,10 +2,13 @@
 //! on the same generated sequences in the same process: ATE, ms per frame (non-keyframe and
 //! keyframe), keyframes, graph memory and the process's peak resident memory.
 //!
-//! `cargo run --release -p scout-slam --example bench_trackers -- [FRAMES] [PRESET...]`
-//! Frames are rendered before timing starts; `BENCH_CASES=RGB-D` or `BENCH_CASES=mono` picks cases. Monocular runs use Sim(3) alignment.
+//! `cargo run --release -p scout-bench --bin bench_trackers -- [--frames N] [--cases RGB-D,mono] [PRESET...]`
+//!
+//! Frames are rendered before timing starts. Monocular runs use Sim(3) alignment.
 
 use std::time::Instant;
+
+use clap::Parser;
 
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::TrajectoryEntry;
@@ -63,17 +66,23 @@ fn run(frames: &[InputFrame], truth: &[TrajectoryEntry], synth: &Synthesizer, co
     }
 }
 
+/// The bundle-adjustment tracker (RGB-D and monocular) against the dense odometry.
+#[derive(Parser)]
+struct Args {
+    /// Frames of each sequence.
+    #[arg(long, default_value_t = 300)]
+    frames: usize,
+    /// Run only the bundle cases whose name contains one of these (for example `RGB-D` or `mono`).
+    #[arg(long, value_delimiter = ',')]
+    cases: Vec<String>,
+    /// Synthetic presets (`scout synth --help` lists them).
+    #[arg(default_values_t = ["static_xyz", "static_halfsphere", "static_rpy", "dynamic_walk"].map(String::from))]
+    presets: Vec<String>,
+}
+
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let frames: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(300);
-    let mut presets: Vec<String> = args.collect();
-    if presets.is_empty() {
-        presets = ["static_xyz", "static_halfsphere", "static_rpy", "dynamic_walk"].map(String::from).to_vec();
-    }
-    // `BENCH_CASES=RGB-D` (or `mono`) runs only the bundle cases whose name contains it.
-    let cases_wanted: Vec<String> = std::env::var("BENCH_CASES")
-        .map(|v| v.split(',').map(str::to_owned).collect())
-        .unwrap_or_else(|_| vec![String::new()]);
+    let Args { frames, cases: cases_wanted, presets } = Args::parse();
+    let cases_wanted = if cases_wanted.is_empty() { vec![String::new()] } else { cases_wanted };
     println!(
         "machine: {} logical cores; {frames} frames per sequence",
         std::thread::available_parallelism().map_or(1, |n| n.get())

@@ -2,14 +2,8 @@
 //! tracker), with the uncertainty on and off, and scores the renders at the keyframe poses
 //! against the static views (docs/DESIGN.md §6).
 //!
-//! ```text
-//! cargo run --release -p scout-slam --example bench_mapping -- [frames] [keyframe_every] [sequences] [backend]
-//!     frames          frames of each sequence (default 200)
-//!     keyframe_every  a keyframe every k frames (default 8)
-//!     sequences       comma-separated synth presets (default static_xyz,dynamic_walk)
-//!     backend         auto | cpu | gpu (default auto: the GPU adapter if any, lavapipe included)
-//!     munet_lr        MUNet's AdamW learning rate (default: the preset's)
-//! ```
+//! `cargo run --release -p scout-bench --bin bench_mapping -- [--frames N] [--keyframe-every K]
+//! [--sequences a,b] [--backend auto|cpu|gpu] [--munet-lr LR]` (`--help` explains each).
 //!
 //! The mapper runs with `MapperConfig::for_backend` (the `cpu` preset on a CPU or lavapipe).
 //! Renders are scored at the mapping resolution against the noise-free static view downsampled
@@ -18,6 +12,8 @@
 //! ghosts" measure. "input copy" is what rendering the input image itself would score there.
 
 use std::time::Instant;
+
+use clap::Parser;
 
 use scout_slam::eval::render_quality::{psnr, ssim};
 use scout_slam::features::FeatureExtractor;
@@ -119,14 +115,28 @@ fn fmt(v: Option<f64>) -> String {
     v.map_or("–".into(), |v| format!("{v:.2}"))
 }
 
+/// Maps synthetic sequences at their true poses, uncertainty on and off, and scores the renders.
+#[derive(Parser)]
+struct Args {
+    /// Frames of each sequence.
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    /// A keyframe every this many frames.
+    #[arg(long, default_value_t = 8)]
+    keyframe_every: usize,
+    /// Synthetic presets, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = ["static_xyz", "dynamic_walk"].map(String::from))]
+    sequences: Vec<String>,
+    /// `auto` (the GPU adapter if any, lavapipe included), `cpu` or `gpu`.
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// MUNet's AdamW learning rate (default: the preset's).
+    #[arg(long)]
+    munet_lr: Option<f64>,
+}
+
 fn main() -> Result<(), BoxError> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let frames: usize = args.first().map_or(Ok(200), |a| a.parse())?;
-    let every: usize = args.get(1).map_or(Ok(8), |a| a.parse())?;
-    let sequences: Vec<String> =
-        args.get(2).map_or("static_xyz,dynamic_walk", String::as_str).split(',').map(str::to_string).collect();
-    let backend = args.get(3).map_or("auto", String::as_str).to_string();
-    let munet_lr: Option<f64> = args.get(4).map(|a| a.parse()).transpose()?;
+    let Args { frames, keyframe_every: every, sequences, backend, munet_lr } = Args::parse();
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
     }

@@ -2,9 +2,11 @@
 //! rendering each frame on demand, and prints the peak resident memory and the graph's size
 //! every `STEP` frames, so a flat curve after warm-up shows memory is bounded.
 //!
-//! `cargo run --release -p scout-slam --example long_run_memory -- [FRAMES] [PRESET]`
+//! `cargo run --release -p scout-bench --bin long_run_memory -- [--frames N] [--preset NAME]`
 
 use std::time::Instant;
+
+use clap::Parser;
 
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::TrajectoryEntry;
@@ -21,10 +23,19 @@ fn rss_mb(field: &str) -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+/// Peak memory of a long bundle-adjustment session.
+#[derive(Parser)]
+struct Args {
+    /// Frames to track.
+    #[arg(long, default_value_t = 3000)]
+    frames: usize,
+    /// The synthetic preset.
+    #[arg(long, default_value = "static_xyz")]
+    preset: String,
+}
+
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let frames: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(3000);
-    let preset = args.next().unwrap_or_else(|| "static_xyz".into());
+    let Args { frames, preset } = Args::parse();
     let mut config = SynthConfig::preset(&preset).expect("known preset");
     config.frames = frames;
     let synth = Synthesizer::new(config).expect("valid scene");

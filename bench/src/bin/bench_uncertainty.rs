@@ -5,25 +5,20 @@
 //! exact masks, at patch resolution, over every keyframe's newest map and the maps of the
 //! keyframe candidates that BA removed as redundant).
 //!
-//! `cargo run --release -p scout-slam --example bench_uncertainty -- [FRAMES] [PRESET...]`
+//! `cargo run --release -p scout-bench --bin bench_uncertainty -- [--frames N] [PRESET...]`
 //!
-//! Diagnostics: `ERR_TRACE=1` prints every keyframe's mean `u_track` on static and dynamic cells
-//! and the aligned position error every `ERR_STEP` (10) frames beside the people's coverage;
-//! `ONLINE_TRACE=1` prints the live estimate's position error (against the truth, both relative
-//! to the first frame, no alignment) with the inlier ratio and mean flow; `SEEDS=n` repeats each
-//! uncertainty case over n MUNet initialisations; `MAPPED=1` runs the uncertainty cases through
-//! the whole pipeline with the mapper on (`cpu` preset), MUNet coming from the mapper;
-//! `MAX_INCONSISTENT`, `BOOT_LR`, `BOOT_STEPS`, `TRAIN_SOURCES`, `WARMUP_CALLS`, `WARMUP_STEPS`,
-//! `TARGET_CONF` (0; 1: weight both ends of an edge in motion-only tracking; 2: in BA too) and
-//! `OCCLUSION` (the occlusion test's threshold; 0 off), `SMOOTH` (passes of the `u_track`
-//! smoothing), `OCC_MARGIN` and `FREE_MARGIN` (MFC's depth tests; 0 off) override the
-//! uncertainty settings.
-//! `U_DUMP=1` prints every scored map as text (`#` found, `+` false alarm, `-` missed).
-//! `ORACLE=1` adds a case whose BA confidences come from the generator's exact masks instead of
-//! the networks (the same tracker settings otherwise): what a perfect uncertainty would give.
+//! Diagnostics and overrides are flags (`--help` lists them): `--err-trace` prints every
+//! keyframe's mean `u_track` on static and dynamic cells and the aligned position error every
+//! `--err-step` frames beside the people's coverage; `--online-trace` the live estimate's error;
+//! `--seeds n` repeats each uncertainty case over n MUNet initialisations; `--mapped` runs the
+//! uncertainty cases through the whole pipeline with the mapper on (`cpu` preset); `--oracle`
+//! adds a case whose BA confidences come from the generator's exact masks (what a perfect
+//! uncertainty would give; needs the engine's `research` feature, which this crate turns on).
 
 use std::collections::HashMap;
 use std::time::Instant;
+
+use clap::Parser;
 
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::image::ImageF32;
@@ -39,8 +34,94 @@ use scout_slam::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule};
 /// below 1 (the code rule's is below 0.01 there).
 const DYNAMIC_U: f32 = 1.0;
 
-/// The oracle case (`ORACLE=1`) weights a grid cell as dynamic above this dynamic fraction.
+/// The oracle case (`--oracle`) weights a grid cell as dynamic above this dynamic fraction.
 const ORACLE_DYNAMIC_FRACTION: f32 = 0.3;
+
+/// Uncertainty ablation: uniform BA weights against uncertainty-weighted BA per confidence rule.
+#[derive(Parser)]
+struct Args {
+    /// Frames of each sequence.
+    #[arg(long, default_value_t = 300)]
+    frames: usize,
+    /// Synthetic presets.
+    #[arg(default_values_t = ["dynamic_walk", "dynamic_crowd", "dynamic_static_cam", "dynamic_rpy"].map(String::from))]
+    presets: Vec<String>,
+    /// Add a case with confidences from the generator's exact masks.
+    #[arg(long)]
+    oracle: bool,
+    /// Run only the uncertainty cases whose name contains this (for example `code`).
+    #[arg(long, default_value = "")]
+    rules: String,
+    /// Run the uncertainty cases through the whole pipeline with the mapper on.
+    #[arg(long)]
+    mapped: bool,
+    /// Repeat each uncertainty case over this many MUNet initialisations.
+    #[arg(long, default_value_t = 1)]
+    seeds: u64,
+    /// Print per-keyframe `u_track` means and aligned errors.
+    #[arg(long)]
+    err_trace: bool,
+    /// Frames between the aligned errors `--err-trace` prints.
+    #[arg(long, default_value_t = 10)]
+    err_step: usize,
+    /// Print the live estimate's error, inlier ratio and flow.
+    #[arg(long)]
+    online_trace: bool,
+    /// Print where false alarms sit and the `u_track` quantiles.
+    #[arg(long)]
+    u_debug: bool,
+    /// Print every scored map as text (`#` found, `+` false alarm, `-` missed).
+    #[arg(long)]
+    u_dump: bool,
+    /// The keyframe flow threshold, px (how sensitive a sequence is to where keyframes fall).
+    #[arg(long)]
+    keyframe_flow_px: Option<f64>,
+    /// The forced keyframe interval, frames.
+    #[arg(long)]
+    max_keyframe_gap: Option<usize>,
+    /// Force a keyframe when the newest is this many frames old (0 off).
+    #[arg(long)]
+    max_keyframe_age: Option<usize>,
+    /// Keep forced keyframes that BA finds redundant.
+    #[arg(long)]
+    keep_forced: bool,
+    /// Turn on the photometric refinement of frame poses.
+    #[arg(long)]
+    refine: bool,
+    /// MUNet bootstrap learning rate.
+    #[arg(long)]
+    boot_lr: Option<f64>,
+    /// MUNet bootstrap steps per BA call.
+    #[arg(long)]
+    boot_steps: Option<u32>,
+    /// MFC's inconsistency limit (1 or more: off).
+    #[arg(long)]
+    max_inconsistent: Option<f32>,
+    /// Training calls before the TUA starts.
+    #[arg(long)]
+    warmup_calls: Option<u32>,
+    /// Steps of each warm-up call.
+    #[arg(long)]
+    warmup_steps: Option<u32>,
+    /// Source keyframes per training call.
+    #[arg(long)]
+    train_sources: Option<usize>,
+    /// 0: own confidence only; 1: weight both ends in motion-only tracking; 2: in BA too.
+    #[arg(long)]
+    target_conf: Option<u8>,
+    /// MFC's occlusion margin (0 off).
+    #[arg(long)]
+    occ_margin: Option<f32>,
+    /// MFC's free-space margin (0 off).
+    #[arg(long)]
+    free_margin: Option<f32>,
+    /// Passes of the `u_track` smoothing.
+    #[arg(long)]
+    smooth: Option<u32>,
+    /// The occlusion test's threshold (0 off).
+    #[arg(long)]
+    occlusion: Option<f32>,
+}
 
 struct Outcome {
     ate_m: f64,
@@ -83,7 +164,7 @@ fn oracle_confidences(
         .collect()
 }
 
-fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle: bool) -> Outcome {
+fn run(args: &Args, frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle: bool) -> Outcome {
     let mut tracker = BundleTracker::new(&synth.camera(), config, false).expect("valid camera");
     if oracle {
         let grid = tracker.grid_camera();
@@ -107,7 +188,7 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
         if let (None, Some(u)) = (result.keyframe, &result.u_track) {
             candidate_u.push((i, u.clone()));
         }
-        if std::env::var("ONLINE_TRACE").is_ok() {
+        if args.online_trace {
             // The live estimate against the truth, both relative to the first frame (no alignment).
             let first_estimate = *online_first.get_or_insert(result.world_from_camera);
             let estimate = first_estimate.inverse() * result.world_from_camera;
@@ -131,7 +212,7 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
                 latest_u.insert(k, (frame_index, u.clone()));
             }
         }
-        if let (Some(k), true) = (result.keyframe, std::env::var("ERR_TRACE").is_ok())
+        if let (Some(k), true) = (result.keyframe, args.err_trace)
             && let Some(u) = tracker.u_track(k)
         {
             let config = synth.config();
@@ -165,15 +246,10 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
         .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
         .collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
-    if std::env::var("ERR_TRACE").is_ok() {
+    if args.err_trace {
         // Per-frame position error after the alignment, beside how much of the view people cover.
         let config = synth.config();
-        for (i, (estimate, truth)) in estimate
-            .iter()
-            .zip(&truth)
-            .enumerate()
-            .step_by(std::env::var("ERR_STEP").ok().and_then(|v| v.parse().ok()).unwrap_or(10))
-        {
+        for (i, (estimate, truth)) in estimate.iter().zip(&truth).enumerate().step_by(args.err_step.max(1)) {
             let position = ate.alignment.transform_point(&estimate.world_from_camera.translation.vector.into());
             let error_mm = (position.coords - truth.world_from_camera.translation.vector).norm() * 1e3;
             let dynamic = dynamic_fraction(&frames[i], config.width, config.height, 1, 1)[0];
@@ -212,14 +288,14 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
             }
         }
     }
-    if std::env::var("U_DEBUG").is_ok() {
+    if args.u_debug {
         eprintln!(
             "static cells flagged: {} of {} far from people, {} of {} within two cells of them",
             ring[0].0, ring[0].1, ring[1].0, ring[1].1
         );
         eprintln!("far flagged cells by distance to the border (0, 1, 2, 3+ cells): {far_flagged_by_border:?}");
     }
-    if std::env::var("U_DEBUG").is_ok() {
+    if args.u_debug {
         for v in [&mut static_u, &mut dynamic_u] {
             v.sort_by(f32::total_cmp);
         }
@@ -248,7 +324,7 @@ fn run(frames: &[SynthFrame], synth: &Synthesizer, config: BundleConfig, oracle:
         .iter()
         .filter_map(|(k, (_, u))| Some((*keyframe_frames.get(k)?, u)))
         .chain(candidate_u.iter().map(|(i, u)| (*i, u)));
-    let mask = score_mask(frames, synth, scored);
+    let mask = score_mask(frames, synth, scored, args.u_dump);
     Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: tracker.keyframe_count(), mask }
 }
 
@@ -258,6 +334,7 @@ fn score_mask<'a>(
     frames: &[SynthFrame],
     synth: &Synthesizer,
     maps: impl Iterator<Item = (usize, &'a ImageF32)>,
+    dump: bool,
 ) -> Option<(f64, f64, f64)> {
     let config = synth.config();
     let (mut tp, mut fp, mut fn_, mut any) = (0usize, 0usize, 0usize, false);
@@ -265,7 +342,7 @@ fn score_mask<'a>(
         any = true;
         let fraction =
             dynamic_fraction(&frames[frame_index], config.width, config.height, u.width as usize, u.height as usize);
-        if std::env::var("U_DUMP").is_ok() {
+        if dump {
             // The map as text: '#' found, '+' false alarm, '-' missed, '.' static.
             eprintln!("frame {frame_index}:");
             for row in u.data.chunks(u.width as usize).zip(fraction.chunks(u.width as usize)) {
@@ -330,17 +407,13 @@ fn run_mapped(frames: &[SynthFrame], synth: &Synthesizer, bundle: BundleConfig) 
     pipeline.finish_tracking().expect("final BA");
     let estimate: Vec<TrajectoryEntry> = pipeline.trajectory().iter().map(TrajectoryEntry::from).collect();
     let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).expect("ATE");
-    let mask = score_mask(frames, synth, maps.iter().map(|(frame_index, u)| (*frame_index, u)));
+    let mask = score_mask(frames, synth, maps.iter().map(|(frame_index, u)| (*frame_index, u)), false);
     Outcome { ate_m: ate.rmse_m, keyframe_ms: key_ms / key_n.max(1) as f64, keyframes: maps.len(), mask }
 }
 
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let count: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(300);
-    let mut presets: Vec<String> = args.collect();
-    if presets.is_empty() {
-        presets = ["dynamic_walk", "dynamic_crowd", "dynamic_static_cam", "dynamic_rpy"].map(String::from).to_vec();
-    }
+    let args = Args::parse();
+    let count = args.frames;
     println!(
         "machine: {} logical cores; {count} frames per sequence; u_track > {DYNAMIC_U} = dynamic",
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -349,79 +422,74 @@ fn main() {
         "| sequence | BA weights | ATE (m) | ratio to uniform | kf ms | keyframes | u_track IoU | precision | recall |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
-    for preset in presets {
-        let mut synth_config = SynthConfig::preset(&preset).expect("known preset");
+    for preset in &args.presets {
+        let mut synth_config = SynthConfig::preset(preset).expect("known preset");
         synth_config.frames = count;
         let synth = Synthesizer::new(synth_config).expect("valid scene");
         let frames: Vec<SynthFrame> = (0..count).map(|i| synth.frame(i)).collect();
-        let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
         let with_rule = |rule, seed_offset: u64| {
             let mut u = TrackUncertaintyConfig {
                 confidence: ConfidenceConfig { rule, ..ConfidenceConfig::default() },
                 ..TrackUncertaintyConfig::default()
             };
             u.munet_seed = u.munet_seed.wrapping_add(seed_offset);
-            if let (Some(lr), Some(b)) = (env("BOOT_LR"), u.bootstrap.as_mut()) {
+            if let (Some(lr), Some(b)) = (args.boot_lr, u.bootstrap.as_mut()) {
                 b.learning_rate = lr;
             }
-            if let Some(steps) = env("BOOT_STEPS") {
-                u.bootstrap_steps = steps as u32;
+            if let Some(steps) = args.boot_steps {
+                u.bootstrap_steps = steps;
             }
-            if let Some(limit) = env("MAX_INCONSISTENT") {
-                u.max_inconsistent = (limit < 1.0).then_some(limit as f32);
+            if let Some(limit) = args.max_inconsistent {
+                u.max_inconsistent = (limit < 1.0).then_some(limit);
             }
-            if let Some(n) = env("WARMUP_CALLS") {
-                u.warmup_calls = n as u32;
+            if let Some(n) = args.warmup_calls {
+                u.warmup_calls = n;
             }
-            if let Some(n) = env("WARMUP_STEPS") {
-                u.warmup_steps = n as u32;
+            if let Some(n) = args.warmup_steps {
+                u.warmup_steps = n;
             }
-            if let Some(n) = env("TRAIN_SOURCES") {
-                u.train_sources = n as usize;
+            if let Some(n) = args.train_sources {
+                u.train_sources = n;
             }
-            if let Some(on) = env("TARGET_CONF") {
-                u.target_confidence = on != 0.0;
-                u.target_confidence_in_ba = on >= 2.0;
+            if let Some(on) = args.target_conf {
+                u.target_confidence = on != 0;
+                u.target_confidence_in_ba = on >= 2;
             }
-            if let Some(m) = env("OCC_MARGIN") {
-                u.tua.mfc.occlusion_margin = (m > 0.0).then_some(m as f32);
+            if let Some(m) = args.occ_margin {
+                u.tua.mfc.occlusion_margin = (m > 0.0).then_some(m);
             }
-            if let Some(passes) = env("SMOOTH") {
-                u.smoothing_passes = passes as u32;
+            if let Some(passes) = args.smooth {
+                u.smoothing_passes = passes;
             }
-            if let Some(m) = env("FREE_MARGIN") {
-                u.tua.mfc.free_space_margin = (m > 0.0).then_some(m as f32);
+            if let Some(m) = args.free_margin {
+                u.tua.mfc.free_space_margin = (m > 0.0).then_some(m);
             }
-            if let Some(threshold) = env("OCCLUSION") {
-                u.occluded_below = (threshold > 0.0).then_some(threshold as f32);
+            if let Some(threshold) = args.occlusion {
+                u.occluded_below = (threshold > 0.0).then_some(threshold);
             }
-            BundleConfig { uncertainty: Some(u), ..bundle_config() }
+            BundleConfig { uncertainty: Some(u), ..bundle_config(&args) }
         };
-        let baseline = run(&frames, &synth, BundleConfig { uncertainty: None, ..bundle_config() }, false);
-        let oracle = std::env::var("ORACLE").is_ok();
+        let baseline = run(&args, &frames, &synth, BundleConfig { uncertainty: None, ..bundle_config(&args) }, false);
         let mut cases = vec![
             ("uniform (off)", None),
             ("u_track, paper rule", Some(ConfidenceRule::Paper)),
             ("u_track, code rule", Some(ConfidenceRule::Code)),
         ];
-        if oracle {
+        if args.oracle {
             cases.push(("ground-truth mask (oracle)", Some(ConfidenceRule::Code)));
         }
-        let only = std::env::var("RULES").unwrap_or_default();
-        let mapped = std::env::var("MAPPED").is_ok();
         for (name, rule) in cases {
             let is_oracle = name.contains("oracle");
-            if rule.is_some() && !is_oracle && !name.contains(only.as_str()) {
+            if rule.is_some() && !is_oracle && !name.contains(args.rules.as_str()) {
                 continue;
             }
-            // `SEEDS=n` repeats each uncertainty case with n MUNet initialisations: how far the
-            // outcome depends on the networks' starting point.
-            let seeds = if rule.is_some() && !is_oracle { env("SEEDS").map_or(1, |n| n.max(1.0) as u64) } else { 1 };
+            // How far the outcome depends on the networks' starting point.
+            let seeds = if rule.is_some() && !is_oracle { args.seeds.max(1) } else { 1 };
             for seed in 0..seeds {
                 let outcome = match rule {
                     None => Outcome { mask: None, ..baseline_copy(&baseline) },
-                    Some(rule) if mapped && !is_oracle => run_mapped(&frames, &synth, with_rule(rule, seed)),
-                    Some(rule) => run(&frames, &synth, with_rule(rule, seed), is_oracle),
+                    Some(rule) if args.mapped && !is_oracle => run_mapped(&frames, &synth, with_rule(rule, seed)),
+                    Some(rule) => run(&args, &frames, &synth, with_rule(rule, seed), is_oracle),
                 };
                 let mask = outcome
                     .mask
@@ -443,26 +511,22 @@ fn baseline_copy(o: &Outcome) -> Outcome {
     Outcome { ate_m: o.ate_m, keyframe_ms: o.keyframe_ms, keyframes: o.keyframes, mask: o.mask }
 }
 
-/// The tracker's settings; `KEYFRAME_FLOW_PX` moves the keyframe threshold (3 px), a small
-/// perturbation that shows how sensitive a sequence is to where its keyframes fall;
-/// `MAX_KEYFRAME_GAP` the forced keyframe interval (9 frames); `KEEP_FORCED=1` keeps forced
-/// keyframes that BA finds redundant (the behaviour before session 6); `REFINE=1` turns on the
-/// photometric refinement of frame poses.
-fn bundle_config() -> BundleConfig {
+/// The tracker's settings with the flags' overrides.
+fn bundle_config(args: &Args) -> BundleConfig {
     let mut config = BundleConfig::default();
-    if let Some(px) = std::env::var("KEYFRAME_FLOW_PX").ok().and_then(|v| v.parse::<f64>().ok()) {
+    if let Some(px) = args.keyframe_flow_px {
         config.keyframe_flow_px = px;
     }
-    if let Some(frames) = std::env::var("MAX_KEYFRAME_GAP").ok().and_then(|v| v.parse::<usize>().ok()) {
+    if let Some(frames) = args.max_keyframe_gap {
         config.max_frames_between_keyframes = frames.max(1);
     }
-    if let Some(frames) = std::env::var("MAX_KEYFRAME_AGE").ok().and_then(|v| v.parse::<usize>().ok()) {
+    if let Some(frames) = args.max_keyframe_age {
         config.max_keyframe_age = frames;
     }
-    if std::env::var("KEEP_FORCED").is_ok() {
+    if args.keep_forced {
         config.redundant_forced = false;
     }
-    if std::env::var("REFINE").is_ok() {
+    if args.refine {
         config.photometric_refinement = Some(PhotometricRefinement::default());
     }
     config
