@@ -1,8 +1,8 @@
-//! Conversions between proto messages and engine types.
+//! Conversions between proto messages and the shared types of `scout-core`.
 
 use nalgebra::{Isometry3, Quaternion as NaQuaternion, Translation3, UnitQuaternion};
-use scout_slam::geom::{Distortion as EngineDistortion, PinholeCamera};
-use scout_slam::image::{ColorEncoding as EngineColor, DepthEncoding as EngineDepth};
+use scout_core::geom::{Distortion as EngineDistortion, PinholeCamera};
+use scout_core::image::{ColorEncoding as EngineColor, DepthEncoding as EngineDepth};
 use thiserror::Error;
 
 use crate::v1;
@@ -181,14 +181,14 @@ pub fn f32_to_f16_bits(value: f32) -> u16 {
 /// A per-pixel map (uncertainty) in the session's encoding: `F16` little-endian half floats, or
 /// `PNG8` with value `clamp(u · 255 / 4)` (so 0–4 maps to 0–255).
 pub fn pixel_map(
-    map: &scout_slam::image::ImageF32,
+    map: &scout_core::image::ImageF32,
     encoding: v1::MapEncoding,
 ) -> Result<v1::PixelMap, ConversionError> {
     let data = match encoding {
         v1::MapEncoding::F16 => map.data.iter().flat_map(|&v| f32_to_f16_bits(v).to_le_bytes()).collect(),
         v1::MapEncoding::Png8 | v1::MapEncoding::Unspecified => {
             let gray: Vec<u8> = map.data.iter().map(|&u| (u * 255.0 / 4.0).round().clamp(0.0, 255.0) as u8).collect();
-            scout_slam::image::decode::encode_png_gray8(map.width, map.height, &gray)
+            scout_core::image::decode::encode_png_gray8(map.width, map.height, &gray)
                 .map_err(|e| invalid("u_track", e.to_string()))?
         }
     };
@@ -216,7 +216,7 @@ mod pixel_map_tests {
 
     #[test]
     fn maps_encode_in_both_encodings() {
-        let map = scout_slam::image::ImageF32 { width: 2, height: 1, data: vec![0.5, 4.0] };
+        let map = scout_core::image::ImageF32 { width: 2, height: 1, data: vec![0.5, 4.0] };
         let f16 = pixel_map(&map, v1::MapEncoding::F16).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(f16.data, vec![0x00, 0x38, 0x00, 0x44]);
         let png = pixel_map(&map, v1::MapEncoding::Png8).unwrap_or_else(|e| panic!("{e}"));
@@ -226,7 +226,7 @@ mod pixel_map_tests {
     }
 
     fn image_png_gray(bytes: &[u8]) -> Vec<u8> {
-        let rgb = scout_slam::image::decode_color(bytes, scout_slam::image::ColorEncoding::Png, 2, 1)
+        let rgb = scout_core::image::decode_color(bytes, scout_core::image::ColorEncoding::Png, 2, 1)
             .unwrap_or_else(|e| panic!("{e}"));
         rgb.data.chunks(3).map(|p| p[0]).collect()
     }

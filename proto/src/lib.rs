@@ -1,8 +1,9 @@
 //! `scout-proto`: the Scout v1 gRPC API.
 //!
-//! The generated messages and service stubs live in [`v1`]; [`convert`] turns them into engine
-//! types (`nalgebra` poses, [`scout_slam::geom::PinholeCamera`], decoding enums) and back, so
-//! neither the server nor the client touches raw proto fields for geometry.
+//! The generated messages and service stubs live in [`v1`]; [`convert`] turns them into the shared
+//! types of `scout-core` (`nalgebra` poses, [`scout_core::geom::PinholeCamera`], decoder enums,
+//! per-pixel maps) and back, so neither the server nor the client touches raw proto fields for
+//! geometry.
 
 pub mod convert;
 

@@ -49,6 +49,13 @@ pub enum ServerError {
     Internal(String),
 }
 
+impl From<scout_core::CoreError> for ServerError {
+    /// A camera, pose or image error is the engine's error of the same kind.
+    fn from(error: scout_core::CoreError) -> Self {
+        ServerError::Engine(error.into())
+    }
+}
+
 impl From<SchedulerError> for ServerError {
     fn from(error: SchedulerError) -> Self {
         match error {

@@ -39,6 +39,17 @@ pub enum EngineError {
     Gpu(String),
 }
 
+impl From<scout_core::CoreError> for EngineError {
+    /// The shared types' errors keep their kind and message.
+    fn from(error: scout_core::CoreError) -> Self {
+        match error {
+            scout_core::CoreError::InvalidInput(message) => Self::InvalidInput(message),
+            scout_core::CoreError::InvalidCamera(message) => Self::InvalidCamera(message),
+            scout_core::CoreError::Numerical(message) => Self::Numerical(message),
+        }
+    }
+}
+
 impl From<crate::gpu::RasterError> for EngineError {
     /// Every rasteriser error becomes [`EngineError::Gpu`], keeping the rasteriser's message.
     fn from(error: crate::gpu::RasterError) -> Self {

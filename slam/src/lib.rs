@@ -13,18 +13,18 @@ pub mod compute;
 pub mod error;
 pub mod eval;
 pub mod features;
-pub mod geom;
 pub mod gpu;
-pub mod image;
 pub mod io;
 pub mod map;
 pub mod memory;
 pub mod onnx;
 pub mod parallel;
 pub mod pipeline;
-pub mod rng;
 pub mod synth;
 pub mod track;
 pub mod uncertainty;
 
 pub use error::EngineError;
+/// Cameras, poses, images and the generator, from `scout-core` (re-exported so engine code and
+/// its users name them as `scout_slam::geom`, `scout_slam::image`, `scout_slam::rng`).
+pub use scout_core::{geom, image, rng};

@@ -192,7 +192,7 @@ mod tests {
             data: (0..width * height).map(|i| ((i % width) as f32 * 0.3).sin() * 0.5 + 0.5).collect(),
         };
         let depth = ImageF32 { width, height, data: vec![depth_m; (width * height) as usize] };
-        RgbdPyramid::new(&camera, gray, depth, 2)
+        RgbdPyramid::new(&camera, gray, depth, 2).map_err(EngineError::from)
     }
 
     #[test]

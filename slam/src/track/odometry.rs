@@ -270,7 +270,7 @@ impl DirectOdometry {
         depth: &DepthImage,
     ) -> Result<RgbdPyramid, EngineError> {
         let depth = clean_depth(depth, self.config.min_depth_m as f32, self.config.max_depth_m as f32);
-        RgbdPyramid::new(camera, color.to_gray(), depth, self.config.pyramid_levels)
+        RgbdPyramid::new(camera, color.to_gray(), depth, self.config.pyramid_levels).map_err(EngineError::from)
     }
 
     /// The current keyframe's pyramid, as it was set (what a checkpoint keeps).

@@ -98,6 +98,7 @@ pub(crate) fn small_camera() -> Result<PinholeCamera, EngineError> {
 pub(crate) fn camera(width: u32, height: u32) -> Result<PinholeCamera, EngineError> {
     let f = 70.0 * f64::from(width) / 80.0;
     PinholeCamera::new(f, f, (f64::from(width) - 1.0) / 2.0, (f64::from(height) - 1.0) / 2.0, width, height)
+        .map_err(EngineError::from)
 }
 
 /// A pose from a translation (metres) and roll/pitch/yaw (degrees).

@@ -31,7 +31,7 @@ fn fixture_dir() -> PathBuf {
 }
 
 fn tum_camera() -> Result<PinholeCamera, EngineError> {
-    PinholeCamera::new(517.3, 516.5, 318.6, 255.3, 640, 480)
+    PinholeCamera::new(517.3, 516.5, 318.6, 255.3, 640, 480).map_err(EngineError::from)
 }
 
 fn dataset_error(what: impl std::fmt::Display) -> EngineError {

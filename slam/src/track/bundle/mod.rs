@@ -417,7 +417,9 @@ impl BundleTracker {
         };
         let o = &refinement.odometry;
         let depth = clean_depth(depth, o.min_depth_m as f32, o.max_depth_m as f32);
-        RgbdPyramid::new(&self.prep.processing_camera(), prepared.gray.clone(), depth, o.pyramid_levels).map(Some)
+        RgbdPyramid::new(&self.prep.processing_camera(), prepared.gray.clone(), depth, o.pyramid_levels)
+            .map(Some)
+            .map_err(EngineError::from)
     }
 
     /// The final optimisation at session close: global BA with, then without, the depth prior.

@@ -4,11 +4,11 @@
 
 use nalgebra::{Point3, Vector3, Vector6};
 
-pub(crate) use crate::rng::SplitMix64;
+pub use crate::rng::SplitMix64;
 
 impl SplitMix64 {
     /// Uniform on the unit sphere.
-    pub(crate) fn unit_vector(&mut self) -> Vector3<f64> {
+    pub fn unit_vector(&mut self) -> Vector3<f64> {
         loop {
             let v = Vector3::new(self.normal(), self.normal(), self.normal());
             let n = v.norm();
@@ -19,17 +19,17 @@ impl SplitMix64 {
     }
 
     /// A vector with components uniform in `[-scale, scale)`.
-    pub(crate) fn vector3(&mut self, scale: f64) -> Vector3<f64> {
+    pub fn vector3(&mut self, scale: f64) -> Vector3<f64> {
         Vector3::new(self.uniform(-scale, scale), self.uniform(-scale, scale), self.uniform(-scale, scale))
     }
 
     /// A point with coordinates uniform in `[-scale, scale)`.
-    pub(crate) fn point3(&mut self, scale: f64) -> Point3<f64> {
+    pub fn point3(&mut self, scale: f64) -> Point3<f64> {
         Point3::from(self.vector3(scale))
     }
 
     /// An SE(3) tangent `[ρ; ω]` with translation up to `rho_scale` and rotation angle `angle`.
-    pub(crate) fn tangent(&mut self, rho_scale: f64, angle: f64) -> Vector6<f64> {
+    pub fn tangent(&mut self, rho_scale: f64, angle: f64) -> Vector6<f64> {
         let rho = self.vector3(rho_scale);
         let omega = self.unit_vector() * angle;
         Vector6::new(rho.x, rho.y, rho.z, omega.x, omega.y, omega.z)

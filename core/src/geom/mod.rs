@@ -10,8 +10,8 @@ pub mod sim3;
 pub mod so3;
 pub mod umeyama;
 
-#[cfg(test)]
-pub(crate) mod test_rng;
+#[cfg(any(test, feature = "test-util"))]
+pub mod test_rng;
 
 pub use camera::{Distortion, PinholeCamera};
 pub use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};

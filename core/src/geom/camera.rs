@@ -2,7 +2,7 @@
 
 use nalgebra::{Matrix2, Matrix2x3, Point2, Point3, Vector2};
 
-use crate::EngineError;
+use crate::CoreError;
 
 /// Radial (k1, k2, k3) and tangential (p1, p2) distortion coefficients, OpenCV's order.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -56,13 +56,13 @@ impl Distortion {
     ///
     /// Newton's method with the analytic Jacobian and step halving. OpenCV's fixed-point scheme is
     /// not used because it diverges towards the image corners for strong distortion such as TUM
-    /// fr1's (k3 = 1.16). Fails with [`EngineError::Numerical`] where the model folds over (the
+    /// fr1's (k3 = 1.16). Fails with [`CoreError::Numerical`] where the model folds over (the
     /// Jacobian is singular) or the iteration does not converge.
-    pub fn undistort_normalized(&self, distorted: &Point2<f64>) -> Result<Point2<f64>, EngineError> {
+    pub fn undistort_normalized(&self, distorted: &Point2<f64>) -> Result<Point2<f64>, CoreError> {
         const MAX_ITERATIONS: usize = 100;
         const TOLERANCE: f64 = 1e-15;
         if !distorted.x.is_finite() || !distorted.y.is_finite() {
-            return Err(EngineError::InvalidInput(format!("cannot undistort non-finite point {distorted:?}")));
+            return Err(CoreError::InvalidInput(format!("cannot undistort non-finite point {distorted:?}")));
         }
         let residual = |p: &Point2<f64>| -> Vector2<f64> { self.distort_normalized(p) - distorted };
         let scale = 1.0 + distorted.coords.norm();
@@ -95,7 +95,7 @@ impl Distortion {
             }
         }
         if r.norm() > 1e-12 * scale {
-            return Err(EngineError::Numerical(format!(
+            return Err(CoreError::Numerical(format!(
                 "undistortion of ({}, {}) did not converge (residual {:e})",
                 distorted.x,
                 distorted.y,
@@ -107,7 +107,7 @@ impl Distortion {
         let r2 = ideal.coords.norm_squared();
         let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
         if radial <= 0.0 || self.distort_jacobian(&ideal).determinant() <= 0.0 {
-            return Err(EngineError::Numerical(format!(
+            return Err(CoreError::Numerical(format!(
                 "({}, {}) lies beyond the fold of the distortion model",
                 distorted.x, distorted.y
             )));
@@ -139,34 +139,34 @@ pub struct PinholeCamera {
 
 impl PinholeCamera {
     /// Builds a camera without distortion after validating it.
-    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64, width: u32, height: u32) -> Result<Self, EngineError> {
+    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64, width: u32, height: u32) -> Result<Self, CoreError> {
         let camera = Self { fx, fy, cx, cy, width, height, distortion: None };
         camera.validate()?;
         Ok(camera)
     }
 
     /// Checks that intrinsics are finite and positive and the size is non-zero.
-    pub fn validate(&self) -> Result<(), EngineError> {
+    pub fn validate(&self) -> Result<(), CoreError> {
         let values = [("fx", self.fx), ("fy", self.fy), ("cx", self.cx), ("cy", self.cy)];
         for (name, value) in values {
             if !value.is_finite() {
-                return Err(EngineError::InvalidCamera(format!("{name} is {value}, must be finite")));
+                return Err(CoreError::InvalidCamera(format!("{name} is {value}, must be finite")));
             }
         }
         if self.fx <= 0.0 || self.fy <= 0.0 {
-            return Err(EngineError::InvalidCamera(format!(
+            return Err(CoreError::InvalidCamera(format!(
                 "focal lengths must be positive, got fx={} fy={}",
                 self.fx, self.fy
             )));
         }
         if self.width == 0 || self.height == 0 {
-            return Err(EngineError::InvalidCamera(format!(
+            return Err(CoreError::InvalidCamera(format!(
                 "image size must be non-zero, got {}x{}",
                 self.width, self.height
             )));
         }
         if self.width > 8192 || self.height > 8192 {
-            return Err(EngineError::InvalidCamera(format!(
+            return Err(CoreError::InvalidCamera(format!(
                 "image size {}x{} exceeds the 8192x8192 limit",
                 self.width, self.height
             )));
@@ -174,7 +174,7 @@ impl PinholeCamera {
         if let Some(d) = &self.distortion {
             for (name, value) in [("k1", d.k1), ("k2", d.k2), ("p1", d.p1), ("p2", d.p2), ("k3", d.k3)] {
                 if !value.is_finite() {
-                    return Err(EngineError::InvalidCamera(format!("distortion {name} is {value}, must be finite")));
+                    return Err(CoreError::InvalidCamera(format!("distortion {name} is {value}, must be finite")));
                 }
             }
         }
@@ -224,7 +224,7 @@ impl PinholeCamera {
 
     /// Maps a raw (distorted) pixel to the pixel an ideal pinhole camera with the same intrinsics
     /// would see; the identity without distortion.
-    pub fn undistort_pixel(&self, u: f64, v: f64) -> Result<Point2<f64>, EngineError> {
+    pub fn undistort_pixel(&self, u: f64, v: f64) -> Result<Point2<f64>, CoreError> {
         let Some(d) = &self.distortion else {
             return Ok(Point2::new(u, v));
         };
@@ -302,8 +302,8 @@ mod tests {
     fn undistort_reports_failure_past_the_fold() {
         // A strongly barrel-distorted model folds over: points far out have no preimage.
         let d = Distortion { k1: -0.5, ..Distortion::default() };
-        assert!(matches!(d.undistort_normalized(&Point2::new(3.0, 0.0)), Err(EngineError::Numerical(_))));
-        assert!(matches!(d.undistort_normalized(&Point2::new(f64::NAN, 0.0)), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(d.undistort_normalized(&Point2::new(3.0, 0.0)), Err(CoreError::Numerical(_))));
+        assert!(matches!(d.undistort_normalized(&Point2::new(f64::NAN, 0.0)), Err(CoreError::InvalidInput(_))));
     }
 
     #[test]

@@ -6,17 +6,17 @@
 use nalgebra::{Matrix3, Point3, UnitQuaternion, Vector3};
 
 use super::sim3::Sim3;
-use crate::EngineError;
+use crate::CoreError;
 
 /// Finds `Sim3 { s, R, t }` minimising `Σ ‖target_i − (s R source_i + t)‖²`.
 ///
 /// With `with_scale == false` the scale is fixed to 1 (SE(3) alignment). Needs at least 3
 /// corresponding points that are not all collinear; otherwise, or when the inputs differ in
-/// length or contain non-finite values, returns an error ([`EngineError::Numerical`] for
-/// degenerate geometry, [`EngineError::InvalidInput`] for mismatched input).
-pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool) -> Result<Sim3, EngineError> {
+/// length or contain non-finite values, returns an error ([`CoreError::Numerical`] for
+/// degenerate geometry, [`CoreError::InvalidInput`] for mismatched input).
+pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool) -> Result<Sim3, CoreError> {
     if source.len() != target.len() {
-        return Err(EngineError::InvalidInput(format!(
+        return Err(CoreError::InvalidInput(format!(
             "umeyama needs corresponding points, got {} source and {} target",
             source.len(),
             target.len()
@@ -24,10 +24,10 @@ pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool)
     }
     let n = source.len();
     if n < 3 {
-        return Err(EngineError::Numerical(format!("umeyama alignment needs at least 3 points, got {n}")));
+        return Err(CoreError::Numerical(format!("umeyama alignment needs at least 3 points, got {n}")));
     }
     if source.iter().chain(target).any(|p| !p.coords.iter().all(|c| c.is_finite())) {
-        return Err(EngineError::InvalidInput("umeyama alignment got a non-finite point".into()));
+        return Err(CoreError::InvalidInput("umeyama alignment got a non-finite point".into()));
     }
     let inv_n = 1.0 / n as f64;
     let mean_source = source.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords) * inv_n;
@@ -45,14 +45,14 @@ pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool)
 
     let svd = covariance.svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return Err(EngineError::Numerical("umeyama: SVD did not produce singular vectors".into()));
+        return Err(CoreError::Numerical("umeyama: SVD did not produce singular vectors".into()));
     };
     let d = svd.singular_values;
     // evo's rank test: fewer than two non-negligible singular values means the points are
     // collinear (or coincident) and the rotation about that line is undetermined.
     let rank = d.iter().filter(|s| **s > f64::EPSILON).count();
     if rank < 2 {
-        return Err(EngineError::Numerical(format!(
+        return Err(CoreError::Numerical(format!(
             "umeyama: degenerate point set (covariance rank {rank}, points collinear or coincident)"
         )));
     }
@@ -67,7 +67,7 @@ pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool)
     let rotation_matrix = u * s_mat * v_t;
     let scale = if with_scale {
         if sigma_source <= f64::EPSILON {
-            return Err(EngineError::Numerical("umeyama: source points have no spread".into()));
+            return Err(CoreError::Numerical("umeyama: source points have no spread".into()));
         }
         d.component_mul(&signs).sum() / sigma_source
     } else {
@@ -158,13 +158,13 @@ mod tests {
     fn rejects_too_few_and_degenerate_sets() {
         let p = |x: f64| Point3::new(x, 2.0 * x, -x);
         let two = [p(0.0), p(1.0)];
-        assert!(matches!(umeyama(&two, &two, true), Err(EngineError::Numerical(_))));
+        assert!(matches!(umeyama(&two, &two, true), Err(CoreError::Numerical(_))));
         let collinear = [p(0.0), p(1.0), p(2.5), p(-3.0)];
-        assert!(matches!(umeyama(&collinear, &collinear, false), Err(EngineError::Numerical(_))));
+        assert!(matches!(umeyama(&collinear, &collinear, false), Err(CoreError::Numerical(_))));
         let same = [p(1.0); 5];
-        assert!(matches!(umeyama(&same, &same, true), Err(EngineError::Numerical(_))));
-        assert!(matches!(umeyama(&two, &collinear, true), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(umeyama(&same, &same, true), Err(CoreError::Numerical(_))));
+        assert!(matches!(umeyama(&two, &collinear, true), Err(CoreError::InvalidInput(_))));
         let bad = [p(0.0), p(1.0), Point3::new(f64::NAN, 0.0, 0.0)];
-        assert!(matches!(umeyama(&bad, &bad, true), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(umeyama(&bad, &bad, true), Err(CoreError::InvalidInput(_))));
     }
 }

@@ -9,7 +9,7 @@
 
 use nalgebra::Point2;
 
-use crate::EngineError;
+use crate::CoreError;
 use crate::geom::camera::{Distortion, PinholeCamera};
 use crate::image::{DepthImage, RgbImage};
 
@@ -53,9 +53,9 @@ impl Undistorter {
     /// Builds the remap table for `camera`.
     ///
     /// Returns `Ok(None)` when the camera has no distortion or all its coefficients are zero,
-    /// so callers can skip rectification entirely. Fails with [`EngineError::InvalidCamera`]
+    /// so callers can skip rectification entirely. Fails with [`CoreError::InvalidCamera`]
     /// when the camera does not validate.
-    pub fn new(camera: &PinholeCamera) -> Result<Option<Self>, EngineError> {
+    pub fn new(camera: &PinholeCamera) -> Result<Option<Self>, CoreError> {
         camera.validate()?;
         let distortion = match camera.distortion {
             Some(d) if !d.is_zero() => d,
@@ -118,8 +118,8 @@ impl Undistorter {
     /// Rectifies a raw colour image: bilinear interpolation per channel; pixels whose source
     /// falls outside the raw image are black.
     ///
-    /// Fails with [`EngineError::InvalidInput`] when the image's size is not the camera's.
-    pub fn undistort_rgb(&self, image: &RgbImage) -> Result<RgbImage, EngineError> {
+    /// Fails with [`CoreError::InvalidInput`] when the image's size is not the camera's.
+    pub fn undistort_rgb(&self, image: &RgbImage) -> Result<RgbImage, CoreError> {
         let pixels = self.check_size(image.width, image.height, image.data.len(), 3, "colour")?;
         let mut data = vec![0u8; pixels * 3];
         let src = image.data.as_slice();
@@ -152,8 +152,8 @@ impl Undistorter {
     /// outside the raw image, or whose nearest raw depth is missing (zero, negative or not
     /// finite), are `0.0`.
     ///
-    /// Fails with [`EngineError::InvalidInput`] when the image's size is not the camera's.
-    pub fn undistort_depth(&self, depth: &DepthImage) -> Result<DepthImage, EngineError> {
+    /// Fails with [`CoreError::InvalidInput`] when the image's size is not the camera's.
+    pub fn undistort_depth(&self, depth: &DepthImage) -> Result<DepthImage, CoreError> {
         let pixels = self.check_size(depth.width, depth.height, depth.data.len(), 1, "depth")?;
         let mut data = vec![0.0f32; pixels];
         for (&index, out) in self.nearest.iter().zip(data.iter_mut()) {
@@ -169,23 +169,16 @@ impl Undistorter {
     }
 
     /// Checks an image's size and buffer length against the camera; returns the pixel count.
-    fn check_size(
-        &self,
-        width: u32,
-        height: u32,
-        len: usize,
-        channels: usize,
-        what: &str,
-    ) -> Result<usize, EngineError> {
+    fn check_size(&self, width: u32, height: u32, len: usize, channels: usize, what: &str) -> Result<usize, CoreError> {
         if width != self.camera.width || height != self.camera.height {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(CoreError::InvalidInput(format!(
                 "{what} image is {width}x{height}, the undistorter's camera is {}x{}",
                 self.camera.width, self.camera.height
             )));
         }
         let pixels = width as usize * height as usize;
         if len != pixels * channels {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(CoreError::InvalidInput(format!(
                 "{what} image {width}x{height} has {len} values, expected {}",
                 pixels * channels
             )));
@@ -365,7 +358,7 @@ mod tests {
         let zero = PinholeCamera { distortion: Some(Distortion::default()), ..plain };
         assert!(Undistorter::new(&zero).unwrap().is_none());
         let invalid = PinholeCamera { fx: f64::NAN, ..tum_fr1() };
-        assert!(matches!(Undistorter::new(&invalid), Err(EngineError::InvalidCamera(_))));
+        assert!(matches!(Undistorter::new(&invalid), Err(CoreError::InvalidCamera(_))));
     }
 
     #[test]
@@ -417,13 +410,13 @@ mod tests {
     fn size_mismatch_is_invalid_input() {
         let undistorter = Undistorter::new(&tum_fr1()).unwrap().unwrap();
         let small = RgbImage { width: 320, height: 240, data: vec![0; 320 * 240 * 3] };
-        assert!(matches!(undistorter.undistort_rgb(&small), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(undistorter.undistort_rgb(&small), Err(CoreError::InvalidInput(_))));
         let short = RgbImage { width: 640, height: 480, data: vec![0; 640 * 480] };
-        assert!(matches!(undistorter.undistort_rgb(&short), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(undistorter.undistort_rgb(&short), Err(CoreError::InvalidInput(_))));
         let depth = DepthImage::zeros(480, 640);
-        assert!(matches!(undistorter.undistort_depth(&depth), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(undistorter.undistort_depth(&depth), Err(CoreError::InvalidInput(_))));
         let short_depth = DepthImage { width: 640, height: 480, data: vec![1.0; 10] };
-        assert!(matches!(undistorter.undistort_depth(&short_depth), Err(EngineError::InvalidInput(_))));
+        assert!(matches!(undistorter.undistort_depth(&short_depth), Err(CoreError::InvalidInput(_))));
         assert!(undistorter.undistort_rgb(&RgbImage { width: 640, height: 480, data: vec![7; 640 * 480 * 3] }).is_ok());
     }
 

@@ -7,11 +7,11 @@
 //! [`SplitMix64::portable_normal`] uses no libm, for data that must be bit-identical everywhere.
 
 /// Golden-ratio increment of SplitMix64; also used to spread small integers over 64 bits.
-pub(crate) const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
+pub const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
 
 /// The SplitMix64 finaliser: a bijective 64-bit mix, good enough to hash seeds and indices.
 #[inline]
-pub(crate) fn mix64(x: u64) -> u64 {
+pub fn mix64(x: u64) -> u64 {
     let mut z = x;
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
@@ -22,7 +22,7 @@ pub(crate) fn mix64(x: u64) -> u64 {
 /// the synthetic sequences is keyed this way (for example by seed, "colour noise", frame index),
 /// so frame `i` can be rendered on its own without replaying frames `0..i`.
 #[inline]
-pub(crate) fn stream_seed(seed: u64, tag: u64, index: u64) -> u64 {
+pub fn stream_seed(seed: u64, tag: u64, index: u64) -> u64 {
     mix64(seed ^ mix64(tag.wrapping_mul(GOLDEN) ^ mix64(index.wrapping_add(GOLDEN))))
 }
 

@@ -4,7 +4,7 @@
 use image::{DynamicImage, ImageFormat};
 
 use super::{DepthImage, RgbImage};
-use crate::EngineError;
+use crate::CoreError;
 
 /// How a colour frame's bytes are encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,12 +27,12 @@ pub enum DepthEncoding {
 }
 
 /// Decodes a colour frame and checks it is `width × height`.
-pub fn decode_color(bytes: &[u8], encoding: ColorEncoding, width: u32, height: u32) -> Result<RgbImage, EngineError> {
+pub fn decode_color(bytes: &[u8], encoding: ColorEncoding, width: u32, height: u32) -> Result<RgbImage, CoreError> {
     let image = match encoding {
         ColorEncoding::RawRgb8 => {
             let expected = width as usize * height as usize * 3;
             if bytes.len() != expected {
-                return Err(EngineError::InvalidInput(format!(
+                return Err(CoreError::InvalidInput(format!(
                     "raw RGB8 colour has {} bytes, expected {expected} for {width}x{height}",
                     bytes.len()
                 )));
@@ -55,15 +55,15 @@ pub fn decode_depth(
     width: u32,
     height: u32,
     depth_scale: f64,
-) -> Result<DepthImage, EngineError> {
+) -> Result<DepthImage, CoreError> {
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
-        return Err(EngineError::InvalidInput(format!("depth scale must be positive, got {depth_scale}")));
+        return Err(CoreError::InvalidInput(format!("depth scale must be positive, got {depth_scale}")));
     }
     let raw: Vec<u16> = match encoding {
         DepthEncoding::RawU16 => {
             let expected = width as usize * height as usize * 2;
             if bytes.len() != expected {
-                return Err(EngineError::InvalidInput(format!(
+                return Err(CoreError::InvalidInput(format!(
                     "raw u16 depth has {} bytes, expected {expected} for {width}x{height}",
                     bytes.len()
                 )));
@@ -77,7 +77,7 @@ pub fn decode_depth(
                 DynamicImage::ImageLuma16(gray) => gray.into_raw(),
                 DynamicImage::ImageLuma8(gray) => gray.into_raw().into_iter().map(u16::from).collect(),
                 other => {
-                    return Err(EngineError::InvalidInput(format!(
+                    return Err(CoreError::InvalidInput(format!(
                         "depth PNG must be single-channel 16-bit, got {:?}",
                         other.color()
                     )));
@@ -90,14 +90,14 @@ pub fn decode_depth(
     Ok(DepthImage { width, height, data })
 }
 
-fn decode_with(bytes: &[u8], format: ImageFormat, what: &str) -> Result<DynamicImage, EngineError> {
+fn decode_with(bytes: &[u8], format: ImageFormat, what: &str) -> Result<DynamicImage, CoreError> {
     image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| EngineError::InvalidInput(format!("cannot decode {what}: {e}")))
+        .map_err(|e| CoreError::InvalidInput(format!("cannot decode {what}: {e}")))
 }
 
-fn check_size(what: &str, got_w: u32, got_h: u32, width: u32, height: u32) -> Result<(), EngineError> {
+fn check_size(what: &str, got_w: u32, got_h: u32, width: u32, height: u32) -> Result<(), CoreError> {
     if got_w != width || got_h != height {
-        return Err(EngineError::InvalidInput(format!(
+        return Err(CoreError::InvalidInput(format!(
             "{what} image is {got_w}x{got_h}, the session expects {width}x{height}"
         )));
     }
@@ -105,35 +105,35 @@ fn check_size(what: &str, got_w: u32, got_h: u32, width: u32, height: u32) -> Re
 }
 
 /// Encodes an RGB image as PNG bytes.
-pub fn encode_png_rgb(image: &RgbImage) -> Result<Vec<u8>, EngineError> {
+pub fn encode_png_rgb(image: &RgbImage) -> Result<Vec<u8>, CoreError> {
     let mut out = Vec::new();
     let buffer = image::RgbImage::from_raw(image.width, image.height, image.data.clone())
-        .ok_or_else(|| EngineError::InvalidInput("RGB buffer size does not match its dimensions".into()))?;
+        .ok_or_else(|| CoreError::InvalidInput("RGB buffer size does not match its dimensions".into()))?;
     buffer
         .write_to(&mut std::io::Cursor::new(&mut out), ImageFormat::Png)
-        .map_err(|e| EngineError::InvalidInput(format!("cannot encode PNG: {e}")))?;
+        .map_err(|e| CoreError::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(out)
 }
 
 /// Encodes raw 16-bit depth values as a grayscale 16-bit PNG.
-pub fn encode_png_u16(width: u32, height: u32, raw: &[u16]) -> Result<Vec<u8>, EngineError> {
+pub fn encode_png_u16(width: u32, height: u32, raw: &[u16]) -> Result<Vec<u8>, CoreError> {
     let mut out = Vec::new();
     let buffer = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, raw.to_vec())
-        .ok_or_else(|| EngineError::InvalidInput("depth buffer size does not match its dimensions".into()))?;
+        .ok_or_else(|| CoreError::InvalidInput("depth buffer size does not match its dimensions".into()))?;
     buffer
         .write_to(&mut std::io::Cursor::new(&mut out), ImageFormat::Png)
-        .map_err(|e| EngineError::InvalidInput(format!("cannot encode PNG: {e}")))?;
+        .map_err(|e| CoreError::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(out)
 }
 
 /// Encodes an 8-bit grayscale image as PNG.
-pub fn encode_png_gray8(width: u32, height: u32, gray: &[u8]) -> Result<Vec<u8>, EngineError> {
+pub fn encode_png_gray8(width: u32, height: u32, gray: &[u8]) -> Result<Vec<u8>, CoreError> {
     let mut out = Vec::new();
     let buffer = image::ImageBuffer::<image::Luma<u8>, Vec<u8>>::from_raw(width, height, gray.to_vec())
-        .ok_or_else(|| EngineError::InvalidInput("gray buffer size does not match its dimensions".into()))?;
+        .ok_or_else(|| CoreError::InvalidInput("gray buffer size does not match its dimensions".into()))?;
     buffer
         .write_to(&mut std::io::Cursor::new(&mut out), ImageFormat::Png)
-        .map_err(|e| EngineError::InvalidInput(format!("cannot encode PNG: {e}")))?;
+        .map_err(|e| CoreError::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(out)
 }
 
@@ -161,7 +161,7 @@ mod tests {
     #[test]
     fn undecodable_bytes_are_invalid_input() {
         let err = decode_color(b"not a png", ColorEncoding::Png, 2, 2).unwrap_err();
-        assert!(matches!(err, EngineError::InvalidInput(_)));
+        assert!(matches!(err, CoreError::InvalidInput(_)));
     }
 
     #[test]

@@ -7,7 +7,7 @@
 //! what [`PinholeCamera::scaled`] assumes.
 
 use super::{DepthImage, ImageF32};
-use crate::EngineError;
+use crate::CoreError;
 use crate::geom::PinholeCamera;
 
 /// In a 2×2 depth block, valid values within this fraction of the nearest one are averaged; the
@@ -193,11 +193,11 @@ fn mix(d: &[f32], i: usize, w: usize, ax: f32, ay: f32) -> f32 {
 
 impl PyramidLevel {
     /// Builds a level from intensity and (already cleaned) depth of the camera's size.
-    pub fn new(camera: PinholeCamera, gray: ImageF32, depth: DepthImage) -> Result<Self, EngineError> {
+    pub fn new(camera: PinholeCamera, gray: ImageF32, depth: DepthImage) -> Result<Self, CoreError> {
         for (name, image) in [("intensity", &gray), ("depth", &depth)] {
             let expected = camera.width as usize * camera.height as usize;
             if image.width != camera.width || image.height != camera.height || image.data.len() != expected {
-                return Err(EngineError::InvalidInput(format!(
+                return Err(CoreError::InvalidInput(format!(
                     "{name} image is {}x{} ({} values), camera is {}x{}",
                     image.width,
                     image.height,
@@ -259,9 +259,9 @@ impl RgbdPyramid {
     /// Builds up to `levels` levels from full-resolution intensity and cleaned depth (see
     /// [`clean_depth`]). Stops early when a level would be smaller than [`MIN_LEVEL_SIZE`];
     /// level `l`'s camera is level `l−1`'s `scaled(0.5)`, i.e. `scaled(0.5^l)` of the input.
-    pub fn new(camera: &PinholeCamera, gray: ImageF32, depth: DepthImage, levels: u32) -> Result<Self, EngineError> {
+    pub fn new(camera: &PinholeCamera, gray: ImageF32, depth: DepthImage, levels: u32) -> Result<Self, CoreError> {
         if levels == 0 {
-            return Err(EngineError::InvalidInput("a pyramid needs at least one level".into()));
+            return Err(CoreError::InvalidInput("a pyramid needs at least one level".into()));
         }
         let mut out = Vec::with_capacity(levels as usize);
         let mut level = PyramidLevel::new(*camera, gray, depth)?;
@@ -357,7 +357,7 @@ mod tests {
     }
 
     #[test]
-    fn pyramid_levels_match_scaled_cameras_including_odd_sizes() -> Result<(), EngineError> {
+    fn pyramid_levels_match_scaled_cameras_including_odd_sizes() -> Result<(), CoreError> {
         let camera = PinholeCamera::new(80.0, 80.0, 40.0, 30.0, 81, 61)?;
         let gray = image(81, 61, |x, y| (x * y) as f32 / 5000.0);
         let depth = image(81, 61, |_, _| 2.0);
@@ -376,18 +376,18 @@ mod tests {
     }
 
     #[test]
-    fn samplers_interpolate_and_reject_holes() -> Result<(), EngineError> {
+    fn samplers_interpolate_and_reject_holes() -> Result<(), CoreError> {
         let camera = PinholeCamera::new(10.0, 10.0, 5.0, 5.0, 10, 10)?;
         let gray = image(10, 10, |x, y| 0.02 * x as f32 + 0.03 * y as f32);
         let mut depth = image(10, 10, |x, _| 1.0 + 0.01 * x as f32);
         depth.data[5 * 10 + 6] = 0.0;
         let level = PyramidLevel::new(camera, gray, depth)?;
-        let s = level.sample_intensity(2.25, 3.5).ok_or(EngineError::Numerical("no sample".into()))?;
+        let s = level.sample_intensity(2.25, 3.5).ok_or(CoreError::Numerical("no sample".into()))?;
         assert_relative_eq!(s.value, 0.02 * 2.25 + 0.03 * 3.5, epsilon = 1e-6);
         assert_relative_eq!(s.grad_x, 0.02, epsilon = 1e-6);
         assert_relative_eq!(s.grad_y, 0.03, epsilon = 1e-6);
         assert!(level.sample_intensity(0.5, 3.0).is_none());
-        let d = level.sample_depth(2.5, 2.5).ok_or(EngineError::Numerical("no sample".into()))?;
+        let d = level.sample_depth(2.5, 2.5).ok_or(CoreError::Numerical("no sample".into()))?;
         assert_relative_eq!(d.depth_m, 1.025, epsilon = 1e-6);
         assert_relative_eq!(d.grad_x, 0.01, epsilon = 1e-5);
         assert!(level.sample_depth(5.5, 5.5).is_none(), "touches the hole's neighbourhood");
