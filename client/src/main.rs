@@ -684,7 +684,7 @@ async fn sessions(args: SessionsArgs) -> anyhow::Result<()> {
 }
 
 fn synth(args: SynthArgs) -> anyhow::Result<()> {
-    use scout_slam::synth::{PRESETS, SynthConfig, Synthesizer, preset_description, write_tum};
+    use scout_synth::{PRESETS, SynthConfig, Synthesizer, preset_description, write_tum};
     if args.list {
         let width = PRESETS.iter().map(|name| name.len()).max().unwrap_or(0);
         for name in PRESETS {

@@ -13,7 +13,7 @@ use scout_slam::io::TrajectoryEntry;
 use scout_slam::io::calib::Calibration;
 use scout_slam::io::tum::TumDataset;
 use scout_slam::pipeline::InputFrame;
-use scout_slam::synth::{SynthConfig, Synthesizer};
+use scout_synth::{SynthConfig, Synthesizer};
 
 /// One frame, encoded as it goes on the wire.
 #[derive(Debug, Clone)]
@@ -191,7 +191,7 @@ impl FrameSource for TumSource {
     }
 }
 
-/// A generated scene (see `scout_slam::synth`), rendered frame by frame on demand.
+/// A generated scene (see `scout_synth`), rendered frame by frame on demand.
 pub struct SynthSource {
     name: String,
     synth: Synthesizer,
@@ -200,9 +200,8 @@ pub struct SynthSource {
 impl SynthSource {
     /// A source for a named preset, optionally with another frame count.
     pub fn preset(name: &str, frames: Option<usize>) -> anyhow::Result<Self> {
-        let mut config = SynthConfig::preset(name).with_context(|| {
-            format!("unknown scene preset {name:?}; known: {}", scout_slam::synth::PRESETS.join(", "))
-        })?;
+        let mut config = SynthConfig::preset(name)
+            .with_context(|| format!("unknown scene preset {name:?}; known: {}", scout_synth::PRESETS.join(", ")))?;
         if let Some(frames) = frames {
             config.frames = frames;
         }
@@ -230,7 +229,7 @@ impl FrameSource for SynthSource {
     }
 
     fn depth_scale(&self) -> f64 {
-        scout_slam::synth::DEPTH_SCALE
+        scout_synth::DEPTH_SCALE
     }
 
     fn len(&self) -> usize {
@@ -244,9 +243,7 @@ impl FrameSource for SynthSource {
             .depth
             .data
             .iter()
-            .flat_map(|d| {
-                ((d * scout_slam::synth::DEPTH_SCALE as f32).round().clamp(0.0, 65535.0) as u16).to_le_bytes()
-            })
+            .flat_map(|d| ((d * scout_synth::DEPTH_SCALE as f32).round().clamp(0.0, 65535.0) as u16).to_le_bytes())
             .collect();
         Ok(EncodedFrame {
             timestamp_s: frame.timestamp_s,

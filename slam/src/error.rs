@@ -50,6 +50,14 @@ impl From<scout_core::CoreError> for EngineError {
     }
 }
 
+#[cfg(test)]
+impl From<scout_synth::SynthError> for EngineError {
+    /// Test scenes that cannot be built fail the test like bad input.
+    fn from(error: scout_synth::SynthError) -> Self {
+        Self::InvalidInput(error.to_string())
+    }
+}
+
 impl From<crate::gpu::RasterError> for EngineError {
     /// Every rasteriser error becomes [`EngineError::Gpu`], keeping the rasteriser's message.
     fn from(error: crate::gpu::RasterError) -> Self {

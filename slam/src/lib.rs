@@ -20,7 +20,6 @@ pub mod memory;
 pub mod onnx;
 pub mod parallel;
 pub mod pipeline;
-pub mod synth;
 pub mod track;
 pub mod uncertainty;
 
@@ -28,3 +27,7 @@ pub use error::EngineError;
 /// Cameras, poses, images and the generator, from `scout-core` (re-exported so engine code and
 /// its users name them as `scout_slam::geom`, `scout_slam::image`, `scout_slam::rng`).
 pub use scout_core::{geom, image, rng};
+
+/// The synthetic sequences, for the engine's own tests.
+#[cfg(test)]
+use scout_synth as synth;

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use scout_client::connect::{ScoutClient, connect};
 use scout_client::source::{FrameSource, SynthSource};
 use scout_server::{Config, RunningServer};
-use scout_slam::synth::SynthConfig;
+use scout_synth::SynthConfig;
 
 /// A server config for tests: an ephemeral port, metrics on an ephemeral port, 2 engine threads.
 pub fn test_config() -> Config {

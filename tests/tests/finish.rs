@@ -14,7 +14,7 @@ use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
 use scout_server::config::{MappingMode, Profile};
 use scout_slam::image::{ColorEncoding, decode_color};
-use scout_slam::synth::SynthConfig;
+use scout_synth::SynthConfig;
 use tonic::Code;
 
 /// The bundle-adjustment tracker with uniform weights (these tests are about finishing, not
@@ -100,7 +100,7 @@ async fn stream_render_dir_writes_one_png_per_keyframe() {
     let mut config = SynthConfig::preset("static_xyz").unwrap();
     (config.frames, config.width, config.height) = (8, 80, 60);
     let synth = SynthSource::new("static_xyz", config).unwrap();
-    scout_slam::synth::write_tum(synth.synthesizer(), data.path(), &mut |_, _| {}).unwrap();
+    scout_synth::write_tum(synth.synthesizer(), data.path(), &mut |_, _| {}).unwrap();
     let tum = Arc::new(TumSource::open(data.path(), &CameraChoice::default(), synth.depth_scale()).unwrap());
     let source: Arc<dyn FrameSource> = tum.clone();
     let renders = tempfile::tempdir().unwrap();

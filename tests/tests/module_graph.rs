@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-const CRATES: &[&str] = &["core", "proto", "slam", "server", "client", "tests", "bench"];
+const CRATES: &[&str] = &["core", "synth", "proto", "slam", "server", "client", "tests", "bench"];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };

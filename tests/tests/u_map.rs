@@ -11,7 +11,7 @@ use scout_client::stream::{SessionOptions, create_session_with};
 use scout_e2e::{client, start, test_config};
 use scout_proto::v1;
 use scout_server::config::MappingMode;
-use scout_slam::synth::SynthConfig;
+use scout_synth::SynthConfig;
 use tokio_stream::wrappers::ReceiverStream;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

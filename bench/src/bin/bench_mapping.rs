@@ -22,7 +22,7 @@ use scout_slam::gpu::{CpuRasterizer, Rasterizer};
 use scout_slam::image::resize::resize_f32;
 use scout_slam::image::{ImageF32, RgbImage};
 use scout_slam::map::{KeyframeData, Mapper, MapperConfig};
-use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
+use scout_synth::{SynthConfig, SynthFrame, Synthesizer};
 
 type BoxError = Box<dyn std::error::Error>;
 

@@ -13,7 +13,7 @@ use clap::Parser;
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::TrajectoryEntry;
 use scout_slam::pipeline::{InputFrame, Pipeline, PipelineConfig, TrackerKind};
-use scout_slam::synth::{SynthConfig, Synthesizer};
+use scout_synth::{SynthConfig, Synthesizer};
 
 /// Peak resident set size of this process, from /proc (Linux); 0 elsewhere.
 fn peak_rss_mb() -> f64 {

@@ -25,10 +25,10 @@ use scout_slam::image::ImageF32;
 use scout_slam::io::TrajectoryEntry;
 use scout_slam::map::MapperConfig;
 use scout_slam::pipeline::{InputFrame, MappingSettings, Pipeline, PipelineConfig, TrackerKind};
-use scout_slam::synth::{SynthConfig, SynthFrame, Synthesizer};
 use scout_slam::track::bundle::{BundleConfig, BundleTracker, PhotometricRefinement};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
 use scout_slam::uncertainty::confidence::{ConfidenceConfig, ConfidenceRule};
+use scout_synth::{SynthConfig, SynthFrame, Synthesizer};
 
 /// `u_track` above this marks a cell dynamic: where the paper rule's confidence `1/u²` drops
 /// below 1 (the code rule's is below 0.01 there).

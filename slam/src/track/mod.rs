@@ -35,6 +35,6 @@ mod bundle_tests;
 #[cfg(test)]
 mod synth_tests;
 #[cfg(test)]
-pub(crate) mod test_scene;
+pub(crate) use scout_synth::test_scene;
 #[cfg(test)]
 mod tum_tests;

@@ -19,9 +19,6 @@
 @group(0) @binding(6) var<storage, read> cotangents: array<f32>;
 //ACCUMULATE
 
-const BATCH: u32 = 256u;
-const POWER_CULL_MARGIN: f32 = 1e-3;
-
 var<workgroup> s_id: array<u32, BATCH>;
 var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
 var<workgroup> s_conic: array<vec4<f32>, BATCH>;
@@ -30,13 +27,9 @@ var<workgroup> s_color: array<vec4<f32>, BATCH>;
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) lidx: u32) {
-    let tile = wid.y * u.tiles_x + wid.x;
-    let px = wid.x * TILE_SIZE + lid.x;
-    let py = wid.y * TILE_SIZE + lid.y;
-    let inside = px < u.width && py < u.height;
-    let pixel = vec2<f32>(f32(px), f32(py));
-    let start = ranges[2u * tile];
-    let end = ranges[2u * tile + 1u];
+    let here = tile_pixel(wid, lid, u);
+    let start = ranges[2u * here.tile];
+    let end = ranges[2u * here.tile + 1u];
 
     var t = 1.0;
     var t_final = 1.0;
@@ -44,8 +37,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     var g_rgb = vec3<f32>(0.0);
     var g_depth = 0.0;
     var g_alpha = 0.0;
-    if inside {
-        let p = py * u.width + px;
+    if here.inside {
+        let p = here.py * u.width + here.px;
         t = out[6u * p + 5u];
         t_final = t;
         stop = last[p];
@@ -73,7 +66,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             s_color[lidx] = vec4<f32>(proj[o + 7u], proj[o + 8u], proj[o + 9u], 0.0);
         }
         workgroupBarrier();
-        if !inside {
+        if !here.inside {
             continue;
         }
         for (var jj = size; jj > 0u; jj--) {
@@ -83,7 +76,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             }
             let mo = s_mean_opacity[j];
             let conic = s_conic[j].xyz;
-            let d = mo.xy - pixel;
+            let d = mo.xy - here.pixel;
             let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
             // A margin far above f32 rounding, so the exact test below still decides every pixel.
             if power < s_conic[j].w - POWER_CULL_MARGIN {

@@ -16,9 +16,6 @@
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 @group(0) @binding(5) var<storage, read_write> last: array<u32>;
 
-const BATCH: u32 = 256u;
-const POWER_CULL_MARGIN: f32 = 1e-3;
-
 // mean2d.xy, opacity, depth
 var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
 // conic A, B, C and the power cut-off
@@ -28,19 +25,15 @@ var<workgroup> s_color: array<vec4<f32>, BATCH>;
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) lidx: u32) {
-    let tile = wid.y * u.tiles_x + wid.x;
-    let px = wid.x * TILE_SIZE + lid.x;
-    let py = wid.y * TILE_SIZE + lid.y;
-    let inside = px < u.width && py < u.height;
-    let pixel = vec2<f32>(f32(px), f32(py));
-    let start = ranges[2u * tile];
-    let end = ranges[2u * tile + 1u];
+    let here = tile_pixel(wid, lid, u);
+    let start = ranges[2u * here.tile];
+    let end = ranges[2u * here.tile + 1u];
 
     var t = 1.0;
     var rgb = vec3<f32>(0.0);
     var depth = 0.0;
     var last_index = start;
-    var done = !inside;
+    var done = !here.inside;
     for (var batch = start; batch < end; batch += BATCH) {
         workgroupBarrier();
         let k_load = batch + lidx;
@@ -57,7 +50,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         for (var j = 0u; j < size && !done; j++) {
             let mo = s_mean_opacity[j];
             let conic = s_conic[j].xyz;
-            let d = mo.xy - pixel;
+            let d = mo.xy - here.pixel;
             let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
             // A margin far above f32 rounding, so the exact test below still decides every pixel.
             if power < s_conic[j].w - POWER_CULL_MARGIN {
@@ -80,8 +73,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             last_index = batch + j + 1u;
         }
     }
-    if inside {
-        let p = py * u.width + px;
+    if here.inside {
+        let p = here.py * u.width + here.px;
         out[6u * p] = rgb.x;
         out[6u * p + 1u] = rgb.y;
         out[6u * p + 2u] = rgb.z;

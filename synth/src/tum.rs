@@ -5,9 +5,9 @@ use std::fs;
 use std::path::Path;
 
 use super::{DEPTH_SCALE, Synthesizer};
-use crate::EngineError;
-use crate::image::DepthImage;
-use crate::image::decode::{encode_png_rgb, encode_png_u16};
+use crate::SynthError;
+use scout_core::image::DepthImage;
+use scout_core::image::decode::{encode_png_rgb, encode_png_u16};
 
 /// Writes `synth` to `dir` in the TUM layout, calling `progress(done, total)` after each frame:
 ///
@@ -19,10 +19,10 @@ use crate::image::decode::{encode_png_rgb, encode_png_u16};
 ///
 /// `<t>` is the timestamp with six decimals, the same string in file names and lists; depth and
 /// colour share timestamps.
-pub fn write_tum(synth: &Synthesizer, dir: &Path, progress: &mut dyn FnMut(usize, usize)) -> Result<(), EngineError> {
+pub fn write_tum(synth: &Synthesizer, dir: &Path, progress: &mut dyn FnMut(usize, usize)) -> Result<(), SynthError> {
     for sub in ["rgb", "depth", "masks", "static/rgb", "static/depth"] {
         let path = dir.join(sub);
-        fs::create_dir_all(&path).map_err(|e| EngineError::io(&path, e))?;
+        fs::create_dir_all(&path).map_err(|e| SynthError::io(&path, e))?;
     }
     let config = synth.config();
     let about = format!(
@@ -76,9 +76,9 @@ pub fn write_tum(synth: &Synthesizer, dir: &Path, progress: &mut dyn FnMut(usize
     Ok(())
 }
 
-fn write(dir: &Path, relative: &str, bytes: &[u8]) -> Result<(), EngineError> {
+fn write(dir: &Path, relative: &str, bytes: &[u8]) -> Result<(), SynthError> {
     let path = dir.join(relative);
-    fs::write(&path, bytes).map_err(|e| EngineError::io(&path, e))
+    fs::write(&path, bytes).map_err(|e| SynthError::io(&path, e))
 }
 
 /// Depth in PNG units (metres × 5000, rounded, saturating at 65535 ≈ 13.1 m).
@@ -86,12 +86,12 @@ fn depth_units(depth: &DepthImage) -> Vec<u16> {
     depth.data.iter().map(|&d| (f64::from(d) * DEPTH_SCALE).round().clamp(0.0, f64::from(u16::MAX)) as u16).collect()
 }
 
-fn encode_png_gray8(width: u32, height: u32, data: Vec<u8>) -> Result<Vec<u8>, EngineError> {
+fn encode_png_gray8(width: u32, height: u32, data: Vec<u8>) -> Result<Vec<u8>, SynthError> {
     let buffer = image::GrayImage::from_raw(width, height, data)
-        .ok_or_else(|| EngineError::InvalidInput("mask buffer size does not match its dimensions".into()))?;
+        .ok_or_else(|| SynthError::InvalidInput("mask buffer size does not match its dimensions".into()))?;
     let mut out = Vec::new();
     buffer
         .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .map_err(|e| EngineError::InvalidInput(format!("cannot encode PNG: {e}")))?;
+        .map_err(|e| SynthError::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(out)
 }

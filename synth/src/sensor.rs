@@ -10,7 +10,7 @@
 
 use super::DEPTH_SCALE;
 use super::rng::{GOLDEN, SplitMix64, stream_seed};
-use crate::image::{DepthImage, RgbImage};
+use scout_core::image::{DepthImage, RgbImage};
 
 /// Depth noise at one metre, metres; it grows with the square of depth.
 pub(crate) const DEPTH_SIGMA_AT_1M: f64 = 0.0015;

@@ -1,6 +1,6 @@
 //! What to synthesise: image size, length, camera motion, moving people, noise, and the presets.
 
-use crate::EngineError;
+use crate::SynthError;
 
 /// Hand-held camera paths modelled on the TUM RGB-D sequences of the same names.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -221,36 +221,36 @@ impl SynthConfig {
     }
 
     /// Checks that the configuration can be rendered.
-    pub fn validate(&self) -> Result<(), EngineError> {
+    pub fn validate(&self) -> Result<(), SynthError> {
         if self.width == 0 || self.height == 0 || self.width > 4096 || self.height > 4096 {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(SynthError::InvalidInput(format!(
                 "synthetic image size {}x{} must be between 1x1 and 4096x4096",
                 self.width, self.height
             )));
         }
         if self.frames == 0 || self.frames > 1_000_000 {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(SynthError::InvalidInput(format!(
                 "synthetic sequence length {} must be between 1 and 1000000 frames",
                 self.frames
             )));
         }
         if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= 1000.0) {
-            return Err(EngineError::InvalidInput(format!("frame rate {} Hz must be in (0, 1000]", self.fps)));
+            return Err(SynthError::InvalidInput(format!("frame rate {} Hz must be in (0, 1000]", self.fps)));
         }
         if !(self.motion_speed.is_finite() && self.motion_speed > 0.0 && self.motion_speed <= 10.0) {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(SynthError::InvalidInput(format!(
                 "camera path speed factor {} must be in (0, 10]",
                 self.motion_speed
             )));
         }
         if self.motion_blur_samples > 16 {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(SynthError::InvalidInput(format!(
                 "{} motion blur samples: at most 16",
                 self.motion_blur_samples
             )));
         }
         if !(self.color_noise_sigma.is_finite() && (0.0..=0.5).contains(&self.color_noise_sigma)) {
-            return Err(EngineError::InvalidInput(format!(
+            return Err(SynthError::InvalidInput(format!(
                 "colour noise sigma {} must be in [0, 0.5]",
                 self.color_noise_sigma
             )));

@@ -11,7 +11,7 @@ use nalgebra::Isometry3;
 use super::config::TextureStyle;
 use super::scene::{Hit, PersonPose, Scene, V3, intersect_people};
 use super::texture::{albedo, is_glossy};
-use crate::geom::PinholeCamera;
+use scout_core::geom::PinholeCamera;
 
 /// Noise-free render of one view.
 #[derive(Debug, Clone)]

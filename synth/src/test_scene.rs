@@ -3,9 +3,9 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use crate::EngineError;
-use crate::geom::PinholeCamera;
-use crate::image::{DepthImage, ImageF32, RgbImage};
+use scout_core::CoreError;
+use scout_core::geom::PinholeCamera;
+use scout_core::image::{DepthImage, ImageF32, RgbImage};
 
 /// A plane `normal · X = offset` in world coordinates, optionally bounded to a box.
 struct Plane {
@@ -18,12 +18,13 @@ struct Plane {
 /// A room corner (back wall, floor, left wall) with a box face in front of the back wall, all
 /// with a smooth solid texture of a few sinusoids (wavelengths from 40 cm to 3 m: several
 /// pixels even at coarse pyramid levels of the test resolutions, like the broad spectrum of real images).
-pub(crate) struct Scene {
+pub struct Scene {
     planes: Vec<Plane>,
 }
 
 impl Scene {
-    pub(crate) fn room() -> Self {
+    /// The room corner with its box.
+    pub fn room() -> Self {
         let plane = |normal: Vector3<f64>, offset| Plane { normal, offset, bounds: None };
         Self {
             planes: vec![
@@ -53,7 +54,7 @@ impl Scene {
 
     /// Renders colour (gray replicated in RGB, 8-bit) and depth (camera z, metres; 0 where no
     /// plane is hit) from `world_from_camera`.
-    pub(crate) fn render(&self, camera: &PinholeCamera, world_from_camera: &Isometry3<f64>) -> (RgbImage, DepthImage) {
+    pub fn render(&self, camera: &PinholeCamera, world_from_camera: &Isometry3<f64>) -> (RgbImage, DepthImage) {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let mut color = RgbImage { width: camera.width, height: camera.height, data: vec![0; w * h * 3] };
         let mut depth = ImageF32::zeros(camera.width, camera.height);
@@ -90,25 +91,24 @@ impl Scene {
 }
 
 /// The 80×60 test camera (about 60° horizontal field of view).
-pub(crate) fn small_camera() -> Result<PinholeCamera, EngineError> {
+pub fn small_camera() -> Result<PinholeCamera, CoreError> {
     camera(80, 60)
 }
 
 /// A test camera of the given size with the same field of view as [`small_camera`].
-pub(crate) fn camera(width: u32, height: u32) -> Result<PinholeCamera, EngineError> {
+pub fn camera(width: u32, height: u32) -> Result<PinholeCamera, CoreError> {
     let f = 70.0 * f64::from(width) / 80.0;
     PinholeCamera::new(f, f, (f64::from(width) - 1.0) / 2.0, (f64::from(height) - 1.0) / 2.0, width, height)
-        .map_err(EngineError::from)
 }
 
 /// A pose from a translation (metres) and roll/pitch/yaw (degrees).
-pub(crate) fn pose(t: [f64; 3], degrees: [f64; 3]) -> Isometry3<f64> {
+pub fn pose(t: [f64; 3], degrees: [f64; 3]) -> Isometry3<f64> {
     let [r, p, y] = degrees.map(f64::to_radians);
     Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_euler_angles(r, p, y))
 }
 
 /// Translation (metres) and rotation (degrees) of `a⁻¹·b`.
-pub(crate) fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
     let d = a.inverse() * b;
     (d.translation.vector.norm(), d.rotation.angle().to_degrees())
 }

@@ -2,7 +2,7 @@
 
 use super::*;
 
-use crate::image::ImageF32;
+use scout_core::image::ImageF32;
 
 /// A preset shrunk to `width × height` (intrinsics scale with it).
 fn small(name: &str, width: u32, height: u32) -> Synthesizer {
@@ -77,7 +77,7 @@ fn config_is_validated_and_presets_resolve() {
     ];
     for config in bad {
         let err = Synthesizer::new(config.clone()).expect_err("invalid config accepted");
-        assert!(matches!(err, EngineError::InvalidInput(_)), "{config:?}: {err}");
+        assert!(matches!(err, SynthError::InvalidInput(_)), "{config:?}: {err}");
     }
 }
 
@@ -346,12 +346,12 @@ fn preview() {
         for i in (0..synth.len()).step_by(30).chain([236, 240, 244]) {
             let f = synth.frame(i);
             coverage.push(f.dynamic_mask.iter().filter(|&&d| d).count() as f64 / f.dynamic_mask.len() as f64);
-            let png = crate::image::decode::encode_png_rgb(&f.color).expect("png");
+            let png = scout_core::image::decode::encode_png_rgb(&f.color).expect("png");
             std::fs::write(dir.join(format!("{name}_{i:03}.png")), png).expect("write");
             // Depth as grey (black = missing, white = 5 m), for a look at dropouts and range.
             let grey: Vec<u8> = f.depth.data.iter().flat_map(|&d| [(d / 5.0 * 255.0).min(255.0) as u8; 3]).collect();
-            let depth = crate::image::RgbImage { width: f.depth.width, height: f.depth.height, data: grey };
-            let png = crate::image::decode::encode_png_rgb(&depth).expect("png");
+            let depth = scout_core::image::RgbImage { width: f.depth.width, height: f.depth.height, data: grey };
+            let png = scout_core::image::decode::encode_png_rgb(&depth).expect("png");
             std::fs::write(dir.join(format!("{name}_{i:03}_depth.png")), png).expect("write");
         }
         let ms = start.elapsed().as_secs_f64() * 1000.0 / coverage.len() as f64;
@@ -588,7 +588,7 @@ fn auto_exposure_scales_brightness_but_not_geometry() {
     assert!(max_step < 0.04, "gain changes by {max_step} in one frame");
     assert_eq!(plain.exposure_gain(17), 1.0);
 
-    let mean = |image: &crate::image::RgbImage| {
+    let mean = |image: &scout_core::image::RgbImage| {
         image.data.iter().map(|&v| f64::from(v)).sum::<f64>() / image.data.len() as f64
     };
     // Frames 0 and 60 sit on a dark and a bright knot.

@@ -1,4 +1,6 @@
-//! Deterministic synthetic RGB-D scenes with exact ground truth.
+//! `scout-synth`: deterministic synthetic RGB-D scenes with exact ground truth, for tests,
+//! benchmarks and `scout synth`. Two generators share the engine's one random generator
+//! (`scout_core::rng`): the preset scenes below, and the tiny test scenes of [`test_scene`].
 //!
 //! A furnished, richly textured 6 × 5 × 3 m room, optionally with box-shaped people walking
 //! through it, seen by a hand-held pinhole camera moving along a TUM-like path (`xyz`,
@@ -16,7 +18,7 @@
 //! on every machine (the random numbers are our own, see `rng`).
 //!
 //! ```
-//! use scout_slam::synth::{SynthConfig, Synthesizer};
+//! use scout_synth::{SynthConfig, Synthesizer};
 //! let config = SynthConfig { width: 32, height: 24, frames: 3, ..SynthConfig::default() };
 //! let synth = Synthesizer::new(config).unwrap();
 //! let frame = synth.frame(1);
@@ -25,6 +27,7 @@
 //! ```
 
 mod config;
+mod error;
 mod motion;
 mod noise;
 mod render;
@@ -34,18 +37,20 @@ mod sensor;
 mod texture;
 mod tum;
 
+pub mod test_scene;
+
 #[cfg(test)]
 mod tests;
 
 pub use config::{CameraMotion, MoverPaths, PRESETS, SynthConfig, TextureStyle, preset_description};
+pub use error::SynthError;
 pub use tum::write_tum;
 
 use nalgebra::Isometry3;
 
-use crate::EngineError;
-use crate::geom::PinholeCamera;
-use crate::image::{DepthImage, ImageF32, RgbImage};
 use scene::Scene;
+use scout_core::geom::PinholeCamera;
+use scout_core::image::{DepthImage, ImageF32, RgbImage};
 
 /// Depth PNG units per metre (TUM convention): a stored value of 5000 is one metre.
 pub const DEPTH_SCALE: f64 = 5000.0;
@@ -92,7 +97,7 @@ pub struct Synthesizer {
 
 impl Synthesizer {
     /// A synthesizer for `config`, after validating it.
-    pub fn new(config: SynthConfig) -> Result<Synthesizer, EngineError> {
+    pub fn new(config: SynthConfig) -> Result<Synthesizer, SynthError> {
         config.validate()?;
         // TUM-like field of view at any size: 262.5 px focal length at 320×240, scaled per axis,
         // with the principal point at the image centre (pixel centres at integer coordinates).

@@ -1,11 +1,11 @@
 //! Tiny deterministic random numbers: integer hashes for the lattice noise, and the engine's
-//! SplitMix64 stream ([`crate::rng`]).
+//! SplitMix64 stream ([`scout_core::rng`]).
 //!
 //! Written here rather than taken from a crate so that the synthetic data can never change when a
 //! dependency is upgraded: the same seed gives the same bytes forever. Nothing here calls libm, so
 //! the noise is also bit-identical across platforms.
 
-pub(crate) use crate::rng::{GOLDEN, SplitMix64, stream_seed};
+pub(crate) use scout_core::rng::{GOLDEN, SplitMix64, stream_seed};
 
 /// 32-bit integer hash of three words ("lowbias32" finaliser); drives the lattice noise.
 #[inline]

@@ -9,7 +9,7 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vect
 
 use super::config::CameraMotion;
 use super::rng::{SplitMix64, stream_seed};
-use crate::geom::se3;
+use scout_core::geom::se3;
 
 /// Where the `Xyz`, `Rpy` and `Static` camera stands (world, metres).
 pub(crate) const HOME_EYE: [f64; 3] = [-0.8, -1.6, 1.45];
