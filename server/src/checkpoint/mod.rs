@@ -141,14 +141,20 @@ fn generation_of(state: &str) -> u64 {
 fn read_manifest(dir: &Path) -> Result<Manifest, EngineError> {
     let path = dir.join(MANIFEST);
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
-    let manifest: Manifest = toml::from_str(&text).map_err(|e| corrupt(&path, e))?;
-    if manifest.format_version != FORMAT_VERSION {
+    // The version first: another version's manifest has other fields, and says so plainly.
+    let value: toml::Table = toml::from_str(&text).map_err(|e| corrupt(&path, e))?;
+    let version = value.get("format_version").and_then(toml::Value::as_integer);
+    if version != Some(i64::from(FORMAT_VERSION)) {
+        let found = version.map_or_else(|| "no format version".to_string(), |v| format!("format version {v}"));
         return Err(corrupt(
             &path,
-            format!("format version {}, this build reads {FORMAT_VERSION}", manifest.format_version),
+            format!(
+                "{found}, this build reads {FORMAT_VERSION}: a checkpoint of another server version; \
+                 resume it with that version, or remove the directory"
+            ),
         ));
     }
-    Ok(manifest)
+    toml::from_str(&text).map_err(|e| corrupt(&path, e))
 }
 
 fn load(dir: &Path) -> Result<LoadedSession, EngineError> {
@@ -286,8 +292,17 @@ impl SessionDisk {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_manifest_of_another_version_is_refused_by_its_version() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(MANIFEST), "format_version = 2\ninput_kind = \"INPUT_KIND_RGBD\"\n").unwrap();
+        let error = read_manifest(dir.path()).unwrap_err().to_string();
+        assert!(error.contains("format version 2, this build reads 3"), "{error}");
+    }
 
     #[test]
     fn generations_parse() {
