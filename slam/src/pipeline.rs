@@ -796,10 +796,13 @@ mod tests {
 
     #[test]
     fn a_mirror_kept_by_moved_tails_equals_the_trajectory_after_every_frame() -> Result<(), EngineError> {
-        let mut pipeline = Pipeline::new(small_camera()?, bundle_config())?;
+        // A short window, so local BA soon solves slices that start after the first keyframe.
+        let mut config = bundle_config();
+        (config.bundle.window, config.bundle.max_frames_between_keyframes) = (3, 4);
+        let mut pipeline = Pipeline::new(small_camera()?, config)?;
         let mut mirror: Vec<FrameResult> = Vec::new();
         let mut earlier_moves = 0;
-        for i in 0..12u64 {
+        for i in 0..30u64 {
             let result = pipeline.process(frame(i, &moved(i))?)?;
             let newest = i as usize;
             match pipeline.take_moved_from() {
@@ -814,6 +817,7 @@ mod tests {
             assert_eq!(mirror, pipeline.trajectory(), "frame {i}");
         }
         assert!(earlier_moves > 0, "bundle adjustment never moved an earlier pose");
+        assert!(pipeline.keyframe_count() > 4, "the window never slid ({} keyframes)", pipeline.keyframe_count());
         assert_eq!(pipeline.take_moved_from(), None, "taking resets it");
         assert!(pipeline.trajectory_from(100).is_empty());
         Ok(())

@@ -369,9 +369,10 @@ impl BundleTracker {
             keyframe.camera_from_world = renormalized(pose);
             keyframe.inverse_depth = depth;
         }
-        // The last held keyframe did not move; the frames after it follow the ones that did.
-        let held = &self.graph.keyframes[start + fixed - 1];
-        self.poses_moved_from(held.frame_index + 1);
+        // Every keyframe of the slice was written back (the held ones renormalised, which may
+        // move their last bits): the frames after the keyframe before the slice follow them.
+        let first = start.checked_sub(1).map_or(0, |before| self.graph.keyframes[before].frame_index + 1);
+        self.poses_moved_from(first);
         Ok(report.iterations)
     }
 }
