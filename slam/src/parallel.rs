@@ -78,6 +78,41 @@ where
     })
 }
 
+/// Calls `f` on every item of `items` on up to `threads` threads (the calling thread among
+/// them), each thread taking the next item as it finishes one, so items of uneven cost (a
+/// rasteriser's tiles) balance. Each item is handed to one thread only; `f` writes its result
+/// through the item (a mutable slice of its own), so the outcome does not depend on the number
+/// of threads. A panic in `f` is re-raised on the caller.
+pub fn for_each_dynamic<I, F>(items: I, threads: usize, f: F)
+where
+    I: Iterator + Send,
+    I::Item: Send,
+    F: Fn(I::Item) + Sync,
+{
+    if threads <= 1 {
+        items.for_each(f);
+        return;
+    }
+    let queue = std::sync::Mutex::new(items);
+    // The lock is held only to take the next item; a poisoned queue means another thread
+    // panicked, which the scope re-raises, so the remaining items are left.
+    let next = || queue.lock().ok().and_then(|mut q| q.next());
+    let work = || {
+        while let Some(item) = next() {
+            f(item);
+        }
+    };
+    std::thread::scope(|scope| {
+        let helpers: Vec<_> = (1..threads).map(|_| scope.spawn(work)).collect();
+        work();
+        for helper in helpers {
+            if let Err(panic) = helper.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,6 +142,24 @@ mod tests {
     fn a_panic_in_a_helper_reaches_the_caller() {
         let items: Vec<usize> = (0..16).collect();
         let result = std::panic::catch_unwind(|| map_ordered(&items, |&i| if i == 15 { panic!("item 15") } else { i }));
+        assert!(result.is_err());
+    }
+
+    #[test]
+    fn dynamic_items_are_each_visited_once_for_every_thread_count() {
+        for threads in [1usize, 2, 3, 8] {
+            let mut items: Vec<usize> = (0..37).collect();
+            for_each_dynamic(items.iter_mut(), threads, |i| *i = *i * 3 + 1);
+            assert_eq!(items, (0..37).map(|i| i * 3 + 1).collect::<Vec<_>>(), "threads = {threads}");
+        }
+    }
+
+    #[test]
+    fn a_panic_in_a_dynamic_item_reaches_the_caller() {
+        let mut items: Vec<usize> = (0..16).collect();
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            for_each_dynamic(items.iter_mut(), 2, |i| assert!(*i != 11, "item 11"));
+        }));
         assert!(result.is_err());
     }
 }

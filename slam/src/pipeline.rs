@@ -17,7 +17,7 @@ use crate::EngineError;
 use crate::compute::{SharedGate, inline_gate};
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
-use crate::gpu::{GpuContext, GpuRasterizer, Rasterizer};
+use crate::gpu::Rasterizer;
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{KeyframeData, Mapper, MapperConfig};
@@ -75,36 +75,6 @@ pub struct MappingSettings {
 impl Default for MappingSettings {
     fn default() -> Self {
         Self { config: None, inbox: 16, wait_for_mapper: false }
-    }
-}
-
-/// The rasteriser for mapping: the GPU when a real one is there; otherwise the CPU reference,
-/// which beats Mesa's lavapipe (a CPU Vulkan driver) by about 2.5× on this workload. Logs which.
-fn mapping_rasterizer() -> Rasterizer {
-    match GpuContext::new() {
-        Ok(context) if context.adapter_info().device_type != wgpu::DeviceType::Cpu => match GpuRasterizer::new(context)
-        {
-            Ok(gpu) => {
-                let rasterizer = Rasterizer::Gpu(Box::new(gpu));
-                tracing::info!(backend = %rasterizer.backend_name(), "mapping rasteriser: GPU");
-                rasterizer
-            }
-            Err(error) => {
-                tracing::warn!(%error, "mapping rasteriser: the GPU failed to start; using the CPU reference");
-                Rasterizer::Cpu(Box::default())
-            }
-        },
-        Ok(context) => {
-            tracing::info!(
-                adapter = %context.adapter_info().name,
-                "mapping rasteriser: CPU reference (the only adapter is a CPU driver, slower than the reference)"
-            );
-            Rasterizer::Cpu(Box::default())
-        }
-        Err(error) => {
-            tracing::info!(%error, "mapping rasteriser: CPU reference (no GPU adapter)");
-            Rasterizer::Cpu(Box::default())
-        }
     }
 }
 
@@ -322,7 +292,7 @@ impl Pipeline {
         let (mut mapper, mut final_refine_iterations, mut wait_for_mapper, mut munet_warmup_steps) =
             (None, 0, false, 0);
         if let Some(settings) = &config.mapping {
-            let rasterizer = mapping_rasterizer();
+            let rasterizer = Rasterizer::auto();
             let map_config = settings.config.clone().unwrap_or_else(|| MapperConfig::for_backend(&rasterizer));
             final_refine_iterations = map_config.final_refine_iterations;
             munet_warmup_steps = map_config.munet.warmup_steps;

@@ -3,9 +3,11 @@
 //! against the static views (docs/DESIGN.md §6).
 //!
 //! `cargo run --release -p scout-bench --bin bench_mapping -- [--frames N] [--keyframe-every K]
-//! [--sequences a,b] [--backend auto|cpu|gpu] [--munet-lr LR]` (`--help` explains each).
+//! [--sequences a,b] [--backend auto|reference|fast|gpu] [--width W --height H] [--uncertainty on,off]
+//! [--munet-lr LR]` (`--help` explains each).
 //!
-//! The mapper runs with `MapperConfig::for_backend` (the `cpu` preset on a CPU or lavapipe).
+//! The mapper runs with `MapperConfig::for_backend` (the `cpu` preset on either CPU path or
+//! lavapipe).
 //! Renders are scored at the mapping resolution against the noise-free static view downsampled
 //! the same way: PSNR / SSIM on static pixels (no dynamic source pixel in the footprint), and
 //! PSNR on the pixels where moving objects stood (at least half the footprint dynamic) — the "no
@@ -18,7 +20,7 @@ use clap::Parser;
 use scout_slam::eval::render_quality::{psnr, ssim};
 use scout_slam::features::FeatureExtractor;
 use scout_slam::features::classical::ClassicalExtractor;
-use scout_slam::gpu::{CpuRasterizer, Rasterizer};
+use scout_slam::gpu::{CpuRasterizer, GpuContext, GpuRasterizer, Rasterizer};
 use scout_slam::image::resize::resize_f32;
 use scout_slam::image::{ImageF32, RgbImage};
 use scout_slam::map::{KeyframeData, Mapper, MapperConfig};
@@ -100,15 +102,24 @@ fn score(mapper: &mut Mapper, frames: &[SynthFrame]) -> Result<Scores, BoxError>
     })
 }
 
-fn rasterizer(backend: &str) -> Result<Rasterizer, BoxError> {
-    Ok(match backend {
-        "cpu" => Rasterizer::Cpu(Box::new(CpuRasterizer::new())),
-        "gpu" => {
-            let ctx = scout_slam::gpu::GpuContext::new()?;
-            Rasterizer::Gpu(Box::new(scout_slam::gpu::GpuRasterizer::new(ctx)?))
-        }
-        _ => Rasterizer::auto(),
-    })
+/// The rasteriser `backend` names, with its GPU context (kept to read device memory) if any.
+fn rasterizer(backend: &str) -> Result<(Rasterizer, Option<GpuContext>), BoxError> {
+    let rasterizer = match backend {
+        "reference" => Rasterizer::Cpu(Box::new(CpuRasterizer::new())),
+        "fast" => Rasterizer::fast_cpu(),
+        "gpu" => Rasterizer::Gpu(Box::new(GpuRasterizer::new(GpuContext::new()?)?)),
+        "auto" => Rasterizer::auto(),
+        other => return Err(format!("unknown backend {other:?} (auto, reference, fast, gpu)").into()),
+    };
+    let context = match &rasterizer {
+        Rasterizer::Gpu(g) => Some(g.context().clone()),
+        _ => None,
+    };
+    Ok((rasterizer, context))
+}
+
+fn mib(bytes: u64) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
 }
 
 fn fmt(v: Option<f64>) -> String {
@@ -127,23 +138,63 @@ struct Args {
     /// Synthetic presets, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = ["static_xyz", "dynamic_walk"].map(String::from))]
     sequences: Vec<String>,
-    /// `auto` (the GPU adapter if any, lavapipe included), `cpu` or `gpu`.
+    /// `auto` (a real GPU if there is one, else the fast CPU path), `reference` (the `f64` CPU
+    /// reference), `fast` (the fast CPU path) or `gpu` (the default wgpu adapter, lavapipe
+    /// included).
     #[arg(long, default_value = "auto")]
     backend: String,
+    /// Input width in pixels (the intrinsics scale with it); the mapping resolution is the
+    /// preset's fraction of it.
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    /// Input height in pixels.
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Uncertainty settings to run, comma-separated: `on`, `off`.
+    #[arg(long, value_delimiter = ',', default_values_t = ["on", "off"].map(String::from))]
+    uncertainty: Vec<String>,
+    /// Mapper preset: `auto` (`paper` on a real GPU, `cpu` on the CPU paths and lavapipe),
+    /// `paper` (docs/DESIGN.md §4.6: full resolution, 450 iterations per keyframe) or `cpu`.
+    #[arg(long, default_value = "auto")]
+    preset: String,
+    /// Final refinement iterations after the last keyframe (default: the preset's; the paper's
+    /// 20,000 take long even on a GPU).
+    #[arg(long)]
+    refine: Option<usize>,
+    /// MUNet trains every this many iterations (default: the preset's).
+    #[arg(long)]
+    munet_every: Option<usize>,
+    /// Iterations that do not train MUNet reuse a keyframe's `u` at most this many MUNet steps
+    /// old (default: the preset's; 0 runs MUNet every iteration).
+    #[arg(long)]
+    munet_u_max_age: Option<u64>,
     /// MUNet's AdamW learning rate (default: the preset's).
     #[arg(long)]
     munet_lr: Option<f64>,
 }
 
 fn main() -> Result<(), BoxError> {
-    let Args { frames, keyframe_every: every, sequences, backend, munet_lr } = Args::parse();
+    let Args {
+        frames,
+        keyframe_every: every,
+        sequences,
+        backend,
+        width,
+        height,
+        uncertainty: modes,
+        preset,
+        refine,
+        munet_every,
+        munet_u_max_age,
+        munet_lr,
+    } = Args::parse();
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
     }
     let mut rows = Vec::new();
     for name in &sequences {
         let config = SynthConfig::preset(name).ok_or_else(|| format!("unknown preset {name}"))?;
-        let synth = Synthesizer::new(SynthConfig { frames, ..config })?;
+        let synth = Synthesizer::new(SynthConfig { frames, width, height, ..config })?;
         let mut extractor = ClassicalExtractor::with_defaults();
         let start = Instant::now();
         let keyframes: Vec<SynthFrame> = (0..frames).step_by(every).map(|i| synth.frame(i)).collect();
@@ -153,14 +204,31 @@ fn main() -> Result<(), BoxError> {
             keyframes.len(),
             start.elapsed().as_secs_f64()
         );
-        for uncertainty in [true, false] {
-            let rasterizer = rasterizer(&backend)?;
+        for mode in &modes {
+            let uncertainty = match mode.as_str() {
+                "on" => true,
+                "off" => false,
+                other => return Err(format!("unknown uncertainty setting {other:?} (on, off)").into()),
+            };
+            let (rasterizer, gpu) = rasterizer(&backend)?;
             let backend_name = rasterizer.backend_name();
-            let mut config = MapperConfig { use_uncertainty: uncertainty, ..MapperConfig::for_backend(&rasterizer) };
+            let base = match preset.as_str() {
+                "auto" => MapperConfig::for_backend(&rasterizer),
+                "paper" => MapperConfig::paper(),
+                "cpu" => MapperConfig::cpu(),
+                other => return Err(format!("unknown preset {other:?} (auto, paper, cpu)").into()),
+            };
+            let mut config = MapperConfig { use_uncertainty: uncertainty, ..base };
             if let Some(lr) = munet_lr {
                 config.munet.optimizer.learning_rate = lr;
             }
-            let refine = config.final_refine_iterations;
+            if let Some(every) = munet_every {
+                config.munet_every = every;
+            }
+            if let Some(age) = munet_u_max_age {
+                config.munet_u_max_age_steps = age;
+            }
+            let refine = refine.unwrap_or(config.final_refine_iterations);
             let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;
             let start = Instant::now();
             for (f, feat) in keyframes.iter().zip(&features) {
@@ -177,20 +245,27 @@ fn main() -> Result<(), BoxError> {
             let mapping_s = start.elapsed().as_secs_f64();
             mapper.refine(refine)?;
             let total_s = start.elapsed().as_secs_f64();
+            let gpu_memory = gpu.as_ref().and_then(GpuContext::memory_bytes);
             let scores = score(&mut mapper, &keyframes)?;
             let stats = mapper.stats();
             let cam = *mapper.mapping_camera();
             eprintln!(
-                "{name} uncertainty {}: {:.1} s mapping + {:.1} s refine, {} iterations, PSNR static {:.2}, dynamic {}",
+                "{name} uncertainty {}: {:.1} s mapping + {:.1} s refine, {} iterations (ms each: forward {:.1}, \
+                 backward {:.1}, loss and Adam {:.1}, MUNet {:.1}, densify {:.1}), PSNR static {:.2}, dynamic {}",
                 if uncertainty { "on" } else { "off" },
                 mapping_s,
                 total_s - mapping_s,
                 stats.iterations,
+                stats.forward_ms_per_iteration(),
+                stats.backward_ms_per_iteration(),
+                stats.loss_ms_total / stats.iterations.max(1) as f64,
+                stats.munet_ms_total / stats.iterations.max(1) as f64,
+                stats.densify_ms_total / stats.iterations.max(1) as f64,
                 scores.psnr_static,
                 fmt(scores.psnr_dynamic)
             );
             rows.push(format!(
-                "| {name} | {} | {}x{} | {} | {:.2} | {:.3} | {} ({} kf) | {} | {:.1} | {:.1} | {:.1} | {:.0} | {} | {:.0} | {backend_name} |",
+                "| {name} | {} | {}x{} | {} | {:.2} | {:.3} | {} ({} kf) | {} | {:.1} | {:.1} | {:.1} | {:.0} | {} | {:.0} | {} | {} | {backend_name} |",
                 if uncertainty { "on" } else { "off" },
                 cam.width,
                 cam.height,
@@ -206,13 +281,15 @@ fn main() -> Result<(), BoxError> {
                 stats.ms_per_keyframe(),
                 stats.gaussians,
                 total_s,
+                scout_bench::peak_rss_mib().map_or("–".into(), |m| format!("{m:.0}")),
+                gpu_memory.map_or("–".into(), |(_, reserved)| format!("{:.0}", mib(reserved))),
             ));
         }
     }
     println!(
-        "| sequence | uncertainty | mapping res | keyframes | PSNR static (dB) | SSIM static | PSNR where objects stood (dB) | input copy there (dB) | fwd ms/it | bwd ms/it | total ms/it | ms/keyframe | Gaussians | total s | backend |"
+        "| sequence | uncertainty | mapping res | keyframes | PSNR static (dB) | SSIM static | PSNR where objects stood (dB) | input copy there (dB) | fwd ms/it | bwd ms/it | total ms/it | ms/keyframe | Gaussians | total s | peak RSS MiB | GPU memory MiB | backend |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for row in rows {
         println!("{row}");
     }

@@ -17,11 +17,7 @@ use scout_synth::{SynthConfig, Synthesizer};
 
 /// Peak resident set size of this process, from /proc (Linux); 0 elsewhere.
 fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).map(str::to_owned))
-        .and_then(|l| l.split_whitespace().nth(1).and_then(|kb| kb.parse::<f64>().ok()))
-        .map_or(0.0, |kb| kb / 1024.0)
+    scout_bench::peak_rss_mib().unwrap_or(0.0)
 }
 
 struct Outcome {

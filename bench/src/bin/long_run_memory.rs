@@ -16,11 +16,7 @@ use scout_synth::{SynthConfig, Synthesizer};
 const STEP: usize = 250;
 
 fn rss_mb(field: &str) -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with(field)).map(str::to_owned))
-        .and_then(|l| l.split_whitespace().nth(1).and_then(|kb| kb.parse::<f64>().ok()))
-        .map_or(0.0, |kb| kb / 1024.0)
+    scout_bench::status_mib(field).unwrap_or(0.0)
 }
 
 /// Peak memory of a long bundle-adjustment session.

@@ -1,5 +1,6 @@
 //! Images: frame types, colour/depth decoding, grayscale conversion, pyramids, resizing, undistortion.
 
+pub mod blur;
 pub mod decode;
 pub mod pyramid;
 pub mod resize;

@@ -63,7 +63,7 @@ pub fn ssim(a: &RgbImage, b: &RgbImage, mask: Option<&[bool]>) -> Result<f64, En
     let n = check(a, b, mask)?;
     let (w, h) = (a.width as usize, a.height as usize);
     let kernel = crate::map::dssim_taps(SSIM_WINDOW, SSIM_SIGMA);
-    let blur = |p: &[f64]| crate::map::dssim_blur(p, w, h, &kernel);
+    let blur = |p: &[f64]| crate::image::blur::separable_blur(p, w, h, &kernel);
     let (mut sum, mut count) = (0.0f64, 0usize);
     for c in 0..3 {
         let x: Vec<f64> = (0..n).map(|p| f64::from(a.data[3 * p + c]) / 255.0).collect();

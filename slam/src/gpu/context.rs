@@ -39,7 +39,7 @@ pub struct AdapterSummary {
     pub name: String,
     /// Its backend (Vulkan, Metal, ...).
     pub backend: String,
-    /// A CPU driver (Mesa's lavapipe), on which mapping uses the CPU reference instead.
+    /// A CPU driver (Mesa's lavapipe), on which mapping uses the fast CPU path instead.
     pub is_cpu: bool,
     /// The largest buffer it allows, bytes. wgpu 30 reports no total memory size; this is the
     /// nearest figure it has, and only an upper bound of one allocation.
@@ -131,6 +131,12 @@ impl GpuContext {
     /// Whether the backward pass uses native `atomic<f32>` adds (else a compare-exchange loop).
     pub fn native_float_atomics(&self) -> bool {
         self.native_float_atomics
+    }
+
+    /// Device memory held by this device's allocator (allocated and reserved bytes), where the
+    /// backend reports it (Vulkan and DX12 do; others return `None`).
+    pub fn memory_bytes(&self) -> Option<(u64, u64)> {
+        self.device.generate_allocator_report().map(|r| (r.total_allocated_bytes, r.total_reserved_bytes))
     }
 
     /// Runs `f` and turns any validation or out-of-memory error wgpu reports meanwhile into a

@@ -1,12 +1,14 @@
 //! The differentiable 3D Gaussian Splatting rasteriser (docs/DESIGN.md §4.6).
 //!
-//! Two backends behind one API, [`Rasterizer`]: WGSL compute kernels on wgpu
-//! ([`GpuRasterizer`], kernels in `gpu/shaders/`, one per stage), and the `f64` CPU reference they
-//! are tested against ([`CpuRasterizer`], stages in [`reference`]). A call is
+//! Three backends behind one API, [`Rasterizer`]: WGSL compute kernels on wgpu
+//! ([`GpuRasterizer`], kernels in `gpu/shaders/`, one per stage); the `f32` tile-parallel CPU
+//! path that runs where there is no GPU ([`FastCpuRasterizer`], in `fast/`); and the `f64` CPU
+//! reference both are tested against ([`CpuRasterizer`], stages in [`reference`]). A call is
 //! `forward(gaussians, camera, camera_from_world)` → RGB, unnormalised expected depth and alpha;
 //! `backward(per-pixel cotangents)` → gradients for every Gaussian parameter and the 6-DoF camera
 //! pose (left perturbation, `[ρ; ω]` as in [`crate::geom::se3`]); `adam_step` updates the
-//! Gaussians. [`Rasterizer::auto`] takes the GPU when an adapter exists and the CPU otherwise.
+//! Gaussians. [`Rasterizer::auto`] takes a real GPU when there is one and the fast CPU path
+//! otherwise (a CPU Vulkan driver such as lavapipe is slower than it).
 //! The camera is an ideal pinhole: [`PinholeCamera::distortion`] is ignored, so renders are
 //! compared with undistorted images. The GPU computes in `f32`, pose included: keep the scene
 //! within a few hundred metres of the world origin.
@@ -19,6 +21,7 @@
 
 mod context;
 mod cpu_backend;
+mod fast;
 mod kernels;
 pub mod reference;
 mod sort;
@@ -30,6 +33,7 @@ mod tests;
 
 pub use context::{AdapterSummary, GpuContext, GpuOptions, RasterError};
 pub use cpu_backend::CpuRasterizer;
+pub use fast::FastCpuRasterizer;
 pub use types::*;
 pub use wgpu_backend::GpuRasterizer;
 
@@ -40,28 +44,68 @@ use crate::geom::PinholeCamera;
 /// A rasteriser on either backend, with one API.
 #[derive(Debug)]
 pub enum Rasterizer {
-    /// The `f64` reference on the CPU.
+    /// The `f64` reference on the CPU (tests and comparisons).
     Cpu(Box<CpuRasterizer>),
+    /// The `f32` tile-parallel CPU path.
+    FastCpu(Box<FastCpuRasterizer>),
     /// The WGSL kernels on a wgpu device.
     Gpu(Box<GpuRasterizer>),
 }
 
 impl Rasterizer {
-    /// The GPU backend on the default adapter if there is one, else the CPU backend (logged).
+    /// A real GPU (not a CPU driver) on the default adapter if there is one, else the fast CPU
+    /// path; logs which and why.
     pub fn auto() -> Self {
-        match GpuContext::new().and_then(GpuRasterizer::new) {
-            Ok(gpu) => Self::Gpu(Box::new(gpu)),
-            Err(e) => {
-                tracing::warn!(error = %e, "GPU rasteriser unavailable; using the CPU reference");
-                Self::Cpu(Box::default())
+        match GpuContext::new() {
+            Ok(context) if context.adapter_info().device_type != wgpu::DeviceType::Cpu => {
+                match GpuRasterizer::new(context) {
+                    Ok(gpu) => {
+                        let rasterizer = Self::Gpu(Box::new(gpu));
+                        tracing::info!(backend = %rasterizer.backend_name(), "rasteriser: GPU");
+                        rasterizer
+                    }
+                    Err(error) => {
+                        tracing::warn!(%error, "rasteriser: the GPU failed to start; using the fast CPU path");
+                        Self::fast_cpu()
+                    }
+                }
+            }
+            Ok(context) => {
+                let rasterizer = Self::fast_cpu();
+                tracing::info!(
+                    adapter = %context.adapter_info().name,
+                    backend = %rasterizer.backend_name(),
+                    "rasteriser: fast CPU path (the only adapter is a CPU driver, which is slower)"
+                );
+                rasterizer
+            }
+            Err(error) => {
+                let rasterizer = Self::fast_cpu();
+                tracing::info!(%error, backend = %rasterizer.backend_name(), "rasteriser: fast CPU path (no GPU adapter)");
+                rasterizer
             }
         }
     }
 
-    /// "cpu", or the GPU adapter's name and backend.
+    /// The fast CPU path on the engine's thread count.
+    pub fn fast_cpu() -> Self {
+        Self::FastCpu(Box::default())
+    }
+
+    /// Whether the work runs on CPU cores (either CPU path, or a CPU driver such as lavapipe):
+    /// what the mapper's presets are chosen by.
+    pub fn runs_on_cpu(&self) -> bool {
+        match self {
+            Self::Cpu(_) | Self::FastCpu(_) => true,
+            Self::Gpu(g) => g.context().adapter_info().device_type == wgpu::DeviceType::Cpu,
+        }
+    }
+
+    /// "cpu-reference", "cpu-fast (N threads)", or the GPU adapter's name and backend.
     pub fn backend_name(&self) -> String {
         match self {
-            Self::Cpu(_) => "cpu".into(),
+            Self::Cpu(_) => "cpu-reference".into(),
+            Self::FastCpu(r) => format!("cpu-fast ({} threads)", r.threads()),
             Self::Gpu(g) => {
                 let info = g.context().adapter_info();
                 format!("{} ({:?})", info.name, info.backend)
@@ -78,6 +122,7 @@ impl Rasterizer {
     ) -> Result<RenderOutput, RasterError> {
         match self {
             Self::Cpu(r) => r.forward(gaussians, camera, camera_from_world),
+            Self::FastCpu(r) => r.forward(gaussians, camera, camera_from_world),
             Self::Gpu(r) => r.forward(gaussians, camera, camera_from_world),
         }
     }
@@ -86,6 +131,7 @@ impl Rasterizer {
     pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
         match self {
             Self::Cpu(r) => r.backward(cotangents),
+            Self::FastCpu(r) => r.backward(cotangents),
             Self::Gpu(r) => r.backward(cotangents),
         }
     }
@@ -100,6 +146,7 @@ impl Rasterizer {
     ) -> Result<(), RasterError> {
         match self {
             Self::Cpu(r) => r.adam_step(gaussians, grads, config),
+            Self::FastCpu(r) => r.adam_step(gaussians, grads, config),
             Self::Gpu(r) => r.adam_step(gaussians, grads, config),
         }
     }

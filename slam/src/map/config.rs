@@ -113,6 +113,10 @@ pub struct MapperConfig {
     pub exposure_lr: f32,
     /// Train MUNet every this many mapping iterations (1 = every iteration).
     pub munet_every: usize,
+    /// An iteration that does not train MUNet weights its render loss with the `u` computed
+    /// for its keyframe at most this many MUNet steps ago, instead of running MUNet again
+    /// (0: always run it).
+    pub munet_u_max_age_steps: u64,
     /// MUNet's online training.
     pub munet: MunetTrainingConfig,
     /// Adaptive density control.
@@ -182,6 +186,7 @@ impl MapperConfig {
             adam: slam_adam(),
             exposure_lr: 0.01,
             munet_every: 1,
+            munet_u_max_age_steps: 0,
             munet: munet_training(1e-4, 100, 512),
             densify: DensifyConfig {
                 interval: 1500,
@@ -230,10 +235,7 @@ impl MapperConfig {
     /// [`Self::paper`] on a real GPU, [`Self::cpu`] on the CPU reference or a CPU adapter
     /// (lavapipe reports device type `Cpu`); logs which it chose.
     pub fn for_backend(rasterizer: &Rasterizer) -> Self {
-        let on_cpu = match rasterizer {
-            Rasterizer::Cpu(_) => true,
-            Rasterizer::Gpu(g) => g.context().adapter_info().device_type == wgpu::DeviceType::Cpu,
-        };
+        let on_cpu = rasterizer.runs_on_cpu();
         let backend = rasterizer.backend_name();
         if on_cpu {
             tracing::info!(%backend, "mapper preset: cpu (reduced resolution and iterations)");
@@ -320,8 +322,8 @@ mod tests {
     }
 
     #[test]
-    fn the_cpu_backend_gets_the_cpu_preset() {
-        let rasterizer = Rasterizer::Cpu(Box::default());
-        assert_eq!(MapperConfig::for_backend(&rasterizer), MapperConfig::cpu());
+    fn the_cpu_backends_get_the_cpu_preset() {
+        assert_eq!(MapperConfig::for_backend(&Rasterizer::Cpu(Box::default())), MapperConfig::cpu());
+        assert_eq!(MapperConfig::for_backend(&Rasterizer::fast_cpu()), MapperConfig::cpu());
     }
 }

@@ -24,6 +24,8 @@
 //! using that a symmetric kernel with zero padding is its own adjoint. Computed in `f64` (the
 //! mapping images are small) and checked against central differences.
 
+use crate::image::blur::separable_blur;
+
 /// Side of the window (3DGS: 11).
 pub(crate) const WINDOW: usize = 11;
 /// σ of the window, pixels (3DGS: 1.5).
@@ -39,37 +41,6 @@ pub(crate) fn gaussian_taps(size: usize, sigma: f64) -> Vec<f64> {
     taps.into_iter().map(|t| t / sum).collect()
 }
 
-/// Separable convolution of a `w × h` plane with zero padding (same-size output).
-pub(crate) fn blur(plane: &[f64], w: usize, h: usize, kernel: &[f64]) -> Vec<f64> {
-    let r = kernel.len() / 2;
-    let mut rows = vec![0.0; w * h];
-    for y in 0..h {
-        let row = &plane[y * w..(y + 1) * w];
-        for x in 0..w {
-            let lo = x.saturating_sub(r);
-            let hi = (x + r).min(w - 1);
-            let mut acc = 0.0;
-            for sx in lo..=hi {
-                acc += kernel[sx + r - x] * row[sx];
-            }
-            rows[y * w + x] = acc;
-        }
-    }
-    let mut out = vec![0.0; w * h];
-    for y in 0..h {
-        let lo = y.saturating_sub(r);
-        let hi = (y + r).min(h - 1);
-        let dst = &mut out[y * w..(y + 1) * w];
-        for sy in lo..=hi {
-            let k = kernel[sy + r - y];
-            for (o, s) in dst.iter_mut().zip(&rows[sy * w..(sy + 1) * w]) {
-                *o += k * s;
-            }
-        }
-    }
-    out
-}
-
 /// `Σ_p weights[p] · (1 − S̄_p)` between `rendered` and `observed` (interleaved RGB, `width ×
 /// height`), adding its gradient with respect to `rendered` into `grad` (interleaved RGB).
 /// The caller guarantees the lengths (`3·w·h`, `w·h`).
@@ -83,16 +54,22 @@ pub(crate) fn weighted_dssim(
 ) -> f64 {
     let n = width * height;
     let kernel = gaussian_taps(WINDOW, SIGMA);
-    let mut loss = 0.0;
+    // The 15 window statistics (5 per channel) and then the 9 adjoint blurs are independent
+    // planes: blurred on the engine's threads, in plane order, so the sums are those of a
+    // serial run.
+    let mut planes: Vec<Vec<f64>> = Vec::with_capacity(15);
     for c in 0..3 {
         let x: Vec<f64> = (0..n).map(|i| f64::from(rendered[3 * i + c])).collect();
         let y: Vec<f64> = (0..n).map(|i| f64::from(observed[3 * i + c])).collect();
         let prod = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| p * q).collect::<Vec<f64>>();
-        let mu_x = blur(&x, width, height, &kernel);
-        let mu_y = blur(&y, width, height, &kernel);
-        let exx = blur(&prod(&x, &x), width, height, &kernel);
-        let eyy = blur(&prod(&y, &y), width, height, &kernel);
-        let exy = blur(&prod(&x, &y), width, height, &kernel);
+        let (xx, yy, xy) = (prod(&x, &x), prod(&y, &y), prod(&x, &y));
+        planes.extend([x, y, xx, yy, xy]);
+    }
+    let stats = crate::parallel::map_ordered(&planes, |plane| separable_blur(plane, width, height, &kernel));
+    let mut loss = 0.0;
+    let mut adjoints: Vec<Vec<f64>> = Vec::with_capacity(9);
+    for c in 0..3 {
+        let [mu_x, mu_y, exx, eyy, exy] = [0, 1, 2, 3, 4].map(|k| &stats[5 * c + k]);
         let (mut g_mu, mut g_xx, mut g_xy) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         for p in 0..n {
             let (mx, my) = (mu_x[p], mu_y[p]);
@@ -108,9 +85,12 @@ pub(crate) fn weighted_dssim(
             g_xx[p] = g * (-s / b2);
             g_xy[p] = g * (2.0 * s / a2);
         }
-        let d_mu = blur(&g_mu, width, height, &kernel);
-        let d_xx = blur(&g_xx, width, height, &kernel);
-        let d_xy = blur(&g_xy, width, height, &kernel);
+        adjoints.extend([g_mu, g_xx, g_xy]);
+    }
+    let adjoints = crate::parallel::map_ordered(&adjoints, |plane| separable_blur(plane, width, height, &kernel));
+    for c in 0..3 {
+        let (x, y) = (&planes[5 * c], &planes[5 * c + 1]);
+        let [d_mu, d_xx, d_xy] = [0, 1, 2].map(|k| &adjoints[3 * c + k]);
         for p in 0..n {
             grad[3 * p + c] += (d_mu[p] + 2.0 * x[p] * d_xx[p] + y[p] * d_xy[p]) as f32;
         }

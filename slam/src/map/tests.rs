@@ -135,6 +135,19 @@ fn mapping_a_static_scene_raises_psnr_cpu() {
     assert!(stats.munet_steps > 0);
 }
 
+/// The fast CPU path maps the same scene as the reference to within a fraction of a dB
+/// (its renders differ from the reference's by f32 rounding, which the optimisation amplifies
+/// only a little over 240 iterations: observed 30.01 against 30.49 dB).
+#[test]
+fn mapping_a_static_scene_on_the_fast_cpu_path_matches_the_reference() {
+    let (_, reference, _) = map_static_scene(cpu(), 64, 48, 240);
+    let (before, after, mapper) = map_static_scene(Rasterizer::fast_cpu(), 64, 48, 240);
+    eprintln!("fast CPU static mapping: PSNR {before:.2} -> {after:.2} dB (reference {reference:.2})");
+    assert!(after > before + 4.0, "PSNR {before} -> {after}");
+    assert!((after - reference).abs() < 1.0, "fast {after} vs reference {reference}");
+    assert_eq!(mapper.stats().iterations, 240);
+}
+
 #[test]
 fn gpu_mapping_a_static_scene_raises_psnr() {
     let Some(ctx) = gpu_context() else { return };
@@ -142,7 +155,7 @@ fn gpu_mapping_a_static_scene_raises_psnr() {
     assert_eq!(MapperConfig::for_backend(&rasterizer).iterations_per_keyframe, {
         let info = match &rasterizer {
             Rasterizer::Gpu(g) => g.context().adapter_info().device_type,
-            Rasterizer::Cpu(_) => wgpu::DeviceType::Cpu,
+            Rasterizer::Cpu(_) | Rasterizer::FastCpu(_) => wgpu::DeviceType::Cpu,
         };
         if info == wgpu::DeviceType::Cpu { MapperConfig::cpu() } else { MapperConfig::paper() }.iterations_per_keyframe
     });

@@ -9,8 +9,8 @@
 //! 5×5 binomial `[1, 4, 6, 4, 1]/16`. Borders are normalised (the weights of the cells inside
 //! the map are divided by their sum), so a constant map stays constant up to the border.
 
-use super::ssim::blur;
 use crate::image::ImageF32;
+use crate::image::blur::separable_blur;
 
 /// One pass's 1-D kernel.
 const BINOMIAL: [f32; 3] = [0.25, 0.5, 0.25];
@@ -22,13 +22,12 @@ pub fn smooth(u: &ImageF32, passes: u32) -> ImageF32 {
     if passes == 0 || w == 0 || h == 0 {
         return ImageF32 { width: u.width, height: u.height, data };
     }
-    let mut scratch = Vec::new();
     let mut norm = vec![1.0f32; w * h];
     for _ in 0..passes {
-        norm = blur(&norm, w, h, &BINOMIAL, &mut scratch);
+        norm = separable_blur(&norm, w, h, &BINOMIAL);
     }
     for _ in 0..passes {
-        data = blur(&data, w, h, &BINOMIAL, &mut scratch);
+        data = separable_blur(&data, w, h, &BINOMIAL);
     }
     data.iter_mut().zip(&norm).for_each(|(v, n)| *v /= n.max(f32::MIN_POSITIVE));
     ImageF32 { width: u.width, height: u.height, data }

@@ -25,6 +25,7 @@
 
 use crate::EngineError;
 use crate::image::ImageF32;
+use crate::image::blur::separable_blur;
 
 /// Gaussian window size (WildGS-SLAM `ssim_window_size`).
 pub const DEFAULT_WINDOW: usize = 7;
@@ -86,40 +87,6 @@ fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
     taps.into_iter().map(|t| t / sum).collect()
 }
 
-/// Separable convolution with zero padding of a `w × h` plane.
-pub(crate) fn blur(plane: &[f32], w: usize, h: usize, kernel: &[f32], scratch: &mut Vec<f32>) -> Vec<f32> {
-    let r = kernel.len() / 2;
-    scratch.clear();
-    scratch.resize(w * h, 0.0);
-    for y in 0..h {
-        let row = &plane[y * w..(y + 1) * w];
-        for x in 0..w {
-            let mut acc = 0.0;
-            for (k, &g) in kernel.iter().enumerate() {
-                let sx = x + k;
-                if sx >= r && sx - r < w {
-                    acc += g * row[sx - r];
-                }
-            }
-            scratch[y * w + x] = acc;
-        }
-    }
-    let mut out = vec![0.0f32; w * h];
-    for y in 0..h {
-        for (k, &g) in kernel.iter().enumerate() {
-            let sy = y + k;
-            if sy < r || sy - r >= h {
-                continue;
-            }
-            let src = &scratch[(sy - r) * w..(sy - r + 1) * w];
-            for (o, s) in out[y * w..(y + 1) * w].iter_mut().zip(src) {
-                *o += g * s;
-            }
-        }
-    }
-    out
-}
-
 /// The per-pixel `L'_SSIM` map between a rendered and an observed image, both interleaved RGB
 /// `f32` in `[0, 1]` of `width × height`; `opacity` (per pixel, the render's accumulated alpha)
 /// scales it when given.
@@ -146,17 +113,16 @@ pub fn modified_ssim(
         return Err(EngineError::InvalidInput(format!("SSIM window {} / σ {} invalid", config.window, config.sigma)));
     }
     let kernel = gaussian(config.window, config.sigma);
-    let mut scratch = Vec::new();
     let (mut l_sum, mut c_sum, mut s_sum) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
     for channel in 0..3 {
         let a: Vec<f32> = rendered.iter().skip(channel).step_by(3).copied().collect();
         let b: Vec<f32> = observed.iter().skip(channel).step_by(3).copied().collect();
         let product = |p: &[f32], q: &[f32]| p.iter().zip(q).map(|(x, y)| x * y).collect::<Vec<f32>>();
-        let mu_a = blur(&a, width, height, &kernel, &mut scratch);
-        let mu_b = blur(&b, width, height, &kernel, &mut scratch);
-        let aa = blur(&product(&a, &a), width, height, &kernel, &mut scratch);
-        let bb = blur(&product(&b, &b), width, height, &kernel, &mut scratch);
-        let ab = blur(&product(&a, &b), width, height, &kernel, &mut scratch);
+        let mu_a = separable_blur(&a, width, height, &kernel);
+        let mu_b = separable_blur(&b, width, height, &kernel);
+        let aa = separable_blur(&product(&a, &a), width, height, &kernel);
+        let bb = separable_blur(&product(&b, &b), width, height, &kernel);
+        let ab = separable_blur(&product(&a, &b), width, height, &kernel);
         for i in 0..n {
             let (m1, m2) = (mu_a[i], mu_b[i]);
             let var1 = (aa[i] - m1 * m1).max(f32::EPSILON);

@@ -1,0 +1,247 @@
+//! The projection of one Gaussian to a screen-space splat in `f32`, and its vector-Jacobian
+//! product with the pose gradient: the same rules as the reference's `project.rs` (cull, EWA
+//! covariance with the perspective Jacobian, dilation, opacity-aware extent, tile rectangle),
+//! computed on the stack with no allocation.
+
+use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
+
+use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
+
+/// The camera of one render in `f32`: intrinsics, image size in tiles, and `camera_from_world`.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct View {
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    pub width: u32,
+    pub height: u32,
+    pub tiles_x: u32,
+    pub tiles_y: u32,
+    /// `camera_from_world` rotation.
+    pub rotation: Matrix3<f32>,
+    /// `camera_from_world` translation.
+    pub translation: Vector3<f32>,
+}
+
+/// A Gaussian after projection; `visible == false` when it was culled (then nothing else is set).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct Splat2d {
+    pub visible: bool,
+    /// Centre in pixels.
+    pub mean: [f32; 2],
+    /// Inverse 2D covariance `[A, B, C]`.
+    pub conic: [f32; 3],
+    /// `sigmoid(opacity_logit)`.
+    pub opacity: f32,
+    pub color: [f32; 3],
+    /// Camera-frame z, metres.
+    pub depth: f32,
+    /// Radius beyond which alpha < [`ALPHA_MIN`], pixels.
+    pub radius: f32,
+    /// First tile covered and one past the last, `[x, y]`.
+    pub tile_min: [u32; 2],
+    pub tile_max: [u32; 2],
+}
+
+/// dL/d one splat's projected values, as the rasteriser's backward pass sums them.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct SplatGrad {
+    pub mean: [f32; 2],
+    pub conic: [f32; 3],
+    pub opacity: f32,
+    pub color: [f32; 3],
+    pub depth: f32,
+}
+
+impl SplatGrad {
+    pub(super) fn add(&mut self, other: &Self) {
+        for k in 0..2 {
+            self.mean[k] += other.mean[k];
+        }
+        for k in 0..3 {
+            self.conic[k] += other.conic[k];
+            self.color[k] += other.color[k];
+        }
+        self.opacity += other.opacity;
+        self.depth += other.depth;
+    }
+}
+
+/// What the backward pass needs again of the forward projection.
+struct Geometry {
+    t: Vector3<f32>,
+    q_unit: [f32; 4],
+    q_norm: f32,
+    rq: Matrix3<f32>,
+    scale: Vector3<f32>,
+    m: Matrix3<f32>,
+    sigma3: Matrix3<f32>,
+    j: Matrix2x3<f32>,
+    conic: Matrix2<f32>,
+    splat: Splat2d,
+}
+
+fn quat_to_matrix(q: &[f32; 4]) -> Matrix3<f32> {
+    let [w, x, y, z] = *q;
+    Matrix3::new(
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+}
+
+/// `∂L/∂q` given `g = ∂L/∂R` for `R = quat_to_matrix(q)`.
+fn quat_to_matrix_vjp(q: &[f32; 4], g: &Matrix3<f32>) -> [f32; 4] {
+    let [w, x, y, z] = *q;
+    let gw = 2.0 * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
+    let gx = 2.0
+        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)]
+            + z * g[(2, 0)]
+            + w * g[(2, 1)]
+            - 2.0 * x * g[(2, 2)]);
+    let gy = 2.0
+        * (-2.0 * y * g[(0, 0)] + x * g[(0, 1)] + w * g[(0, 2)] + x * g[(1, 0)] + z * g[(1, 2)] - w * g[(2, 0)]
+            + z * g[(2, 1)]
+            - 2.0 * y * g[(2, 2)]);
+    let gz = 2.0
+        * (-2.0 * z * g[(0, 0)] - w * g[(0, 1)] + x * g[(0, 2)] + w * g[(1, 0)] - 2.0 * z * g[(1, 1)]
+            + y * g[(1, 2)]
+            + x * g[(2, 0)]
+            + y * g[(2, 1)]);
+    [gw, gx, gy, gz]
+}
+
+fn tile_span(centre: f32, radius: f32, tiles: u32) -> (u32, u32) {
+    let size = TILE_SIZE as f32;
+    let clamp = |v: f32| v.clamp(0.0, tiles as f32) as u32;
+    (clamp(((centre - radius) / size).floor()), clamp(((centre + radius) / size).floor() + 1.0))
+}
+
+fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
+    if !g.to_array().iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let t = view.rotation * Vector3::from(g.mean) + view.translation;
+    if t.z.is_nan() || t.z <= NEAR_PLANE_M as f32 {
+        return None;
+    }
+    let (fx, fy) = (view.fx, view.fy);
+    let mean = [fx * t.x / t.z + view.cx, fy * t.y / t.z + view.cy];
+    let band = GUARD_BAND as f32;
+    let outside = |v: f32, size: u32| v < -band * size as f32 || v > (1.0 + band) * size as f32;
+    if outside(mean[0], view.width) || outside(mean[1], view.height) {
+        return None;
+    }
+    let q = g.rotation;
+    let q_norm = q.iter().map(|c| c * c).sum::<f32>().sqrt();
+    if !q_norm.is_finite() || q_norm <= 1e-12 {
+        return None;
+    }
+    let q_unit = q.map(|c| c / q_norm);
+    let rq = quat_to_matrix(&q_unit);
+    let scale = Vector3::from(g.log_scale).map(f32::exp);
+    let m = rq * Matrix3::from_diagonal(&scale);
+    let sigma3 = m * m.transpose();
+    let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
+    let tm = j * view.rotation;
+    let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2 as f32;
+    let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
+    let det = a * c - b * b;
+    if !det.is_finite() || det <= 0.0 {
+        return None;
+    }
+    let conic = [c / det, -b / det, a / det];
+    let opacity = g.opacity();
+    let extent = 2.0 * (opacity / ALPHA_MIN as f32).ln();
+    if extent.is_nan() || extent <= 0.0 {
+        return None;
+    }
+    let mid = 0.5 * (a + c);
+    let lambda_max = mid + (0.25 * (a - c) * (a - c) + b * b).sqrt();
+    let radius = (extent * lambda_max).sqrt();
+    if !radius.is_finite() {
+        return None;
+    }
+    let (x0, x1) = tile_span(mean[0], radius, view.tiles_x);
+    let (y0, y1) = tile_span(mean[1], radius, view.tiles_y);
+    if x0 >= x1 || y0 >= y1 {
+        return None;
+    }
+    let splat = Splat2d {
+        visible: true,
+        mean,
+        conic,
+        opacity,
+        color: g.color,
+        depth: t.z,
+        radius,
+        tile_min: [x0, y0],
+        tile_max: [x1, y1],
+    };
+    let conic = Matrix2::new(conic[0], conic[1], conic[1], conic[2]);
+    Some(Geometry { t, q_unit, q_norm, rq, scale, m, sigma3, j, conic, splat })
+}
+
+/// Projects one Gaussian (culled: `visible == false`).
+pub(super) fn project(g: &Gaussian, view: &View) -> Splat2d {
+    geometry(g, view).map_or_else(Splat2d::default, |geo| geo.splat)
+}
+
+/// The vector-Jacobian product of [`project`]: dL/d the Gaussian's parameters (in the field
+/// layout of [`Gaussian`]) and its share of dL/dδ for `camera_from_world ← exp(δ) ·
+/// camera_from_world` (`[ρ; ω]`). Zero for a culled Gaussian.
+pub(super) fn project_backward(g: &Gaussian, view: &View, grad: &SplatGrad) -> (Gaussian, [f32; 6]) {
+    let Some(geo) = geometry(g, view) else {
+        return (Gaussian::default(), [0.0; 6]);
+    };
+    let (fx, fy) = (view.fx, view.fy);
+    let (x, y, z) = (geo.t.x, geo.t.y, geo.t.z);
+    let w = view.rotation;
+    let tm = geo.j * w;
+
+    let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
+    let g_sigma2 = -(geo.conic * g_k * geo.conic);
+    let g_sigma3 = tm.transpose() * g_sigma2 * tm;
+    let g_tm = 2.0 * g_sigma2 * tm * geo.sigma3;
+    let g_j = g_tm * w.transpose();
+    let g_w = geo.j.transpose() * g_tm;
+
+    let mut g_t = geo.j.transpose() * Vector2::from(grad.mean);
+    let iz2 = 1.0 / (z * z);
+    let iz3 = iz2 / z;
+    g_t.x += g_j[(0, 2)] * (-fx * iz2);
+    g_t.y += g_j[(1, 2)] * (-fy * iz2);
+    g_t.z += grad.depth
+        + g_j[(0, 0)] * (-fx * iz2)
+        + g_j[(0, 2)] * (2.0 * fx * x * iz3)
+        + g_j[(1, 1)] * (-fy * iz2)
+        + g_j[(1, 2)] * (2.0 * fy * y * iz3);
+    let g_mean = w.transpose() * g_t;
+
+    let g_m = 2.0 * g_sigma3 * geo.m;
+    let g_rq = g_m * Matrix3::from_diagonal(&geo.scale);
+    let g_s = (geo.rq.transpose() * g_m).diagonal();
+    let g_log_scale = g_s.component_mul(&geo.scale);
+    let g_q_unit = quat_to_matrix_vjp(&geo.q_unit, &g_rq);
+    let radial: f32 = (0..4).map(|i| geo.q_unit[i] * g_q_unit[i]).sum();
+    let g_q: [f32; 4] = std::array::from_fn(|i| (g_q_unit[i] - geo.q_unit[i] * radial) / geo.q_norm);
+
+    let o = geo.splat.opacity;
+    let out = Gaussian {
+        mean: g_mean.into(),
+        log_scale: g_log_scale.into(),
+        rotation: g_q,
+        opacity_logit: grad.opacity * o * (1.0 - o),
+        color: grad.color,
+    };
+    let a = g_w * w.transpose();
+    let g_omega = geo.t.cross(&g_t) + Vector3::new(a[(2, 1)] - a[(1, 2)], a[(0, 2)] - a[(2, 0)], a[(1, 0)] - a[(0, 1)]);
+    (out, [g_t.x, g_t.y, g_t.z, g_omega.x, g_omega.y, g_omega.z])
+}

@@ -1,0 +1,220 @@
+//! The fast CPU path against the `f64` reference on random scenes: values, gradients, culling,
+//! and independence from the thread count.
+
+use nalgebra::Isometry3;
+
+use super::FastCpuRasterizer;
+use crate::geom::PinholeCamera;
+use crate::geom::test_rng::SplitMix64;
+use crate::gpu::reference::Splat;
+use crate::gpu::reference::tests::{random_splats, test_pose};
+use crate::gpu::{CpuRasterizer, Gaussian, Gradients, PixelCotangents, RenderOutput};
+
+/// A 61×47 camera: 4×3 tiles, the last column and row partial.
+fn camera() -> PinholeCamera {
+    PinholeCamera::new(50.0, 52.0, 30.0, 23.0, 61, 47).unwrap()
+}
+
+fn scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, Isometry3<f64>) {
+    let mut rng = SplitMix64::new(seed);
+    let pose = test_pose(&mut rng);
+    let splats = random_splats(&mut rng, n, camera, &pose);
+    (splats.iter().map(Splat::to_gaussian).collect(), pose)
+}
+
+/// A crowded scene: `n` larger, more opaque Gaussians, so pixels reach the 0.99 alpha clamp and
+/// the transmittance stop.
+fn dense_scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, Isometry3<f64>) {
+    let (mut gaussians, pose) = scene(seed, n, camera);
+    let mut rng = SplitMix64::new(seed ^ 0xd5);
+    for g in &mut gaussians {
+        g.log_scale = g.log_scale.map(|s| s + 0.8);
+        g.opacity_logit = rng.uniform(1.0, 6.0) as f32;
+    }
+    (gaussians, pose)
+}
+
+fn random_cotangents(seed: u64, camera: &PinholeCamera) -> PixelCotangents {
+    let mut rng = SplitMix64::new(seed);
+    let mut cot = PixelCotangents::zeros(camera.width, camera.height);
+    for v in cot.rgb.iter_mut().chain(cot.depth.iter_mut()).chain(cot.alpha.iter_mut()) {
+        *v = rng.uniform(-1.0, 1.0) as f32;
+    }
+    cot
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
+}
+
+fn max_abs(a: &[f32]) -> f32 {
+    a.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+/// Asserts every entry of `fast` is within `rel · (max|reference| + |reference|)` of it.
+fn assert_grads_close(what: &str, fast: &[f32], reference: &[f32], rel: f32) {
+    assert_eq!(fast.len(), reference.len());
+    let scale = max_abs(reference);
+    for (k, (g, r)) in fast.iter().zip(reference).enumerate() {
+        let tol = rel * (scale + r.abs());
+        assert!((g - r).abs() <= tol, "{what}[{k}]: fast {g:e} vs reference {r:e} (tolerance {tol:e})");
+    }
+}
+
+fn gradient_vectors(g: &Gradients) -> Vec<f32> {
+    g.gaussians.iter().flat_map(|x| x.to_array()).collect()
+}
+
+fn mean2d(g: &Gradients) -> Vec<f32> {
+    g.mean2d.iter().flatten().copied().collect()
+}
+
+fn twist(g: &Gradients) -> Vec<f32> {
+    g.camera_twist.iter().map(|v| *v as f32).collect()
+}
+
+fn assert_renders_close(what: &str, fast: &RenderOutput, reference: &RenderOutput, tol: f32) {
+    assert_eq!((fast.width, fast.height), (reference.width, reference.height));
+    for (channel, f, r) in [
+        ("rgb", &fast.rgb, &reference.rgb),
+        ("depth", &fast.depth, &reference.depth),
+        ("alpha", &fast.alpha, &reference.alpha),
+    ] {
+        let diff = max_abs_diff(f, r);
+        assert!(diff <= tol, "{what} {channel}: max difference {diff:e} > {tol:e}");
+    }
+}
+
+/// Forward: sparse and crowded scenes render within 2e-5 of the reference (f32 rounding of
+/// values of order 1; depth in metres, so up to 4× that).
+#[test]
+fn forward_matches_the_reference() {
+    let camera = camera();
+    let mut fast = FastCpuRasterizer::new();
+    let mut reference = CpuRasterizer::new();
+    for (seed, n, dense) in [(1u64, 3usize, false), (2, 60, false), (3, 120, true)] {
+        let (gaussians, pose) = if dense { dense_scene(seed, n, &camera) } else { scene(seed, n, &camera) };
+        let f = fast.forward(&gaussians, &camera, &pose).unwrap();
+        let r = reference.forward(&gaussians, &camera, &pose).unwrap();
+        assert!(r.alpha.iter().any(|a| *a > 0.0));
+        if dense {
+            assert!(r.alpha.iter().filter(|a| **a > 0.99).count() > 100, "the crowded scene must saturate pixels");
+        }
+        assert_renders_close(&format!("seed {seed}"), &f, &r, 1e-4);
+    }
+}
+
+/// Backward: random cotangents; every gradient within 1e-4 × (largest reference gradient + its
+/// own size), the tolerance of f32 sums of hundreds of per-pixel terms with T recovered by
+/// division.
+#[test]
+fn backward_matches_the_reference() {
+    let camera = camera();
+    let mut fast = FastCpuRasterizer::new();
+    let mut reference = CpuRasterizer::new();
+    for (seed, n, dense) in [(4u64, 3usize, false), (5, 40, false), (6, 120, true)] {
+        let (gaussians, pose) = if dense { dense_scene(seed, n, &camera) } else { scene(seed, n, &camera) };
+        let cot = random_cotangents(seed + 100, &camera);
+        fast.forward(&gaussians, &camera, &pose).unwrap();
+        reference.forward(&gaussians, &camera, &pose).unwrap();
+        let f = fast.backward(&cot).unwrap();
+        let r = reference.backward(&cot).unwrap();
+        assert_grads_close(&format!("params seed {seed}"), &gradient_vectors(&f), &gradient_vectors(&r), 1e-4);
+        assert_grads_close(&format!("mean2d seed {seed}"), &mean2d(&f), &mean2d(&r), 1e-4);
+        assert_grads_close(&format!("twist seed {seed}"), &twist(&f), &twist(&r), 1e-4);
+    }
+}
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let camera = camera();
+    let (gaussians, pose) = dense_scene(7, 150, &camera);
+    let cot = random_cotangents(70, &camera);
+    let run = |threads: usize| {
+        let mut fast = FastCpuRasterizer::with_threads(threads);
+        let image = fast.forward(&gaussians, &camera, &pose).unwrap();
+        (image, fast.backward(&cot).unwrap())
+    };
+    let (image_1, grads_1) = run(1);
+    for threads in [2, 3, 5] {
+        let (image, grads) = run(threads);
+        assert_eq!(image, image_1, "render on {threads} threads");
+        assert_eq!(grads, grads_1, "gradients on {threads} threads");
+    }
+}
+
+#[test]
+fn reused_buffers_give_the_results_of_a_fresh_rasteriser() {
+    let small = PinholeCamera::new(20.0, 20.0, 10.0, 8.0, 21, 17).unwrap();
+    let large = camera();
+    let (g_small, p_small) = scene(8, 10, &small);
+    let (g_large, p_large) = dense_scene(9, 80, &large);
+    let mut reused = FastCpuRasterizer::new();
+    reused.forward(&g_large, &large, &p_large).unwrap();
+    reused.backward(&random_cotangents(1, &large)).unwrap();
+    let image = reused.forward(&g_small, &small, &p_small).unwrap();
+    let grads = reused.backward(&random_cotangents(2, &small)).unwrap();
+    let mut fresh = FastCpuRasterizer::new();
+    assert_eq!(image, fresh.forward(&g_small, &small, &p_small).unwrap());
+    assert_eq!(grads, fresh.backward(&random_cotangents(2, &small)).unwrap());
+}
+
+#[test]
+fn an_empty_scene_renders_transparent_black_with_zero_gradients() {
+    let camera = camera();
+    let mut fast = FastCpuRasterizer::new();
+    let image = fast.forward(&[], &camera, &Isometry3::identity()).unwrap();
+    assert!(image.rgb.iter().chain(&image.depth).chain(&image.alpha).all(|v| *v == 0.0));
+    let grads = fast.backward(&random_cotangents(3, &camera)).unwrap();
+    assert!(grads.gaussians.is_empty() && grads.camera_twist.iter().all(|v| *v == 0.0));
+}
+
+#[test]
+fn non_finite_parameters_are_culled_without_poisoning_the_image() {
+    let camera = camera();
+    let (clean, pose) = scene(10, 10, &camera);
+    let mut dirty = clean.clone();
+    let mut poison = |edit: fn(&mut Gaussian), from: usize| {
+        let mut bad = clean[from];
+        edit(&mut bad);
+        dirty.push(bad);
+    };
+    poison(|g| g.mean[0] = f32::NAN, 0);
+    poison(|g| g.opacity_logit = f32::INFINITY, 1);
+    poison(|g| g.rotation[2] = f32::NEG_INFINITY, 2);
+    poison(|g| g.color[1] = f32::NAN, 3);
+    poison(|g| g.log_scale = [200.0; 3], 4);
+    poison(|g| g.rotation = [0.0; 4], 5);
+    let mut fast = FastCpuRasterizer::new();
+    let expected = fast.forward(&clean, &camera, &pose).unwrap();
+    let got = fast.forward(&dirty, &camera, &pose).unwrap();
+    assert!(got.rgb.iter().chain(&got.depth).chain(&got.alpha).all(|v| v.is_finite()));
+    assert_eq!(got, expected);
+    let grads = fast.backward(&random_cotangents(80, &camera)).unwrap();
+    assert!(gradient_vectors(&grads).iter().all(|v| v.is_finite()));
+    assert!(grads.gaussians[10..].iter().all(|g| g.to_array().iter().all(|v| *v == 0.0)));
+    assert!(grads.camera_twist.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn mismatched_cotangents_and_backward_before_forward_are_refused() {
+    let camera = camera();
+    let mut fast = FastCpuRasterizer::new();
+    assert!(fast.backward(&PixelCotangents::zeros(camera.width, camera.height)).is_err());
+    let (gaussians, pose) = scene(11, 5, &camera);
+    fast.forward(&gaussians, &camera, &pose).unwrap();
+    assert!(fast.backward(&PixelCotangents::zeros(camera.width + 1, camera.height)).is_err());
+}
+
+#[test]
+fn the_inlined_exponential_is_accurate_over_the_alpha_range() {
+    let mut worst = 0.0f64;
+    for k in 0..=200_000 {
+        let x = -6.0 + 6.01 * f64::from(k) / 200_000.0;
+        let got = f64::from(super::raster::exp_nonpositive(x as f32));
+        let want = f64::from(x as f32).exp();
+        worst = worst.max((got - want).abs() / want);
+    }
+    assert!(worst < 3e-7, "largest relative error {worst:e}");
+}
