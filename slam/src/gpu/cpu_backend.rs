@@ -101,13 +101,24 @@ impl CpuRasterizer {
         grads: &[Gaussian],
         config: &AdamConfig,
     ) -> Result<(), RasterError> {
-        check_gradients(gaussians, grads)?;
-        let mut params = flatten(gaussians);
-        if self.adam.m.len() != params.len() {
-            self.adam = AdamState::new(params.len());
-        }
-        reference::adam_step(&mut params, &flatten(grads), &mut self.adam, config);
-        gaussians.copy_from_slice(&unflatten(&params));
-        Ok(())
+        adam_step_gaussians(&mut self.adam, gaussians, grads, config)
     }
+}
+
+/// The reference's Adam step on whole Gaussians, with moments that restart from zero when the
+/// number of Gaussians changes (both CPU backends use it; it is already `f32` in its state).
+pub(super) fn adam_step_gaussians(
+    adam: &mut AdamState,
+    gaussians: &mut [Gaussian],
+    grads: &[Gaussian],
+    config: &AdamConfig,
+) -> Result<(), RasterError> {
+    check_gradients(gaussians, grads)?;
+    let mut params = flatten(gaussians);
+    if adam.m.len() != params.len() {
+        *adam = AdamState::new(params.len());
+    }
+    reference::adam_step(&mut params, &flatten(grads), adam, config);
+    gaussians.copy_from_slice(&unflatten(&params));
+    Ok(())
 }

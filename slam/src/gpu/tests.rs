@@ -40,18 +40,18 @@ fn cas_context() -> Option<GpuContext> {
 }
 
 /// A 61×47 camera: 4×3 tiles, the last column and row partial.
-fn camera() -> PinholeCamera {
+pub(crate) fn camera() -> PinholeCamera {
     PinholeCamera::new(50.0, 52.0, 30.0, 23.0, 61, 47).unwrap()
 }
 
-fn scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, Isometry3<f64>) {
+pub(crate) fn scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, Isometry3<f64>) {
     let mut rng = SplitMix64::new(seed);
     let pose = test_pose(&mut rng);
     let splats = random_splats(&mut rng, n, camera, &pose);
     (splats.iter().map(Splat::to_gaussian).collect(), pose)
 }
 
-fn random_cotangents(seed: u64, camera: &PinholeCamera) -> PixelCotangents {
+pub(crate) fn random_cotangents(seed: u64, camera: &PinholeCamera) -> PixelCotangents {
     let mut rng = SplitMix64::new(seed);
     let mut cot = PixelCotangents::zeros(camera.width, camera.height);
     for v in cot.rgb.iter_mut().chain(cot.depth.iter_mut()).chain(cot.alpha.iter_mut()) {
@@ -60,21 +60,22 @@ fn random_cotangents(seed: u64, camera: &PinholeCamera) -> PixelCotangents {
     cot
 }
 
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
 }
 
-fn max_abs(a: &[f32]) -> f32 {
+pub(crate) fn max_abs(a: &[f32]) -> f32 {
     a.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
-/// Asserts every entry of `gpu` is within `rel · max|reference| + rel · |reference|` of it.
-fn assert_grads_close(what: &str, gpu: &[f32], reference: &[f32], rel: f32) {
+/// Asserts every entry of `got` is within `rel · max|reference| + rel · |reference|` of it.
+pub(crate) fn assert_grads_close(what: &str, got: &[f32], reference: &[f32], rel: f32) {
+    assert_eq!(got.len(), reference.len(), "{what}: lengths");
     let scale = max_abs(reference);
-    for (k, (g, r)) in gpu.iter().zip(reference).enumerate() {
+    for (k, (g, r)) in got.iter().zip(reference).enumerate() {
         let tol = rel * (scale + r.abs());
-        assert!((g - r).abs() <= tol, "{what}[{k}]: gpu {g:e} vs reference {r:e} (tolerance {tol:e})");
+        assert!((g - r).abs() <= tol, "{what}[{k}]: {g:e} vs reference {r:e} (tolerance {tol:e})");
     }
 }
 
@@ -154,7 +155,7 @@ fn gpu_empty_scene_renders_transparent_black() {
     assert_eq!(grads.camera_twist, nalgebra::Vector6::zeros());
 }
 
-fn gradient_vectors(g: &Gradients) -> Vec<f32> {
+pub(crate) fn gradient_vectors(g: &Gradients) -> Vec<f32> {
     g.gaussians.iter().flat_map(|x| x.to_array()).collect()
 }
 

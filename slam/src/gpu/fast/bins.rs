@@ -36,7 +36,7 @@ impl Bins {
                 .iter()
                 .enumerate()
                 .filter(|(_, s)| s.visible)
-                .map(|(i, s)| (u64::from(s.depth.to_bits()) << 32) | i as u64),
+                .map(|(i, s)| (u64::from(s.raster.depth.to_bits()) << 32) | i as u64),
         );
         self.keys.sort_unstable();
 
@@ -63,12 +63,11 @@ impl Bins {
         for &key in &self.keys {
             let index = (key & 0xffff_ffff) as u32;
             let s = &splats[index as usize];
-            let packed = TileSplat::new(s.mean, s.conic, s.opacity, s.color, s.depth, s.radius);
             for ty in s.tile_min[1]..s.tile_max[1] {
                 for tx in s.tile_min[0]..s.tile_max[0] {
                     let slot = &mut self.cursor[(ty * tiles_x + tx) as usize];
                     self.splat_ids[*slot as usize] = index;
-                    self.tile_splats[*slot as usize] = packed;
+                    self.tile_splats[*slot as usize] = s.raster;
                     *slot += 1;
                 }
             }

@@ -24,13 +24,12 @@ mod tests;
 use nalgebra::{Isometry3, Matrix3, Vector3, Vector6};
 
 use self::bins::Bins;
-use self::project::{Splat2d, SplatGrad, View};
-use self::raster::{Cotangents, PixelState, TILE_PIXELS, TileRect};
+use self::project::{Splat2d, View};
+use self::raster::{Cotangents, PixelState, SplatGrad, TILE_PIXELS, TileRect};
 use super::context::RasterError;
-use super::reference::{self, AdamState};
-use super::types::{
-    AdamConfig, Gaussian, Gradients, PixelCotangents, RenderOutput, TILE_SIZE, check_gradients, flatten, unflatten,
-};
+use super::cpu_backend::adam_step_gaussians;
+use super::reference::AdamState;
+use super::types::{AdamConfig, Gaussian, Gradients, PixelCotangents, RenderOutput, TILE_SIZE};
 use crate::geom::PinholeCamera;
 use crate::parallel;
 
@@ -233,13 +232,6 @@ impl FastCpuRasterizer {
         grads: &[Gaussian],
         config: &AdamConfig,
     ) -> Result<(), RasterError> {
-        check_gradients(gaussians, grads)?;
-        let mut params = flatten(gaussians);
-        if self.adam.m.len() != params.len() {
-            self.adam = AdamState::new(params.len());
-        }
-        reference::adam_step(&mut params, &flatten(grads), &mut self.adam, config);
-        gaussians.copy_from_slice(&unflatten(&params));
-        Ok(())
+        adam_step_gaussians(&mut self.adam, gaussians, grads, config)
     }
 }

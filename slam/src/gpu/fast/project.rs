@@ -5,6 +5,8 @@
 
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 
+use super::raster::{SplatGrad, TileSplat};
+use crate::gpu::reference::{quat_to_matrix, quat_to_matrix_vjp};
 use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
 
 /// The camera of one render in `f32`: intrinsics, image size in tiles, and `camera_from_world`.
@@ -28,44 +30,11 @@ pub(super) struct View {
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub(super) struct Splat2d {
     pub visible: bool,
-    /// Centre in pixels.
-    pub mean: [f32; 2],
-    /// Inverse 2D covariance `[A, B, C]`.
-    pub conic: [f32; 3],
-    /// `sigmoid(opacity_logit)`.
-    pub opacity: f32,
-    pub color: [f32; 3],
-    /// Camera-frame z, metres.
-    pub depth: f32,
-    /// Radius beyond which alpha < [`ALPHA_MIN`], pixels.
-    pub radius: f32,
+    /// What the rasteriser reads of it.
+    pub raster: TileSplat,
     /// First tile covered and one past the last, `[x, y]`.
     pub tile_min: [u32; 2],
     pub tile_max: [u32; 2],
-}
-
-/// dL/d one splat's projected values, as the rasteriser's backward pass sums them.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub(super) struct SplatGrad {
-    pub mean: [f32; 2],
-    pub conic: [f32; 3],
-    pub opacity: f32,
-    pub color: [f32; 3],
-    pub depth: f32,
-}
-
-impl SplatGrad {
-    pub(super) fn add(&mut self, other: &Self) {
-        for k in 0..2 {
-            self.mean[k] += other.mean[k];
-        }
-        for k in 0..3 {
-            self.conic[k] += other.conic[k];
-            self.color[k] += other.color[k];
-        }
-        self.opacity += other.opacity;
-        self.depth += other.depth;
-    }
 }
 
 /// What the backward pass needs again of the forward projection.
@@ -80,42 +49,6 @@ struct Geometry {
     j: Matrix2x3<f32>,
     conic: Matrix2<f32>,
     splat: Splat2d,
-}
-
-fn quat_to_matrix(q: &[f32; 4]) -> Matrix3<f32> {
-    let [w, x, y, z] = *q;
-    Matrix3::new(
-        1.0 - 2.0 * (y * y + z * z),
-        2.0 * (x * y - w * z),
-        2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z),
-        1.0 - 2.0 * (x * x + z * z),
-        2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y),
-        2.0 * (y * z + w * x),
-        1.0 - 2.0 * (x * x + y * y),
-    )
-}
-
-/// `∂L/∂q` given `g = ∂L/∂R` for `R = quat_to_matrix(q)`.
-fn quat_to_matrix_vjp(q: &[f32; 4], g: &Matrix3<f32>) -> [f32; 4] {
-    let [w, x, y, z] = *q;
-    let gw = 2.0 * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
-    let gx = 2.0
-        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)]
-            + z * g[(2, 0)]
-            + w * g[(2, 1)]
-            - 2.0 * x * g[(2, 2)]);
-    let gy = 2.0
-        * (-2.0 * y * g[(0, 0)] + x * g[(0, 1)] + w * g[(0, 2)] + x * g[(1, 0)] + z * g[(1, 2)] - w * g[(2, 0)]
-            + z * g[(2, 1)]
-            - 2.0 * y * g[(2, 2)]);
-    let gz = 2.0
-        * (-2.0 * z * g[(0, 0)] - w * g[(0, 1)] + x * g[(0, 2)] + w * g[(1, 0)] - 2.0 * z * g[(1, 1)]
-            + y * g[(1, 2)]
-            + x * g[(2, 0)]
-            + y * g[(2, 1)]);
-    [gw, gx, gy, gz]
 }
 
 fn tile_span(centre: f32, radius: f32, tiles: u32) -> (u32, u32) {
@@ -176,12 +109,7 @@ fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
     }
     let splat = Splat2d {
         visible: true,
-        mean,
-        conic,
-        opacity,
-        color: g.color,
-        depth: t.z,
-        radius,
+        raster: TileSplat::new(mean, conic, opacity, g.color, t.z, radius),
         tile_min: [x0, y0],
         tile_max: [x1, y1],
     };
@@ -233,7 +161,7 @@ pub(super) fn project_backward(g: &Gaussian, view: &View, grad: &SplatGrad) -> (
     let radial: f32 = (0..4).map(|i| geo.q_unit[i] * g_q_unit[i]).sum();
     let g_q: [f32; 4] = std::array::from_fn(|i| (g_q_unit[i] - geo.q_unit[i] * radial) / geo.q_norm);
 
-    let o = geo.splat.opacity;
+    let o = geo.splat.raster.opacity;
     let out = Gaussian {
         mean: g_mean.into(),
         log_scale: g_log_scale.into(),

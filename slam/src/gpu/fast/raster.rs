@@ -10,8 +10,31 @@
 //! A splat's gradient is summed over the tile's pixels in a register and written once, into
 //! the slot of its intersection, so no two threads ever write the same value.
 
-use super::project::SplatGrad;
 use crate::gpu::types::{ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN};
+
+/// dL/d one splat's projected values, as the backward pass sums them over a tile's pixels.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct SplatGrad {
+    pub mean: [f32; 2],
+    pub conic: [f32; 3],
+    pub opacity: f32,
+    pub color: [f32; 3],
+    pub depth: f32,
+}
+
+impl SplatGrad {
+    pub(super) fn add(&mut self, other: &Self) {
+        for k in 0..2 {
+            self.mean[k] += other.mean[k];
+        }
+        for k in 0..3 {
+            self.conic[k] += other.conic[k];
+            self.color[k] += other.color[k];
+        }
+        self.opacity += other.opacity;
+        self.depth += other.depth;
+    }
+}
 
 /// Slack on the pixel spans for the rounding of their `f32` ends. A pixel just outside the
 /// exact span has an exponent below [`TileSplat::min_power`], itself below the alpha

@@ -6,21 +6,8 @@ use nalgebra::Isometry3;
 use super::FastCpuRasterizer;
 use crate::geom::PinholeCamera;
 use crate::geom::test_rng::SplitMix64;
-use crate::gpu::reference::Splat;
-use crate::gpu::reference::tests::{random_splats, test_pose};
+use crate::gpu::tests::{assert_grads_close, camera, gradient_vectors, max_abs_diff, random_cotangents, scene};
 use crate::gpu::{CpuRasterizer, Gaussian, Gradients, PixelCotangents, RenderOutput};
-
-/// A 61×47 camera: 4×3 tiles, the last column and row partial.
-fn camera() -> PinholeCamera {
-    PinholeCamera::new(50.0, 52.0, 30.0, 23.0, 61, 47).unwrap()
-}
-
-fn scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, Isometry3<f64>) {
-    let mut rng = SplitMix64::new(seed);
-    let pose = test_pose(&mut rng);
-    let splats = random_splats(&mut rng, n, camera, &pose);
-    (splats.iter().map(Splat::to_gaussian).collect(), pose)
-}
 
 /// A crowded scene: `n` larger, more opaque Gaussians, so pixels reach the 0.99 alpha clamp and
 /// the transmittance stop.
@@ -32,38 +19,6 @@ fn dense_scene(seed: u64, n: usize, camera: &PinholeCamera) -> (Vec<Gaussian>, I
         g.opacity_logit = rng.uniform(1.0, 6.0) as f32;
     }
     (gaussians, pose)
-}
-
-fn random_cotangents(seed: u64, camera: &PinholeCamera) -> PixelCotangents {
-    let mut rng = SplitMix64::new(seed);
-    let mut cot = PixelCotangents::zeros(camera.width, camera.height);
-    for v in cot.rgb.iter_mut().chain(cot.depth.iter_mut()).chain(cot.alpha.iter_mut()) {
-        *v = rng.uniform(-1.0, 1.0) as f32;
-    }
-    cot
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
-}
-
-fn max_abs(a: &[f32]) -> f32 {
-    a.iter().fold(0.0, |m, x| m.max(x.abs()))
-}
-
-/// Asserts every entry of `fast` is within `rel · (max|reference| + |reference|)` of it.
-fn assert_grads_close(what: &str, fast: &[f32], reference: &[f32], rel: f32) {
-    assert_eq!(fast.len(), reference.len());
-    let scale = max_abs(reference);
-    for (k, (g, r)) in fast.iter().zip(reference).enumerate() {
-        let tol = rel * (scale + r.abs());
-        assert!((g - r).abs() <= tol, "{what}[{k}]: fast {g:e} vs reference {r:e} (tolerance {tol:e})");
-    }
-}
-
-fn gradient_vectors(g: &Gradients) -> Vec<f32> {
-    g.gaussians.iter().flat_map(|x| x.to_array()).collect()
 }
 
 fn mean2d(g: &Gradients) -> Vec<f32> {

@@ -5,7 +5,7 @@
 //! normalised quaternion and `S = diag(exp(log_scale))`, `Σ₂ = (J R) Σ₃ (J R)ᵀ + 0.3 I` with `J`
 //! the Jacobian of the perspective projection at `t`, conic `= Σ₂⁻¹`.
 
-use nalgebra::{Isometry3, Matrix2, Matrix2x3, Matrix3, Point3, Vector2, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix2, Matrix2x3, Matrix3, Point3, RealField, Vector2, Vector3, Vector6};
 
 use super::{Projected, ProjectedGrad, Splat};
 use crate::geom::PinholeCamera;
@@ -35,37 +35,41 @@ struct Geometry {
     projected: Projected,
 }
 
-/// The rotation matrix of a unit quaternion `[w, x, y, z]`.
-fn quat_to_matrix(q: &[f64; 4]) -> Matrix3<f64> {
+/// The rotation matrix of a unit quaternion `[w, x, y, z]` (in either precision: the fast CPU
+/// path uses it in `f32`).
+pub fn quat_to_matrix<T: RealField + Copy>(q: &[T; 4]) -> Matrix3<T> {
     let [w, x, y, z] = *q;
+    let one = T::one();
+    let two = one + one;
     Matrix3::new(
-        1.0 - 2.0 * (y * y + z * z),
-        2.0 * (x * y - w * z),
-        2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z),
-        1.0 - 2.0 * (x * x + z * z),
-        2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y),
-        2.0 * (y * z + w * x),
-        1.0 - 2.0 * (x * x + y * y),
+        one - two * (y * y + z * z),
+        two * (x * y - w * z),
+        two * (x * z + w * y),
+        two * (x * y + w * z),
+        one - two * (x * x + z * z),
+        two * (y * z - w * x),
+        two * (x * z - w * y),
+        two * (y * z + w * x),
+        one - two * (x * x + y * y),
     )
 }
 
 /// `∂L/∂q` given `G = ∂L/∂R` for `R = quat_to_matrix(q)` (q treated as free, not unit).
-fn quat_to_matrix_vjp(q: &[f64; 4], g: &Matrix3<f64>) -> [f64; 4] {
+pub fn quat_to_matrix_vjp<T: RealField + Copy>(q: &[T; 4], g: &Matrix3<T>) -> [T; 4] {
     let [w, x, y, z] = *q;
-    let gw = 2.0 * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
-    let gx = 2.0
-        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - 2.0 * x * g[(1, 1)] - w * g[(1, 2)]
+    let two = T::one() + T::one();
+    let gw = two * (-z * g[(0, 1)] + y * g[(0, 2)] + z * g[(1, 0)] - x * g[(1, 2)] - y * g[(2, 0)] + x * g[(2, 1)]);
+    let gx = two
+        * (y * g[(0, 1)] + z * g[(0, 2)] + y * g[(1, 0)] - two * x * g[(1, 1)] - w * g[(1, 2)]
             + z * g[(2, 0)]
             + w * g[(2, 1)]
-            - 2.0 * x * g[(2, 2)]);
-    let gy = 2.0
-        * (-2.0 * y * g[(0, 0)] + x * g[(0, 1)] + w * g[(0, 2)] + x * g[(1, 0)] + z * g[(1, 2)] - w * g[(2, 0)]
+            - two * x * g[(2, 2)]);
+    let gy = two
+        * (-two * y * g[(0, 0)] + x * g[(0, 1)] + w * g[(0, 2)] + x * g[(1, 0)] + z * g[(1, 2)] - w * g[(2, 0)]
             + z * g[(2, 1)]
-            - 2.0 * y * g[(2, 2)]);
-    let gz = 2.0
-        * (-2.0 * z * g[(0, 0)] - w * g[(0, 1)] + x * g[(0, 2)] + w * g[(1, 0)] - 2.0 * z * g[(1, 1)]
+            - two * y * g[(2, 2)]);
+    let gz = two
+        * (-two * z * g[(0, 0)] - w * g[(0, 1)] + x * g[(0, 2)] + w * g[(1, 0)] - two * z * g[(1, 1)]
             + y * g[(1, 2)]
             + x * g[(2, 0)]
             + y * g[(2, 1)]);
