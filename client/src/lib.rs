@@ -6,11 +6,13 @@
 //! - [`offline`]: running the engine directly over a source,
 //! - [`demo`]: the self-contained demo (in-process server + generated sequence),
 //! - [`renders`]: keyframe renders for evaluation (`--render-dir`), offline and through a server,
+//! - [`render_score`]: PSNR / SSIM of those renders against static views (`scout score`),
 //! - [`report`]: ATE tables and progress bars.
 
 pub mod connect;
 pub mod demo;
 pub mod offline;
+pub mod render_score;
 pub mod renders;
 pub mod report;
 pub mod source;

@@ -46,6 +46,32 @@ enum Command {
     Render(RenderArgs),
     /// Write a generated scene to disk in TUM layout (ground truth, masks, static views); `--list` shows the presets.
     Synth(SynthArgs),
+    /// Score keyframe renders (`run --render-dir`) against a generated sequence's static views: PSNR / SSIM off the movers, PSNR on them.
+    Score(ScoreArgs),
+}
+
+#[derive(Debug, Args)]
+#[command(after_help = "Example:
+  scout synth --preset dynamic_walk --frames 200 --width 640 --height 480 --out walk
+  scout run --tum walk --out est.txt --render-dir renders
+  scout score --renders renders --tum walk
+
+With --tum the references are SEQ/static/rgb and the masks SEQ/masks (what `scout synth`
+writes). For other data name them: --reference DIR (e.g. a real sequence's rgb/, then the
+movers count as errors) and optionally --masks DIR (8-bit PNGs, non-zero on movers).")]
+struct ScoreArgs {
+    /// Folder of renders (PNG, named like the keyframes' colour files).
+    #[arg(long)]
+    renders: PathBuf,
+    /// A generated sequence (`scout synth --out`): references from static/rgb, masks from masks.
+    #[arg(long, required_unless_present = "reference")]
+    tum: Option<PathBuf>,
+    /// Folder of reference images (overrides the sequence's static/rgb).
+    #[arg(long)]
+    reference: Option<PathBuf>,
+    /// Folder of mover masks (overrides the sequence's masks).
+    #[arg(long)]
+    masks: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -375,7 +401,26 @@ async fn run(command: Command) -> anyhow::Result<()> {
         Command::Sessions(args) => sessions(args).await,
         Command::Render(args) => render(args).await,
         Command::Synth(args) => synth(args),
+        Command::Score(args) => score(args),
     }
+}
+
+fn score(args: ScoreArgs) -> anyhow::Result<()> {
+    let reference = match (&args.reference, &args.tum) {
+        (Some(r), _) => r.clone(),
+        (None, Some(seq)) => seq.join("static").join("rgb"),
+        (None, None) => anyhow::bail!("give --tum SEQ or --reference DIR"),
+    };
+    let masks = args.masks.clone().or_else(|| args.tum.as_ref().map(|seq| seq.join("masks")));
+    let scores = scout_client::render_score::score_renders(&args.renders, &reference, masks.as_deref())?;
+    println!("renders: {}", scores.renders);
+    println!("PSNR static: {:.2} dB", scores.psnr_static_db);
+    println!("SSIM static: {:.4}", scores.ssim_static);
+    match scores.psnr_movers_db {
+        Some((db, count)) => println!("PSNR where movers were: {db:.2} dB ({count} renders)"),
+        None => println!("PSNR where movers were: - (no render shows a mover)"),
+    }
+    Ok(())
 }
 
 async fn demo(args: DemoArgs) -> anyhow::Result<()> {
