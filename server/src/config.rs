@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
 
+use scout_slam::gpu::RasterizerChoice;
 pub use scout_slam::uncertainty::confidence::ConfidenceRule;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -258,6 +259,11 @@ pub struct MappingConfig {
     /// The mapper's preset: `auto` (default: `paper` on a real GPU, `cpu` otherwise), `paper`
     /// or `cpu`. Sessions may choose their own.
     pub preset: MapperPresetSetting,
+    /// The rasteriser: `auto` (default: a real GPU when there is one, else the fast CPU
+    /// path), `gpu` (the default wgpu adapter, lavapipe included; sessions fail to start
+    /// without one), `cpu` (the fast CPU path) or `reference` (the `f64` CPU reference, for
+    /// comparisons: many times slower).
+    pub rasterizer: RasterizerChoice,
     /// Largest Render request, pixels (width × height).
     pub max_render_pixels: u64,
 }
@@ -303,6 +309,7 @@ impl Default for MappingConfig {
             inbox: 16,
             wait_for_mapper: false,
             preset: MapperPresetSetting::Auto,
+            rasterizer: RasterizerChoice::Auto,
             max_render_pixels: 4096 * 4096,
         }
     }
@@ -686,6 +693,20 @@ mod tests {
         let config = Config::load(None, Vec::new(), &flags).unwrap();
         assert_eq!(config.tracker.keyframe_flow_px, 4.0);
         assert_eq!(config.auth.tokens.get("s3cret").map(String::as_str), Some("tenant-a"));
+    }
+
+    #[test]
+    fn the_mapping_rasteriser_is_chosen_by_name() {
+        for (name, choice) in [
+            ("auto", RasterizerChoice::Auto),
+            ("gpu", RasterizerChoice::Gpu),
+            ("cpu", RasterizerChoice::Cpu),
+            ("reference", RasterizerChoice::Reference),
+        ] {
+            let config = Config::load(None, Vec::new(), &[("mapping.rasterizer".into(), name.into())]).unwrap();
+            assert_eq!(config.mapping.rasterizer, choice, "{name}");
+        }
+        assert!(Config::load(None, Vec::new(), &[("mapping.rasterizer".into(), "tpu".into())]).is_err());
     }
 
     #[test]

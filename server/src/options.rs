@@ -17,6 +17,7 @@
 
 use std::path::PathBuf;
 
+use scout_slam::gpu::RasterizerChoice;
 use scout_slam::map::MapperConfig;
 use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
@@ -169,6 +170,10 @@ impl Device {
             _ => options.mapping_preset.is_none() && config.mapping.preset.choice().is_none(),
         };
         if !matters {
+            return Self { gpu: false };
+        }
+        if matches!(config.mapping.rasterizer, RasterizerChoice::Cpu | RasterizerChoice::Reference) {
+            tracing::info!(rasterizer = ?config.mapping.rasterizer, "mapping on the CPU as configured");
             return Self { gpu: false };
         }
         let gpu = match scout_slam::gpu::AdapterSummary::probe() {
@@ -358,6 +363,7 @@ impl ResolvedPipeline {
             }),
             inbox: config.mapping.inbox,
             wait_for_mapper: config.mapping.wait_for_mapper,
+            rasterizer: config.mapping.rasterizer,
         });
         pipeline
     }

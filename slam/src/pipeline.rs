@@ -17,7 +17,7 @@ use crate::EngineError;
 use crate::compute::{SharedGate, inline_gate};
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
-use crate::gpu::Rasterizer;
+use crate::gpu::{Rasterizer, RasterizerChoice};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{KeyframeData, Mapper, MapperConfig};
@@ -70,11 +70,13 @@ pub struct MappingSettings {
     /// Block the tracker while the inbox is full (offline runs map every keyframe); otherwise a
     /// keyframe that finds it full is left out of the map (live sessions never stall).
     pub wait_for_mapper: bool,
+    /// The rasteriser backend.
+    pub rasterizer: RasterizerChoice,
 }
 
 impl Default for MappingSettings {
     fn default() -> Self {
-        Self { config: None, inbox: 16, wait_for_mapper: false }
+        Self { config: None, inbox: 16, wait_for_mapper: false, rasterizer: RasterizerChoice::Auto }
     }
 }
 
@@ -292,7 +294,7 @@ impl Pipeline {
         let (mut mapper, mut final_refine_iterations, mut wait_for_mapper, mut munet_warmup_steps) =
             (None, 0, false, 0);
         if let Some(settings) = &config.mapping {
-            let rasterizer = Rasterizer::auto();
+            let rasterizer = Rasterizer::from_choice(settings.rasterizer)?;
             let map_config = settings.config.clone().unwrap_or_else(|| MapperConfig::for_backend(&rasterizer));
             final_refine_iterations = map_config.final_refine_iterations;
             munet_warmup_steps = map_config.munet.warmup_steps;
@@ -810,7 +812,12 @@ mod tests {
             ..cpu
         };
         let mut config = bundle_config();
-        config.mapping = Some(MappingSettings { config: Some(map_config), inbox: 4, wait_for_mapper: true });
+        config.mapping = Some(MappingSettings {
+            config: Some(map_config),
+            inbox: 4,
+            wait_for_mapper: true,
+            ..MappingSettings::default()
+        });
         let pipeline = Pipeline::new(synth.camera(), config)?;
         Ok((synth, pipeline))
     }

@@ -164,10 +164,6 @@ struct Args {
     /// MUNet trains every this many iterations (default: the preset's).
     #[arg(long)]
     munet_every: Option<usize>,
-    /// Iterations that do not train MUNet reuse a keyframe's `u` at most this many MUNet steps
-    /// old (default: the preset's; 0 runs MUNet every iteration).
-    #[arg(long)]
-    munet_u_max_age: Option<u64>,
     /// MUNet's AdamW learning rate (default: the preset's).
     #[arg(long)]
     munet_lr: Option<f64>,
@@ -185,7 +181,6 @@ fn main() -> Result<(), BoxError> {
         preset,
         refine,
         munet_every,
-        munet_u_max_age,
         munet_lr,
     } = Args::parse();
     if every == 0 {
@@ -224,9 +219,6 @@ fn main() -> Result<(), BoxError> {
             }
             if let Some(every) = munet_every {
                 config.munet_every = every;
-            }
-            if let Some(age) = munet_u_max_age {
-                config.munet_u_max_age_steps = age;
             }
             let refine = refine.unwrap_or(config.final_refine_iterations);
             let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;

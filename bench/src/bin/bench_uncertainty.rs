@@ -381,7 +381,12 @@ fn score_mask<'a>(
 /// result carries, as a client receives it.
 fn run_mapped(frames: &[SynthFrame], synth: &Synthesizer, bundle: BundleConfig) -> Outcome {
     let mut config = PipelineConfig { tracker: TrackerKind::Bundle, bundle, ..PipelineConfig::default() };
-    config.mapping = Some(MappingSettings { config: Some(MapperConfig::cpu()), inbox: 16, wait_for_mapper: true });
+    config.mapping = Some(MappingSettings {
+        config: Some(MapperConfig::cpu()),
+        inbox: 16,
+        wait_for_mapper: true,
+        ..MappingSettings::default()
+    });
     let mut pipeline = Pipeline::new(synth.camera(), config).expect("valid pipeline");
     let mut truth = Vec::new();
     let mut maps: Vec<(usize, ImageF32)> = Vec::new();

@@ -41,7 +41,22 @@ use nalgebra::Isometry3;
 
 use crate::geom::PinholeCamera;
 
-/// A rasteriser on either backend, with one API.
+/// Which rasteriser a mapper uses (the server's `mapping.rasterizer`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RasterizerChoice {
+    /// A real GPU when there is one, else the fast CPU path ([`Rasterizer::auto`]).
+    #[default]
+    Auto,
+    /// The default wgpu adapter, whatever it is (lavapipe included); an error without one.
+    Gpu,
+    /// The fast CPU path.
+    Cpu,
+    /// The `f64` CPU reference: slow, for comparisons.
+    Reference,
+}
+
+/// A rasteriser on any backend, with one API.
 #[derive(Debug)]
 pub enum Rasterizer {
     /// The `f64` reference on the CPU (tests and comparisons).
@@ -85,6 +100,18 @@ impl Rasterizer {
                 rasterizer
             }
         }
+    }
+
+    /// The backend `choice` names; logs which.
+    pub fn from_choice(choice: RasterizerChoice) -> Result<Self, RasterError> {
+        let rasterizer = match choice {
+            RasterizerChoice::Auto => return Ok(Self::auto()),
+            RasterizerChoice::Gpu => Self::Gpu(Box::new(GpuRasterizer::new(GpuContext::new()?)?)),
+            RasterizerChoice::Cpu => Self::fast_cpu(),
+            RasterizerChoice::Reference => Self::Cpu(Box::default()),
+        };
+        tracing::info!(backend = %rasterizer.backend_name(), ?choice, "rasteriser: as configured");
+        Ok(rasterizer)
     }
 
     /// The fast CPU path on the engine's thread count.

@@ -113,10 +113,6 @@ pub struct MapperConfig {
     pub exposure_lr: f32,
     /// Train MUNet every this many mapping iterations (1 = every iteration).
     pub munet_every: usize,
-    /// An iteration that does not train MUNet weights its render loss with the `u` computed
-    /// for its keyframe at most this many MUNet steps ago, instead of running MUNet again
-    /// (0: always run it).
-    pub munet_u_max_age_steps: u64,
     /// MUNet's online training.
     pub munet: MunetTrainingConfig,
     /// Adaptive density control.
@@ -186,7 +182,6 @@ impl MapperConfig {
             adam: slam_adam(),
             exposure_lr: 0.01,
             munet_every: 1,
-            munet_u_max_age_steps: 0,
             munet: munet_training(1e-4, 100, 512),
             densify: DensifyConfig {
                 interval: 1500,

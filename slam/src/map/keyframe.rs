@@ -55,9 +55,6 @@ pub(crate) struct MapKeyframe {
     pub(crate) confidence: Option<Vec<f32>>,
     pub(crate) exposure: Exposure,
     pub(crate) exposure_adam: ExposureAdam,
-    /// MUNet's `u` per patch cell as last computed for this keyframe, with the number of MUNet
-    /// steps taken then (see [`super::MapperConfig::munet_u_max_age_steps`]); not saved.
-    pub(crate) u_cache: Option<(u64, Vec<f32>)>,
 }
 
 fn check_pose(pose: &Isometry3<f64>) -> Result<(), EngineError> {
@@ -136,7 +133,6 @@ impl MapKeyframe {
             confidence,
             exposure: Exposure::default(),
             exposure_adam: ExposureAdam::default(),
-            u_cache: None,
         })
     }
 }

@@ -479,28 +479,15 @@ impl Mapper {
         let t_start = Instant::now();
         let (w, h) = (self.map_camera.width as usize, self.map_camera.height as usize);
         let train_munet = self.iteration.is_multiple_of(self.config.munet_every as u64);
-        let steps = self.munet.steps();
-        let uncertainty_ready = steps >= self.config.munet.warmup_steps;
-        let weigh = self.config.use_uncertainty && uncertainty_ready;
         let kf = &self.keyframes[slot];
-        let cached_u = match &kf.u_cache {
-            Some((at, u)) if !train_munet && weigh && steps - at <= self.config.munet_u_max_age_steps => {
-                Some(u.clone())
-            }
-            _ => None,
-        };
         let forward = match &kf.features {
-            Some(f) if train_munet || (weigh && cached_u.is_none()) => Some(self.munet.mlp.forward_cached(&f.data)?),
+            Some(f) if train_munet || self.config.use_uncertainty => Some(self.munet.mlp.forward_cached(&f.data)?),
             _ => None,
         };
-        if let (Some(fresh), true) = (&forward, self.config.munet_u_max_age_steps > 0) {
-            self.keyframes[slot].u_cache = Some((steps, fresh.u.clone()));
-        }
-        let cell_u = cached_u.or_else(|| forward.as_ref().map(|f| f.u.clone()));
-        let kf = &self.keyframes[slot];
-        let weights = match (&cell_u, &kf.features) {
-            (Some(cell_u), Some(features)) if weigh => {
-                let u = upsample_u(cell_u, features, w, h)?;
+        let uncertainty_ready = self.munet.steps() >= self.config.munet.warmup_steps;
+        let weights = match (&forward, &kf.features) {
+            (Some(fwd), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
+                let u = upsample_u(&fwd.u, features, w, h)?;
                 let loss = &self.config.munet.loss;
                 let mut weights = pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight);
                 if self.config.normalize_pixel_weights {
