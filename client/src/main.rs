@@ -56,8 +56,9 @@ enum Command {
   scout run --tum walk --out est.txt --render-dir renders
   scout score --renders renders --tum walk
 
-With --tum the references are SEQ/static/rgb and the masks SEQ/masks (what `scout synth`
-writes). For other data name them: --reference DIR (e.g. a real sequence's rgb/, then the
+With --tum the references are SEQ/static/rgb, the masks SEQ/masks and the inputs SEQ/rgb
+(what `scout synth` writes); on the movers the input frames' own score is printed too: a map
+without ghosts beats that copy of the input. For other data name them: --reference DIR (e.g. a real sequence's rgb/, then the
 movers count as errors) and optionally --masks DIR (8-bit PNGs, non-zero on movers).")]
 struct ScoreArgs {
     /// Folder of renders (PNG, named like the keyframes' colour files).
@@ -412,12 +413,19 @@ fn score(args: ScoreArgs) -> anyhow::Result<()> {
         (None, None) => anyhow::bail!("give --tum SEQ or --reference DIR"),
     };
     let masks = args.masks.clone().or_else(|| args.tum.as_ref().map(|seq| seq.join("masks")));
-    let scores = scout_client::render_score::score_renders(&args.renders, &reference, masks.as_deref())?;
+    let inputs = args.tum.as_ref().map(|seq| seq.join("rgb"));
+    let scores =
+        scout_client::render_score::score_renders(&args.renders, &reference, masks.as_deref(), inputs.as_deref())?;
     println!("renders: {}", scores.renders);
     println!("PSNR static: {:.2} dB", scores.psnr_static_db);
     println!("SSIM static: {:.4}", scores.ssim_static);
     match scores.psnr_movers_db {
-        Some((db, count)) => println!("PSNR where movers were: {db:.2} dB ({count} renders)"),
+        Some((db, count)) => {
+            println!("PSNR where movers were: {db:.2} dB ({count} renders)");
+            if let Some(copy) = scores.input_copy_movers_db {
+                println!("  a copy of the input there: {copy:.2} dB (the map beats it by {:.2} dB)", db - copy);
+            }
+        }
         None => println!("PSNR where movers were: - (no render shows a mover)"),
     }
     Ok(())

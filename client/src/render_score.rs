@@ -1,7 +1,8 @@
 //! Scoring keyframe renders (`scout score`): each render of a `--render-dir` against the static
 //! view of the same frame (what the scene looks like without its movers, which `scout synth`
 //! writes), PSNR and SSIM on the static pixels, and PSNR where movers were (a ghost there
-//! lowers it).
+//! lowers it) beside what a copy of the input frame scores there (a map without ghosts beats
+//! the copy).
 //!
 //! Files are matched by name: `RENDERS/<t>.png` against `REFERENCE/<t>.png`, with the mask
 //! `MASKS/<t>.png` (8-bit, non-zero where a mover is seen) when there is one.
@@ -24,6 +25,9 @@ pub struct RenderScores {
     /// Mean PSNR on mover pixels over the renders with at least 20 of them, dB, and how many
     /// renders that was.
     pub psnr_movers_db: Option<(f64, usize)>,
+    /// The same for the input frames themselves (a copy of the input scores this there: a map
+    /// without ghosts beats it), when input frames were given.
+    pub input_copy_movers_db: Option<f64>,
 }
 
 fn read_png(path: &Path) -> anyhow::Result<RgbImage> {
@@ -40,8 +44,13 @@ fn read_mask(path: &Path, width: u32, height: u32) -> anyhow::Result<Vec<bool>> 
 }
 
 /// Scores every PNG in `renders` against the same-named file in `reference`, with masks from
-/// `masks` when given.
-pub fn score_renders(renders: &Path, reference: &Path, masks: Option<&Path>) -> anyhow::Result<RenderScores> {
+/// `masks` when given, and the same-named input frames from `inputs` on the movers when given.
+pub fn score_renders(
+    renders: &Path,
+    reference: &Path,
+    masks: Option<&Path>,
+    inputs: Option<&Path>,
+) -> anyhow::Result<RenderScores> {
     let mut names: Vec<PathBuf> = std::fs::read_dir(renders)
         .with_context(|| format!("cannot list {}", renders.display()))?
         .filter_map(Result::ok)
@@ -52,7 +61,7 @@ pub fn score_renders(renders: &Path, reference: &Path, masks: Option<&Path>) -> 
     if names.is_empty() {
         bail!("no .png renders in {} (write them with `scout run --render-dir`)", renders.display());
     }
-    let (mut ps, mut ss, mut pm) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut ps, mut ss, mut pm, mut pc) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for render_path in &names {
         let Some(name) = render_path.file_name() else { continue };
         let reference_path = reference.join(name);
@@ -80,6 +89,9 @@ pub fn score_renders(renders: &Path, reference: &Path, masks: Option<&Path>) -> 
         ss.push(ssim(&render, &truth, still.as_deref())?);
         if let Some(m) = movers.filter(|m| m.iter().filter(|v| **v).count() >= 20) {
             pm.push(psnr(&render, &truth, Some(&m))?);
+            if let Some(input_path) = inputs.map(|d| d.join(name)).filter(|p| p.exists()) {
+                pc.push(psnr(&read_png(&input_path)?, &truth, Some(&m))?);
+            }
         }
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
@@ -88,6 +100,7 @@ pub fn score_renders(renders: &Path, reference: &Path, masks: Option<&Path>) -> 
         psnr_static_db: mean(&ps),
         ssim_static: mean(&ss),
         psnr_movers_db: (!pm.is_empty()).then(|| (mean(&pm), pm.len())),
+        input_copy_movers_db: (!pc.is_empty() && pc.len() == pm.len()).then(|| mean(&pc)),
     })
 }
 
@@ -110,29 +123,35 @@ mod tests {
         let (w, h) = (24, 16);
         let scene = |x: u32, y: u32| [(x * 10) as u8, (y * 15) as u8, 128];
         write_png(&reference.join("1.png"), w, h, scene);
+        // The input shows the mover (black) where the mask is.
+        let inputs = dir.path().join("i");
+        std::fs::create_dir_all(&inputs).unwrap();
+        write_png(&inputs.join("1.png"), w, h, |x, y| if x < 6 { [0, 0, 0] } else { scene(x, y) });
         // The render has a ghost (white) in the left quarter, where the mask marks the mover.
         write_png(&renders.join("1.png"), w, h, |x, y| if x < 6 { [255, 255, 255] } else { scene(x, y) });
         let mask = image::GrayImage::from_fn(w, h, |x, _| image::Luma([if x < 6 { 255 } else { 0 }]));
         mask.save(masks.join("1.png")).unwrap();
-        let scores = score_renders(&renders, &reference, Some(&masks)).unwrap();
+        let scores = score_renders(&renders, &reference, Some(&masks), Some(&inputs)).unwrap();
         assert_eq!(scores.renders, 1);
         assert!(scores.psnr_static_db > 60.0, "{scores:?}");
         let (movers, count) = scores.psnr_movers_db.unwrap();
         assert!(movers < 10.0 && count == 1, "{scores:?}");
+        let copy = scores.input_copy_movers_db.unwrap();
+        assert!(copy.is_finite() && copy != movers, "{scores:?}");
         // Without masks the ghost counts everywhere.
-        let unmasked = score_renders(&renders, &reference, None).unwrap();
+        let unmasked = score_renders(&renders, &reference, None, None).unwrap();
         assert!(unmasked.psnr_static_db < 20.0 && unmasked.psnr_movers_db.is_none(), "{unmasked:?}");
     }
 
     #[test]
     fn missing_references_and_empty_folders_are_reported() {
         let dir = tempfile::tempdir().unwrap();
-        let err = score_renders(dir.path(), dir.path(), None).unwrap_err().to_string();
+        let err = score_renders(dir.path(), dir.path(), None, None).unwrap_err().to_string();
         assert!(err.contains("no .png renders"), "{err}");
         write_png(&dir.path().join("1.png"), 4, 4, |_, _| [0, 0, 0]);
         let other = dir.path().join("elsewhere");
         std::fs::create_dir_all(&other).unwrap();
-        let err = score_renders(dir.path(), &other, None).unwrap_err().to_string();
+        let err = score_renders(dir.path(), &other, None, None).unwrap_err().to_string();
         assert!(err.contains("has no reference"), "{err}");
     }
 }
