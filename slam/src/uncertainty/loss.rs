@@ -221,10 +221,13 @@ pub fn variance_regulariser(
     let mut grad = vec![0.0f64; n];
     let mut candidates: Vec<(f32, usize)> = Vec::with_capacity(n);
     let mut neighbours: Vec<usize> = Vec::with_capacity(k);
+    // `fᵀ · f` as a product of two plain matrices goes to the blocked GEMM; `tr_mul` would run
+    // nalgebra's dot-product loop, many times slower at 384 channels.
+    let f_t = f.transpose();
     for start in (0..n).step_by(ROW_BLOCK) {
         let rows = ROW_BLOCK.min(n - start);
         // similarity[j, r] = ⟨f_j, f_{start+r}⟩: column r holds one row of the full matrix.
-        let similarity = f.tr_mul(&f.columns(start, rows));
+        let similarity = &f_t * f.columns(start, rows);
         for r in 0..rows {
             candidates.clear();
             candidates.extend(similarity.column(r).iter().copied().zip(0..n));

@@ -10,6 +10,8 @@
 //! A splat's gradient is summed over the tile's pixels in a register and written once, into
 //! the slot of its intersection, so no two threads ever write the same value.
 
+use wide::{CmpGe, f32x4};
+
 use crate::gpu::types::{ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN};
 
 /// dL/d one splat's projected values, as the backward pass sums them over a tile's pixels.
@@ -149,46 +151,29 @@ fn pixel_range(lo: f32, hi: f32, first: u32, end: u32) -> Option<(u32, u32)> {
     (start < stop).then_some((start, stop))
 }
 
-/// `e^x` for `-87 < x ≤ 0` (and a little above), relative error below 3e-7: Cody–Waite
-/// reduction `x = n ln 2 + r` and Cephes' degree-6 polynomial for `e^r`. Inlined into the
-/// pixel loops, where `expf` is a library call.
+/// `o G` and `G` of splat `s` at the `n` pixels `x0, x0 + 1, ...` of row `y` (`n ≤ 16`):
+/// `raw[j]` is 0 where `o G` is below [`ALPHA_MIN`] (or the exponent below `min_power`). Four
+/// pixels at a time in SIMD lanes (SSE2 on the baseline x86-64 target; past the span's end they
+/// are computed and ignored), so the compositing loop after it branches only on pixels that are
+/// really skipped.
 #[inline(always)]
-pub(super) fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2_E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // Round to nearest for x ≤ 0 (truncation is towards zero).
-    let n = (x * LOG2_E - 0.5) as i32;
-    let nf = n as f32;
-    let r = x - nf * LN2_HI - nf * LN2_LO;
-    let p = 1.987_569_1e-4;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 0.5;
-    let e_r = p * r * r + r + 1.0;
-    e_r * f32::from_bits(((n + 127).max(1) as u32) << 23)
-}
-
-/// `o G` and `G` of splat `s` at pixels `x0, x0 + 1, ...` of row `y`, as many as `raw` holds:
-/// `raw[j]` is 0 where `o G` is below [`ALPHA_MIN`] (or the exponent below `min_power`). One
-/// branch-free pass over the row, so the compiler can vectorise it and the compositing loop
-/// after it branches only on pixels that are really skipped.
-#[inline(always)]
-fn row_alphas(s: &TileSplat, x0: u32, y: u32, raw: &mut [f32], gauss: &mut [f32]) {
+fn row_alphas(s: &TileSplat, x0: u32, y: u32, n: usize, raw: &mut [f32; 16], gauss: &mut [f32; 16]) {
     let dy = s.mean[1] - y as f32;
     let [a, b, c] = s.conic;
-    let alpha_min = ALPHA_MIN as f32;
-    for (j, (r, g)) in raw.iter_mut().zip(gauss.iter_mut()).enumerate() {
-        let dx = s.mean[0] - (x0 + j as u32) as f32;
-        let power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy;
+    let (half_a, b_dy, half_c_dy2) = (f32x4::splat(0.5 * a), f32x4::splat(b * dy), f32x4::splat(0.5 * c * dy * dy));
+    let (opacity, min_power) = (f32x4::splat(s.opacity), f32x4::splat(s.min_power));
+    let alpha_min = f32x4::splat(ALPHA_MIN as f32);
+    let dx0 = s.mean[0] - x0 as f32;
+    for chunk in 0..n.div_ceil(4) {
+        let first = (4 * chunk) as f32;
+        let dx = f32x4::splat(dx0) - f32x4::from([first, first + 1.0, first + 2.0, first + 3.0]);
+        let power = -(half_a * dx * dx + half_c_dy2) - b_dy * dx;
         // Clamped so that the exponential stays in its range; such pixels are dropped below.
-        let e = exp_nonpositive(power.clamp(-80.0, 0.0));
-        let value = s.opacity * e;
-        let keep = power >= s.min_power && value >= alpha_min;
-        *r = if keep { value } else { 0.0 };
-        *g = e;
+        let e = power.max(f32x4::splat(-80.0)).min(f32x4::ZERO).exp();
+        let value = opacity * e;
+        let keep = power.cmp_ge(min_power) & value.cmp_ge(alpha_min);
+        raw[4 * chunk..4 * chunk + 4].copy_from_slice(&keep.blend(value, f32x4::ZERO).to_array());
+        gauss[4 * chunk..4 * chunk + 4].copy_from_slice(&e.to_array());
     }
 }
 
@@ -208,7 +193,7 @@ pub(super) fn forward_tile(rect: &TileRect, splats: &[TileSplat], pixels: &mut [
             let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
             let (mut raw, mut gauss) = ([0.0f32; TILE_SIZE as usize], [0.0f32; TILE_SIZE as usize]);
-            row_alphas(s, x0, y, &mut raw[..n], &mut gauss[..n]);
+            row_alphas(s, x0, y, n, &mut raw, &mut gauss);
             let row = rect.local(x0, y);
             for j in 0..n {
                 let i = row + j;
@@ -285,7 +270,7 @@ pub(super) fn backward_tile(
             let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
             let (mut raw, mut gauss) = ([0.0f32; TILE_SIZE as usize], [0.0f32; TILE_SIZE as usize]);
-            row_alphas(s, x0, y, &mut raw[..n], &mut gauss[..n]);
+            row_alphas(s, x0, y, n, &mut raw, &mut gauss);
             let row = rect.local(x0, y);
             let dy = s.mean[1] - y as f32;
             for j in 0..n {
@@ -311,7 +296,7 @@ pub(super) fn backward_tile(
                 let g_raw = g_a * dalpha_draw;
                 acc.opacity += g_raw * gauss[j];
                 let g_power = g_raw * raw;
-                let dx = s.mean[0] - (x0 + j as u32) as f32;
+                let dx = (s.mean[0] - x0 as f32) - j as f32;
                 acc.conic[0] += g_power * (-0.5 * dx * dx);
                 acc.conic[1] += g_power * (-dx * dy);
                 acc.conic[2] += g_power * (-0.5 * dy * dy);

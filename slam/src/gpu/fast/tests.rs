@@ -161,15 +161,3 @@ fn mismatched_cotangents_and_backward_before_forward_are_refused() {
     fast.forward(&gaussians, &camera, &pose).unwrap();
     assert!(fast.backward(&PixelCotangents::zeros(camera.width + 1, camera.height)).is_err());
 }
-
-#[test]
-fn the_inlined_exponential_is_accurate_over_the_alpha_range() {
-    let mut worst = 0.0f64;
-    for k in 0..=200_000 {
-        let x = -6.0 + 6.01 * f64::from(k) / 200_000.0;
-        let got = f64::from(super::raster::exp_nonpositive(x as f32));
-        let want = f64::from(x as f32).exp();
-        worst = worst.max((got - want).abs() / want);
-    }
-    assert!(worst < 3e-7, "largest relative error {worst:e}");
-}
