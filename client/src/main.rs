@@ -605,7 +605,7 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
             write_render(dir, &name, &png)?;
             written += 1;
         }
-        println!("{written} keyframe renders -> {}", dir.display());
+        println!("{written} keyframe renders (mapped on {}) -> {}", map.status().backend, dir.display());
         Ok(())
     };
     let bar = frame_progress(source.len(), "tracking", args.quiet);
