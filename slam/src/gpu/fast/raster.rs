@@ -240,25 +240,24 @@ pub(super) fn backward_tile(
 ) {
     grads.fill(SplatGrad::default());
     let mut t = [1.0f32; TILE_PIXELS];
-    let mut t_final = [1.0f32; TILE_PIXELS];
     let mut last = [0u32; TILE_PIXELS];
     let mut g_rgb = [[0.0f32; 3]; TILE_PIXELS];
     let mut g_depth = [0.0f32; TILE_PIXELS];
-    let mut g_alpha = [0.0f32; TILE_PIXELS];
-    let mut rgb_behind = [[0.0f32; 3]; TILE_PIXELS];
-    let mut depth_behind = [0.0f32; TILE_PIXELS];
+    // `g_alpha · T_final`, and the cotangent-weighted sum of what is composited behind the
+    // current splat, `g_rgb · rgb_behind + g_depth · depth_behind`: one scalar per pixel.
+    let mut alpha_term = [0.0f32; TILE_PIXELS];
+    let mut behind = [0.0f32; TILE_PIXELS];
     let mut max_last = 0;
     for y in rect.y0..rect.y1 {
         for x in rect.x0..rect.x1 {
             let i = rect.local(x, y);
             let p = (y * cot.width + x) as usize;
             t[i] = pixels[i].transmittance;
-            t_final[i] = t[i];
             last[i] = pixels[i].last;
             max_last = max_last.max(last[i]);
             g_rgb[i] = [cot.rgb[3 * p], cot.rgb[3 * p + 1], cot.rgb[3 * p + 2]];
             g_depth[i] = cot.depth[p];
-            g_alpha[i] = cot.alpha[p];
+            alpha_term[i] = cot.alpha[p] * t[i];
         }
     }
     for k in (0..max_last as usize).rev() {
@@ -284,15 +283,15 @@ pub(super) fn backward_tile(
                 let t_before = t[i] * inv_one_minus;
                 let weight = alpha * t_before;
                 let gr = g_rgb[i];
-                let behind = rgb_behind[i];
-                let mut g_a = g_depth[i] * (s.depth * t_before - depth_behind[i] * inv_one_minus)
-                    + g_alpha[i] * t_final[i] * inv_one_minus;
+                // dL/dα = T_before · q - (behind - g_alpha T_final) / (1 - α), with q the
+                // cotangent-weighted value of this splat: each later splat's T carries (1 - α).
+                let q = gr[0] * s.color[0] + gr[1] * s.color[1] + gr[2] * s.color[2] + g_depth[i] * s.depth;
+                let g_a = t_before * q - (behind[i] - alpha_term[i]) * inv_one_minus;
                 for ch in 0..3 {
-                    g_a += gr[ch] * (s.color[ch] * t_before - behind[ch] * inv_one_minus);
                     acc.color[ch] += gr[ch] * weight;
-                    rgb_behind[i][ch] += s.color[ch] * weight;
                 }
                 acc.depth += g_depth[i] * weight;
+                behind[i] += weight * q;
                 let g_raw = g_a * dalpha_draw;
                 acc.opacity += g_raw * gauss[j];
                 let g_power = g_raw * raw;
@@ -302,7 +301,6 @@ pub(super) fn backward_tile(
                 acc.conic[2] += g_power * (-0.5 * dy * dy);
                 acc.mean[0] += g_power * -(ca * dx + cb * dy);
                 acc.mean[1] += g_power * -(cc * dy + cb * dx);
-                depth_behind[i] += s.depth * weight;
                 t[i] = t_before;
             }
         }
