@@ -6,7 +6,7 @@
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::raster::{SplatGrad, TileSplat};
-use crate::gpu::reference::{quat_to_matrix, quat_to_matrix_vjp};
+use crate::gpu::reference::WorldCovariance;
 use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
 
 /// The camera of one render in `f32`: intrinsics, image size in tiles, and `camera_from_world`.
@@ -40,12 +40,7 @@ pub(super) struct Splat2d {
 /// What the backward pass needs again of the forward projection.
 struct Geometry {
     t: Vector3<f32>,
-    q_unit: [f32; 4],
-    q_norm: f32,
-    rq: Matrix3<f32>,
-    scale: Vector3<f32>,
-    m: Matrix3<f32>,
-    sigma3: Matrix3<f32>,
+    cov: WorldCovariance<f32>,
     j: Matrix2x3<f32>,
     conic: Matrix2<f32>,
     splat: Splat2d,
@@ -72,16 +67,8 @@ fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
     if outside(mean[0], view.width) || outside(mean[1], view.height) {
         return None;
     }
-    let q = g.rotation;
-    let q_norm = q.iter().map(|c| c * c).sum::<f32>().sqrt();
-    if !q_norm.is_finite() || q_norm <= 1e-12 {
-        return None;
-    }
-    let q_unit = q.map(|c| c / q_norm);
-    let rq = quat_to_matrix(&q_unit);
-    let scale = Vector3::from(g.log_scale).map(f32::exp);
-    let m = rq * Matrix3::from_diagonal(&scale);
-    let sigma3 = m * m.transpose();
+    let cov = WorldCovariance::new(Vector3::from(g.log_scale), g.rotation)?;
+    let sigma3 = cov.sigma3;
     let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
     let tm = j * view.rotation;
     let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2 as f32;
@@ -114,7 +101,7 @@ fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
         tile_max: [x1, y1],
     };
     let conic = Matrix2::new(conic[0], conic[1], conic[1], conic[2]);
-    Some(Geometry { t, q_unit, q_norm, rq, scale, m, sigma3, j, conic, splat })
+    Some(Geometry { t, cov, j, conic, splat })
 }
 
 /// Projects one Gaussian (culled: `visible == false`).
@@ -137,7 +124,7 @@ pub(super) fn project_backward(g: &Gaussian, view: &View, grad: &SplatGrad) -> (
     let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
     let g_sigma2 = -(geo.conic * g_k * geo.conic);
     let g_sigma3 = tm.transpose() * g_sigma2 * tm;
-    let g_tm = 2.0 * g_sigma2 * tm * geo.sigma3;
+    let g_tm = 2.0 * g_sigma2 * tm * geo.cov.sigma3;
     let g_j = g_tm * w.transpose();
     let g_w = geo.j.transpose() * g_tm;
 
@@ -153,13 +140,7 @@ pub(super) fn project_backward(g: &Gaussian, view: &View, grad: &SplatGrad) -> (
         + g_j[(1, 2)] * (2.0 * fy * y * iz3);
     let g_mean = w.transpose() * g_t;
 
-    let g_m = 2.0 * g_sigma3 * geo.m;
-    let g_rq = g_m * Matrix3::from_diagonal(&geo.scale);
-    let g_s = (geo.rq.transpose() * g_m).diagonal();
-    let g_log_scale = g_s.component_mul(&geo.scale);
-    let g_q_unit = quat_to_matrix_vjp(&geo.q_unit, &g_rq);
-    let radial: f32 = (0..4).map(|i| geo.q_unit[i] * g_q_unit[i]).sum();
-    let g_q: [f32; 4] = std::array::from_fn(|i| (g_q_unit[i] - geo.q_unit[i] * radial) / geo.q_norm);
+    let (g_log_scale, g_q) = geo.cov.backward(&g_sigma3);
 
     let o = geo.splat.raster.opacity;
     let out = Gaussian {

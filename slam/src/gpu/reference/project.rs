@@ -17,17 +17,8 @@ struct Geometry {
     t: Vector3<f64>,
     /// `camera_from_world` rotation.
     w: Matrix3<f64>,
-    /// Normalised quaternion `[w, x, y, z]` and the norm it had.
-    q_unit: [f64; 4],
-    q_norm: f64,
-    /// Rotation matrix of `q_unit`.
-    rq: Matrix3<f64>,
-    /// `exp(log_scale)`.
-    scale: Vector3<f64>,
-    /// `rq · diag(scale)`.
-    m: Matrix3<f64>,
-    /// World-frame covariance.
-    sigma3: Matrix3<f64>,
+    /// World-frame covariance and how it was built.
+    cov: WorldCovariance<f64>,
     /// Projection Jacobian at `t`.
     j: Matrix2x3<f64>,
     /// Conic as a symmetric matrix.
@@ -76,6 +67,52 @@ pub fn quat_to_matrix_vjp<T: RealField + Copy>(q: &[T; 4], g: &Matrix3<T>) -> [T
     [gw, gx, gy, gz]
 }
 
+/// A Gaussian's world-frame covariance `Σ₃ = (Q S)(Q S)ᵀ` with what its vector-Jacobian product
+/// needs, in either precision (the fast CPU path uses it in `f32`).
+pub struct WorldCovariance<T: RealField + Copy> {
+    /// Normalised quaternion `[w, x, y, z]`.
+    pub q_unit: [T; 4],
+    /// The norm the quaternion had.
+    pub q_norm: T,
+    /// Rotation matrix of `q_unit`.
+    pub rq: Matrix3<T>,
+    /// `exp(log_scale)`.
+    pub scale: Vector3<T>,
+    /// `rq · diag(scale)`.
+    pub m: Matrix3<T>,
+    /// `Σ₃`.
+    pub sigma3: Matrix3<T>,
+}
+
+impl<T: RealField + Copy> WorldCovariance<T> {
+    /// `None` for a quaternion with no rotation to normalise to (zero, non-finite, or so small
+    /// that dividing by its norm would overflow).
+    pub fn new(log_scale: Vector3<T>, rotation: [T; 4]) -> Option<Self> {
+        let q_norm = rotation.iter().fold(T::zero(), |acc, c| acc + *c * *c).sqrt();
+        if !q_norm.is_finite() || q_norm <= nalgebra::convert(1e-12) {
+            return None;
+        }
+        let q_unit = rotation.map(|c| c / q_norm);
+        let rq = quat_to_matrix(&q_unit);
+        let scale = log_scale.map(|v| v.exp());
+        let m = rq * Matrix3::from_diagonal(&scale);
+        Some(Self { q_unit, q_norm, rq, scale, m, sigma3: m * m.transpose() })
+    }
+
+    /// dL/d log-scale and dL/d quaternion (not unit) given `g_sigma3 = dL/dΣ₃`.
+    pub fn backward(&self, g_sigma3: &Matrix3<T>) -> (Vector3<T>, [T; 4]) {
+        let two = T::one() + T::one();
+        let g_m = g_sigma3 * self.m * two;
+        let g_rq = g_m * Matrix3::from_diagonal(&self.scale);
+        let g_s = (self.rq.transpose() * g_m).diagonal();
+        let g_q_unit = quat_to_matrix_vjp(&self.q_unit, &g_rq);
+        // Through q / |q|: remove the radial component, scale by 1/|q|.
+        let radial = (0..4).fold(T::zero(), |acc, i| acc + self.q_unit[i] * g_q_unit[i]);
+        let g_q = std::array::from_fn(|i| (g_q_unit[i] - self.q_unit[i] * radial) / self.q_norm);
+        (g_s.component_mul(&self.scale), g_q)
+    }
+}
+
 fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -103,17 +140,8 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
     if outside(mean2d.x, width) || outside(mean2d.y, height) {
         return None;
     }
-    let q = splat.rotation;
-    let q_norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
-    // A zero quaternion has no rotation to normalise to; an underflowing one would divide to Inf.
-    if !q_norm.is_finite() || q_norm <= 1e-12 {
-        return None;
-    }
-    let q_unit = q.map(|c| c / q_norm);
-    let rq = quat_to_matrix(&q_unit);
-    let scale = splat.log_scale.map(f64::exp);
-    let m = rq * Matrix3::from_diagonal(&scale);
-    let sigma3 = m * m.transpose();
+    let cov = WorldCovariance::new(splat.log_scale, splat.rotation)?;
+    let sigma3 = cov.sigma3;
     let w = camera_from_world.rotation.to_rotation_matrix().into_inner();
     let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
     let tm = j * w;
@@ -154,7 +182,7 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
         tile_max: [x1, y1],
     };
     let conic = Matrix2::new(conic[0], conic[1], conic[1], conic[2]);
-    Some(Geometry { t, w, q_unit, q_norm, rq, scale, m, sigma3, j, conic, projected })
+    Some(Geometry { t, w, cov, j, conic, projected })
 }
 
 /// Projects one Gaussian; `None` when it is culled (non-finite parameters, behind the near plane,
@@ -189,7 +217,7 @@ pub fn project_splat_backward(
     let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
     let g_sigma2 = -(g.conic * g_k * g.conic);
     let g_sigma3 = tm.transpose() * g_sigma2 * tm;
-    let g_tm = 2.0 * g_sigma2 * tm * g.sigma3;
+    let g_tm = 2.0 * g_sigma2 * tm * g.cov.sigma3;
     let g_j = g_tm * g.w.transpose();
     let g_w = g.j.transpose() * g_tm;
 
@@ -207,14 +235,7 @@ pub fn project_splat_backward(
     let g_mean = g.w.transpose() * g_t;
 
     // Σ₃ = M Mᵀ with M = Q diag(s).
-    let g_m = 2.0 * g_sigma3 * g.m;
-    let g_rq = g_m * Matrix3::from_diagonal(&g.scale);
-    let g_s = (g.rq.transpose() * g_m).diagonal();
-    let g_log_scale = g_s.component_mul(&g.scale);
-    let g_q_unit = quat_to_matrix_vjp(&g.q_unit, &g_rq);
-    // Through q / |q|: remove the radial component, scale by 1/|q|.
-    let radial: f64 = (0..4).map(|i| g.q_unit[i] * g_q_unit[i]).sum();
-    let g_q: [f64; 4] = std::array::from_fn(|i| (g_q_unit[i] - g.q_unit[i] * radial) / g.q_norm);
+    let (g_log_scale, g_q) = g.cov.backward(&g_sigma3);
 
     let o = g.projected.opacity;
     let grads = Splat {
