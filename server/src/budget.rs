@@ -6,7 +6,7 @@
 //! The budget is `scheduler.device_memory_budget_mb`, or with 0 derived at start-up: wgpu 30
 //! reports no memory size for an adapter (only per-buffer limits), so a real GPU gets
 //! [`DEFAULT_GPU_BUDGET_MB`] and the CPU path (no adapter, or a CPU driver, where mapping runs
-//! on the CPU reference in host memory) [`DEFAULT_CPU_BUDGET_MB`]; the log says which.
+//! on the fast CPU path in host memory) [`DEFAULT_CPU_BUDGET_MB`]; the log says which.
 
 use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard, PoisonError};

@@ -198,7 +198,7 @@ impl MapperConfig {
         }
     }
 
-    /// The reduced budget for lavapipe or the CPU reference: mapping at 1/4 of the processing
+    /// The reduced budget for the CPU paths and lavapipe: mapping at 1/4 of the processing
     /// size (80×60 for 320×240 input), 60 iterations per keyframe, 200 at initialisation after 3
     /// warm-up keyframes, 1/8 then 1/16 of the (fewer) pixels, densify/prune every 150 iterations
     /// at offset 100, screen radius 10 px (the mapping image is 4–6× smaller), 300 final
@@ -227,7 +227,7 @@ impl MapperConfig {
         }
     }
 
-    /// [`Self::paper`] on a real GPU, [`Self::cpu`] on the CPU reference or a CPU adapter
+    /// [`Self::paper`] on a real GPU, [`Self::cpu`] on either CPU path or a CPU adapter
     /// (lavapipe reports device type `Cpu`); logs which it chose.
     pub fn for_backend(rasterizer: &Rasterizer) -> Self {
         let on_cpu = rasterizer.runs_on_cpu();

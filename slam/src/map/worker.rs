@@ -82,7 +82,7 @@ enum Command {
 }
 
 /// Mapping iterations per unit of work between two permits. Measured with the `cpu` preset on
-/// the CPU reference at 80×60 (320×240 input): 15–86 ms per iteration (more with MUNet training
+/// the `f64` CPU reference at 80×60 (320×240 input; the fast CPU path is several times quicker): 15–86 ms per iteration (more with MUNet training
 /// on patch features), so one iteration is already a scheduler quantum or more, and a render
 /// answered between units waits at most about that long: 48 ms, against 3.3–5.2 s behind a
 /// whole keyframe's 200 initial iterations. The cost of a permit (a few channel hand-offs, tens
