@@ -11,9 +11,16 @@
 /// several sessions at once.
 const MAX_THREADS: usize = 4;
 
+/// The cores this process may use, asked once: `available_parallelism` reads the cgroup's CPU
+/// quota from files on every call, and the mapper asks on every iteration.
+fn available_cores() -> usize {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
 /// How many threads [`map_ordered`] uses for `items` items.
 pub fn threads_for(items: usize) -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get()).min(MAX_THREADS).min(items).max(1)
+    available_cores().min(MAX_THREADS).min(items).max(1)
 }
 
 /// `items.iter().map(f).collect()`, with contiguous chunks of `items` on up to [`threads_for`]

@@ -167,6 +167,22 @@ struct Args {
     /// MUNet's AdamW learning rate (default: the preset's).
     #[arg(long)]
     munet_lr: Option<f64>,
+    /// Cells per MUNet training step, a random batch of the keyframe's (0: all; default: the
+    /// preset's).
+    #[arg(long)]
+    munet_batch: Option<usize>,
+}
+
+/// The median of `values`, or `None` when there are none.
+fn median(values: &[f64]) -> Option<f64> {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let n = sorted.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(sorted[n / 2]),
+        _ => Some(0.5 * (sorted[n / 2 - 1] + sorted[n / 2])),
+    }
 }
 
 fn main() -> Result<(), BoxError> {
@@ -182,6 +198,7 @@ fn main() -> Result<(), BoxError> {
         refine,
         munet_every,
         munet_lr,
+        munet_batch,
     } = Args::parse();
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
@@ -220,10 +237,16 @@ fn main() -> Result<(), BoxError> {
             if let Some(every) = munet_every {
                 config.munet_every = every;
             }
+            if let Some(cells) = munet_batch {
+                config.munet.batch_cells = cells;
+            }
             let refine = refine.unwrap_or(config.final_refine_iterations);
+            let warmup = config.warmup_keyframes;
             let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;
             let start = Instant::now();
+            let mut keyframe_ms = Vec::with_capacity(keyframes.len());
             for (f, feat) in keyframes.iter().zip(&features) {
+                let added = Instant::now();
                 mapper.add_keyframe(KeyframeData {
                     index: f.index as u32,
                     timestamp_s: f.timestamp_s,
@@ -233,7 +256,11 @@ fn main() -> Result<(), BoxError> {
                     patch_features: Some(feat.clone()),
                     tua_confidence: None,
                 })?;
+                keyframe_ms.push(added.elapsed().as_secs_f64() * 1e3);
             }
+            // A steady keyframe: one after the warm-up keyframes and the initial optimisation,
+            // mapped with the preset's iterations per keyframe (the median resists a noisy machine).
+            let steady_ms = median(keyframe_ms.get(warmup..).unwrap_or_default());
             let mapping_s = start.elapsed().as_secs_f64();
             mapper.refine(refine)?;
             let total_s = start.elapsed().as_secs_f64();
@@ -257,7 +284,7 @@ fn main() -> Result<(), BoxError> {
                 fmt(scores.psnr_dynamic)
             );
             rows.push(format!(
-                "| {name} | {} | {}x{} | {} | {:.2} | {:.3} | {} ({} kf) | {} | {:.1} | {:.1} | {:.1} | {:.0} | {} | {:.0} | {} | {} | {backend_name} |",
+                "| {name} | {} | {}x{} | {} | {:.2} | {:.3} | {} ({} kf) | {} | {:.1} | {:.1} | {:.1} | {:.0} | {} | {} | {:.0} | {} | {} | {backend_name} |",
                 if uncertainty { "on" } else { "off" },
                 cam.width,
                 cam.height,
@@ -271,6 +298,7 @@ fn main() -> Result<(), BoxError> {
                 stats.backward_ms_per_iteration(),
                 stats.total_ms_per_iteration(),
                 stats.ms_per_keyframe(),
+                steady_ms.map_or("–".into(), |ms| format!("{ms:.0}")),
                 stats.gaussians,
                 total_s,
                 scout_bench::peak_rss_mib().map_or("–".into(), |m| format!("{m:.0}")),
@@ -279,9 +307,9 @@ fn main() -> Result<(), BoxError> {
         }
     }
     println!(
-        "| sequence | uncertainty | mapping res | keyframes | PSNR static (dB) | SSIM static | PSNR where objects stood (dB) | input copy there (dB) | fwd ms/it | bwd ms/it | total ms/it | ms/keyframe | Gaussians | total s | peak RSS MiB | GPU memory MiB | backend |"
+        "| sequence | uncertainty | mapping res | keyframes | PSNR static (dB) | SSIM static | PSNR where objects stood (dB) | input copy there (dB) | fwd ms/it | bwd ms/it | total ms/it | ms/keyframe | steady keyframe ms (median) | Gaussians | total s | peak RSS MiB | GPU memory MiB | backend |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for row in rows {
         println!("{row}");
     }

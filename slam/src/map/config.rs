@@ -48,6 +48,11 @@ pub struct MunetTrainingConfig {
     pub regulariser: RegulariserConfig,
     /// Cells of the keyframe sampled for the regulariser per step (its cost is quadratic).
     pub regulariser_cells: usize,
+    /// Cells a step learns from: a random batch of this many of the keyframe's cells (`0`: all
+    /// of them). `L_uncer` is then the mean over the batch, an unbiased estimate of the mean
+    /// over the keyframe, and the back-propagation (MUNet's largest cost after its forward
+    /// pass) shrinks with the batch. The regulariser samples from the batch.
+    pub batch_cells: usize,
     /// Render cells with accumulated opacity below this are left out of `L_uncer` (WildGS-SLAM: 0.9).
     pub min_opacity: f32,
     /// Depth residuals are clipped to this (metres; WildGS-SLAM: 5).
@@ -138,13 +143,19 @@ fn slam_adam() -> AdamConfig {
     }
 }
 
-fn munet_training(learning_rate: f64, warmup_steps: u64, regulariser_cells: usize) -> MunetTrainingConfig {
+fn munet_training(
+    learning_rate: f64,
+    warmup_steps: u64,
+    regulariser_cells: usize,
+    batch_cells: usize,
+) -> MunetTrainingConfig {
     MunetTrainingConfig {
         optimizer: AdamWConfig { learning_rate, weight_decay: 1e-4, ..AdamWConfig::default() },
         loss: UncerLossConfig::default(),
         regulariser_weight: crate::uncertainty::loss::DEFAULT_REGULARISER_WEIGHT,
         regulariser: RegulariserConfig::default(),
         regulariser_cells,
+        batch_cells,
         min_opacity: 0.9,
         max_depth_residual_m: 5.0,
         median: crate::uncertainty::ssim::DEFAULT_MEDIAN,
@@ -182,7 +193,7 @@ impl MapperConfig {
             adam: slam_adam(),
             exposure_lr: 0.01,
             munet_every: 1,
-            munet: munet_training(1e-4, 100, 512),
+            munet: munet_training(1e-4, 100, 512, 0),
             densify: DensifyConfig {
                 interval: 1500,
                 offset: 500,
@@ -203,7 +214,8 @@ impl MapperConfig {
     /// warm-up keyframes, 1/8 then 1/16 of the (fewer) pixels, densify/prune every 150 iterations
     /// at offset 100, screen radius 10 px (the mapping image is 4–6× smaller), 300 final
     /// iterations, a 10× MUNet learning rate (1e-3: it gets about 1/8 of the paper's steps),
-    /// at most 30,000 Gaussians.
+    /// MUNet steps on a random batch of 512 of the keyframe's cells (a third of them at 640×480
+    /// input, all of them at 320×240), at most 30,000 Gaussians.
     pub fn cpu() -> Self {
         let paper = Self::paper();
         Self {
@@ -214,7 +226,7 @@ impl MapperConfig {
             init_pixel_fraction_warmup: 1.0 / 8.0,
             init_pixel_fraction: 1.0 / 16.0,
             final_refine_iterations: 300,
-            munet: munet_training(1e-3, 50, 256),
+            munet: munet_training(1e-3, 50, 256, 512),
             densify: DensifyConfig {
                 interval: 150,
                 offset: 100,

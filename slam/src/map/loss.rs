@@ -106,7 +106,7 @@ pub(crate) fn render_loss(inputs: &RenderLossInputs<'_>, weights: LossWeights) -
     if weights.dssim > 0.0 && weights.rgb > 0.0 {
         let share = weights.rgb * weights.dssim;
         let ssim_weights: Vec<f32> = inputs.weights.iter().map(|v| v * inv_n * share).collect();
-        color += weighted_dssim(&exposed, inputs.observed, w, h, &ssim_weights, &mut d_exposed);
+        color += weighted_dssim::<f32>(&exposed, inputs.observed, w, h, &ssim_weights, &mut d_exposed);
     }
     let mut depth_loss = 0.0f64;
     if let Some(prior) = inputs.depth {

@@ -1,7 +1,8 @@
 //! MUNet inside the mapper: its prediction `u_map` for a keyframe, the per-pixel weights the
 //! render loss takes from it, and its online training from the render residuals (docs/DESIGN.md §4.6).
 //!
-//! One training step, on the keyframe of the current iteration, after its render:
+//! One training step, on the keyframe of the current iteration, after its render (on all of its
+//! patch cells, or on a random batch of them: `MunetTrainingConfig::batch_cells`):
 //!
 //! 1. `L'_SSIM` between the render (after exposure, clamped to `[0, 1]`) and the observed colour,
 //!    scaled by the render's opacity ([`modified_ssim`]), and the depth residual
@@ -116,7 +117,8 @@ impl MunetTrainer {
         self.optimizer.steps()
     }
 
-    /// One training step from the residuals of the keyframe whose features gave `forward`.
+    /// One training step from the residuals of the keyframe whose features gave `forward`: on
+    /// all of its cells, or on a random batch of `config.batch_cells` of them.
     pub(crate) fn train(
         &mut self,
         forward: &MlpForward,
@@ -126,6 +128,24 @@ impl MunetTrainer {
         config: &MunetTrainingConfig,
         rng: &mut SplitMix64,
     ) -> Result<MunetStep, EngineError> {
+        let all = forward.len();
+        let batch =
+            (config.batch_cells > 0 && config.batch_cells < all).then(|| sample_cells(all, config.batch_cells, rng));
+        // The batch's cells as inputs of their own; `cell_of` maps them back to the keyframe's.
+        let selected = batch.as_ref().map(|batch| {
+            let pick = |v: &[f32]| batch.iter().map(|&c| v[c]).collect::<Vec<f32>>();
+            let residuals = PatchResiduals {
+                ssim: pick(&residuals.ssim),
+                depth: residuals.depth.as_deref().map(pick),
+                valid: batch.iter().map(|&c| residuals.valid[c]).collect(),
+            };
+            (forward.select(batch), residuals, confidence.map(pick))
+        });
+        let (forward, residuals, confidence) = match &selected {
+            Some((f, r, c)) => (f, r, c.as_deref()),
+            None => (forward, residuals, confidence),
+        };
+        let cell_of = |c: usize| batch.as_ref().map_or(c, |b| b[c]);
         let cells = forward.len();
         if !residuals.valid.iter().any(|v| *v) {
             return Ok(MunetStep::default());
@@ -145,7 +165,8 @@ impl MunetTrainer {
             let channels = features.channels;
             let mut sampled_features = Vec::with_capacity(sample.len() * channels);
             for &c in &sample {
-                sampled_features.extend_from_slice(&features.data[c * channels..(c + 1) * channels]);
+                let cell = cell_of(c);
+                sampled_features.extend_from_slice(&features.data[cell * channels..(cell + 1) * channels]);
             }
             let u: Vec<f32> = sample.iter().map(|&c| forward.u[c]).collect();
             let result = variance_regulariser(&sampled_features, channels, &u, &config.regulariser)?;
@@ -248,6 +269,54 @@ mod tests {
         // The optimum is u'² = 2 S / λ0: √(4/0.98) ≈ 2.0 on the right, the 0.1 floor on the left.
         assert!(mean(true) > 1.2 && mean(false) < 0.5, "u right {} left {}", mean(true), mean(false));
         assert_eq!(trainer.steps(), 300);
+    }
+
+    #[test]
+    fn a_batch_step_is_the_step_on_those_cells_alone() {
+        let features = two_region_features();
+        let cells = features.width * features.height;
+        let ssim: Vec<f32> = (0..cells).map(|c| 0.02 + (c % 7) as f32 * 0.3).collect();
+        let depth: Vec<f32> = (0..cells).map(|c| (c % 5) as f32 * 0.1).collect();
+        let confidence: Vec<f32> = (0..cells).map(|c| 0.2 + (c % 3) as f32 * 0.3).collect();
+        let valid: Vec<bool> = (0..cells).map(|c| c % 11 != 0).collect();
+        let residuals = PatchResiduals { ssim: ssim.clone(), depth: Some(depth.clone()), valid: valid.clone() };
+        let mut config = crate::map::MapperConfig::cpu().munet;
+        config.regulariser_weight = 0.0;
+        config.batch_cells = 40;
+        let mut batched = MunetTrainer::new(&config).unwrap();
+        let mut alone = batched.clone();
+
+        let mut rng = SplitMix64::new(8);
+        let batch = sample_cells(cells, config.batch_cells, &mut rng.clone());
+        let forward = batched.mlp.forward_cached(&features.data).unwrap();
+        let step = batched.train(&forward, &features, &residuals, Some(&confidence), &config, &mut rng).unwrap();
+        assert!(step.stepped);
+
+        // The same cells as a map of their own, trained on whole.
+        let mut sub = FeatureMap::zeros(batch.len(), 1, MUNET_INPUT);
+        for (k, &c) in batch.iter().enumerate() {
+            sub.cell_mut(k, 0).copy_from_slice(&features.data[c * MUNET_INPUT..(c + 1) * MUNET_INPUT]);
+        }
+        let pick = |v: &[f32]| batch.iter().map(|&c| v[c]).collect::<Vec<f32>>();
+        let sub_residuals = PatchResiduals {
+            ssim: pick(&ssim),
+            depth: Some(pick(&depth)),
+            valid: batch.iter().map(|&c| valid[c]).collect(),
+        };
+        let whole = MunetTrainingConfig { batch_cells: 0, ..config };
+        let forward = alone.mlp.forward_cached(&sub.data).unwrap();
+        let mut rng = SplitMix64::new(8);
+        let step_alone =
+            alone.train(&forward, &sub, &sub_residuals, Some(&pick(&confidence)), &whole, &mut rng).unwrap();
+        assert!((step.uncer - step_alone.uncer).abs() < 1e-6 * step_alone.uncer.abs().max(1.0));
+        for (a, b) in batched.mlp.parameters().iter().zip(alone.mlp.parameters()) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        // And the batch is a real subset: a step on all cells moves the weights differently.
+        let mut full = MunetTrainer::new(&config).unwrap();
+        let forward = full.mlp.forward_cached(&features.data).unwrap();
+        full.train(&forward, &features, &residuals, Some(&confidence), &whole, &mut SplitMix64::new(8)).unwrap();
+        assert_ne!(full.mlp.parameters(), batched.mlp.parameters());
     }
 
     #[test]

@@ -101,6 +101,19 @@ impl MlpForward {
         }
     }
 
+    /// The activations of the cells `cells` only, in that order (each index below
+    /// [`Self::len`]): what a training step back-propagates when it learns from a batch of the
+    /// cells.
+    pub fn select(&self, cells: &[usize]) -> MlpForward {
+        let pick = |m: &DMatrix<f32>| m.select_columns(cells);
+        MlpForward {
+            input: pick(&self.input),
+            pre: self.pre.each_ref().map(pick),
+            hidden: self.hidden.each_ref().map(pick),
+            u: cells.iter().map(|&c| self.u[c]).collect(),
+        }
+    }
+
     /// Cells in the batch.
     pub fn len(&self) -> usize {
         self.u.len()

@@ -114,15 +114,18 @@ pub fn modified_ssim(
     }
     let kernel = gaussian(config.window, config.sigma);
     let (mut l_sum, mut c_sum, mut s_sum) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+    // The 15 window sums (5 per channel) are independent planes, blurred on the engine's threads.
+    let mut planes: Vec<Vec<f32>> = Vec::with_capacity(15);
     for channel in 0..3 {
         let a: Vec<f32> = rendered.iter().skip(channel).step_by(3).copied().collect();
         let b: Vec<f32> = observed.iter().skip(channel).step_by(3).copied().collect();
         let product = |p: &[f32], q: &[f32]| p.iter().zip(q).map(|(x, y)| x * y).collect::<Vec<f32>>();
-        let mu_a = separable_blur(&a, width, height, &kernel);
-        let mu_b = separable_blur(&b, width, height, &kernel);
-        let aa = separable_blur(&product(&a, &a), width, height, &kernel);
-        let bb = separable_blur(&product(&b, &b), width, height, &kernel);
-        let ab = separable_blur(&product(&a, &b), width, height, &kernel);
+        let (aa, bb, ab) = (product(&a, &a), product(&b, &b), product(&a, &b));
+        planes.extend([a, b, aa, bb, ab]);
+    }
+    let sums = crate::parallel::map_ordered(&planes, |plane| separable_blur(plane, width, height, &kernel));
+    for channel in 0..3 {
+        let [mu_a, mu_b, aa, bb, ab] = [0, 1, 2, 3, 4].map(|k| &sums[5 * channel + k]);
         for i in 0..n {
             let (m1, m2) = (mu_a[i], mu_b[i]);
             let var1 = (aa[i] - m1 * m1).max(f32::EPSILON);

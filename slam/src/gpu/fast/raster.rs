@@ -7,10 +7,14 @@
 //! splats with `o G < 1/255` skipped, compositing stopped before `T` would fall below 1e-4. The
 //! backward pass walks the tile's splats back to front from each pixel's last contributor and
 //! recovers the transmittance in front of each splat by dividing out `1 - α` (as the GPU does).
-//! A splat's gradient is summed over the tile's pixels in a register and written once, into
+//! A splat's gradient is summed over the tile's pixels in registers and written once, into
 //! the slot of its intersection, so no two threads ever write the same value.
+//!
+//! Both passes work on four neighbouring pixels of a span at once in SIMD lanes (`wide::f32x4`,
+//! SSE2 on the baseline x86-64 target): the tile's pixel state is a structure of arrays, a
+//! lane outside the span or already finished is masked, never branched on.
 
-use wide::{CmpGe, f32x4};
+use wide::{CmpEq, CmpGe, CmpGt, CmpLt, f32x4};
 
 use crate::gpu::types::{ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN};
 
@@ -151,71 +155,152 @@ fn pixel_range(lo: f32, hi: f32, first: u32, end: u32) -> Option<(u32, u32)> {
     (start < stop).then_some((start, stop))
 }
 
-/// `o G` and `G` of splat `s` at the `n` pixels `x0, x0 + 1, ...` of row `y` (`n ≤ 16`):
-/// `raw[j]` is 0 where `o G` is below [`ALPHA_MIN`] (or the exponent below `min_power`). Four
-/// pixels at a time in SIMD lanes (SSE2 on the baseline x86-64 target; past the span's end they
-/// are computed and ignored), so the compositing loop after it branches only on pixels that are
-/// really skipped.
+/// Per-pixel state of a tile while it is composited, one array per quantity (structure of
+/// arrays) so that four neighbouring pixels load into one SIMD register. Padded by a row: a
+/// span's last group of four may reach past the tile's row (those lanes are masked).
+const PADDED: usize = TILE_PIXELS + TILE_SIZE as usize;
+
+/// Four `f32` from `a[i..i + 4]`.
 #[inline(always)]
-fn row_alphas(s: &TileSplat, x0: u32, y: u32, n: usize, raw: &mut [f32; 16], gauss: &mut [f32; 16]) {
-    let dy = s.mean[1] - y as f32;
-    let [a, b, c] = s.conic;
-    let (half_a, b_dy, half_c_dy2) = (f32x4::splat(0.5 * a), f32x4::splat(b * dy), f32x4::splat(0.5 * c * dy * dy));
-    let (opacity, min_power) = (f32x4::splat(s.opacity), f32x4::splat(s.min_power));
-    let alpha_min = f32x4::splat(ALPHA_MIN as f32);
-    let dx0 = s.mean[0] - x0 as f32;
-    for chunk in 0..n.div_ceil(4) {
-        let first = (4 * chunk) as f32;
-        let dx = f32x4::splat(dx0) - f32x4::from([first, first + 1.0, first + 2.0, first + 3.0]);
-        let power = -(half_a * dx * dx + half_c_dy2) - b_dy * dx;
-        // Clamped so that the exponential stays in its range; such pixels are dropped below.
-        let e = power.max(f32x4::splat(-80.0)).min(f32x4::ZERO).exp();
-        let value = opacity * e;
-        let keep = power.cmp_ge(min_power) & value.cmp_ge(alpha_min);
-        raw[4 * chunk..4 * chunk + 4].copy_from_slice(&keep.blend(value, f32x4::ZERO).to_array());
-        gauss[4 * chunk..4 * chunk + 4].copy_from_slice(&e.to_array());
+fn load(a: &[f32; PADDED], i: usize) -> f32x4 {
+    f32x4::new([a[i], a[i + 1], a[i + 2], a[i + 3]])
+}
+
+/// Writes `v` to `a[i..i + 4]`.
+#[inline(always)]
+fn store(a: &mut [f32; PADDED], i: usize, v: f32x4) {
+    a[i..i + 4].copy_from_slice(&v.to_array());
+}
+
+/// One group of four pixels `x0 + j .. x0 + j + 4` of a splat's row span, as both passes see
+/// it: `raw = o G` (0 where `o G` is below [`ALPHA_MIN`], the exponent below `min_power`, or
+/// the pixel past the span's `n` pixels), `G` itself and `dx = mean.x - x`.
+struct Lanes {
+    raw: f32x4,
+    gauss: f32x4,
+    dx: f32x4,
+}
+
+/// The splat-constant factors of [`Lanes::of`] for one row.
+struct RowSetup {
+    half_a: f32x4,
+    b_dy: f32x4,
+    half_c_dy2: f32x4,
+    opacity: f32x4,
+    min_power: f32x4,
+    dx0: f32,
+    n: f32,
+}
+
+const LANE_OFFSETS: [f32; 4] = [0.0, 1.0, 2.0, 3.0];
+
+impl RowSetup {
+    fn new(s: &TileSplat, x0: u32, y: u32, n: usize) -> Self {
+        let dy = s.mean[1] - y as f32;
+        let [a, b, c] = s.conic;
+        Self {
+            half_a: f32x4::splat(0.5 * a),
+            b_dy: f32x4::splat(b * dy),
+            half_c_dy2: f32x4::splat(0.5 * c * dy * dy),
+            opacity: f32x4::splat(s.opacity),
+            min_power: f32x4::splat(s.min_power),
+            dx0: s.mean[0] - x0 as f32,
+            n: n as f32,
+        }
     }
 }
 
+impl Lanes {
+    /// The pixels `j .. j + 4` of the span (`j` a multiple of four below `n`).
+    #[inline(always)]
+    fn of(row: &RowSetup, j: usize) -> Self {
+        let offset = f32x4::splat(j as f32) + f32x4::from(LANE_OFFSETS);
+        let dx = f32x4::splat(row.dx0) - offset;
+        let power = -(row.half_a * dx * dx + row.half_c_dy2) - row.b_dy * dx;
+        // Clamped so that the exponential stays in its range; such pixels are dropped below.
+        let gauss = power.max(f32x4::splat(-80.0)).min(f32x4::ZERO).exp();
+        let value = row.opacity * gauss;
+        let keep = power.cmp_ge(row.min_power)
+            & value.cmp_ge(f32x4::splat(ALPHA_MIN as f32))
+            & offset.cmp_lt(f32x4::splat(row.n));
+        Self { raw: keep.blend(value, f32x4::ZERO), gauss, dx }
+    }
+}
+
+/// The composited quantities of a tile's pixels, [`PADDED`] entries each.
+struct ForwardLanes {
+    rgb: [[f32; PADDED]; 3],
+    depth: [f32; PADDED],
+    transmittance: [f32; PADDED],
+    /// One past the last contributing splat's index, as `f32` (exact below 2²⁴ splats).
+    last: [f32; PADDED],
+    /// 1 once a pixel's compositing has stopped, else 0.
+    done: [f32; PADDED],
+}
+
 /// Composites tile `rect`'s pixels from its splats (front to back) into `pixels` (tile-local,
-/// [`TILE_PIXELS`] entries; those outside the image are left at their defaults).
+/// [`TILE_PIXELS`] entries; those outside the image are left at their defaults). Four pixels
+/// of a row at a time in SIMD lanes; per lane the arithmetic is the scalar loop's.
 pub(super) fn forward_tile(rect: &TileRect, splats: &[TileSplat], pixels: &mut [PixelState]) {
-    pixels.fill(PixelState::default());
-    let mut done = [false; TILE_PIXELS];
+    let mut px = ForwardLanes {
+        rgb: [[0.0; PADDED]; 3],
+        depth: [0.0; PADDED],
+        transmittance: [1.0; PADDED],
+        last: [0.0; PADDED],
+        done: [0.0; PADDED],
+    };
     let mut active = rect.pixels();
-    let t_min = TRANSMITTANCE_MIN as f32;
+    let (t_min, alpha_max, one) = (f32x4::splat(TRANSMITTANCE_MIN as f32), f32x4::splat(ALPHA_MAX as f32), f32x4::ONE);
     for (k, s) in splats.iter().enumerate() {
         if active == 0 {
             break;
         }
         let Some((y0, y1)) = rect.rows(s) else { continue };
+        let (color, depth, index) = (s.color.map(f32x4::splat), f32x4::splat(s.depth), f32x4::splat((k + 1) as f32));
         for y in y0..y1 {
             let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
-            let (mut raw, mut gauss) = ([0.0f32; TILE_SIZE as usize], [0.0f32; TILE_SIZE as usize]);
-            row_alphas(s, x0, y, n, &mut raw, &mut gauss);
+            let setup = RowSetup::new(s, x0, y, n);
             let row = rect.local(x0, y);
-            for j in 0..n {
+            for j in (0..n).step_by(4) {
+                let lanes = Lanes::of(&setup, j);
                 let i = row + j;
-                if raw[j] == 0.0 || done[i] {
+                let live = lanes.raw.cmp_gt(f32x4::ZERO) & load(&px.done, i).cmp_eq(f32x4::ZERO);
+                if live.none() {
                     continue;
                 }
-                let alpha = raw[j].min(ALPHA_MAX as f32);
-                let p = &mut pixels[i];
-                let next_t = p.transmittance * (1.0 - alpha);
-                if next_t < t_min {
-                    done[i] = true;
-                    active -= 1;
-                    continue;
-                }
-                let weight = alpha * p.transmittance;
+                let alpha = lanes.raw.min(alpha_max);
+                let t = load(&px.transmittance, i);
+                let next_t = t * (one - alpha);
+                let stop = live & next_t.cmp_lt(t_min);
+                let add = live & !stop;
+                let weight = alpha * t;
                 for ch in 0..3 {
-                    p.rgb[ch] += s.color[ch] * weight;
+                    let v = load(&px.rgb[ch], i);
+                    store(&mut px.rgb[ch], i, add.blend(v + color[ch] * weight, v));
                 }
-                p.depth += s.depth * weight;
-                p.transmittance = next_t;
-                p.last = k as u32 + 1;
+                let d = load(&px.depth, i);
+                store(&mut px.depth, i, add.blend(d + depth * weight, d));
+                store(&mut px.transmittance, i, add.blend(next_t, t));
+                let last = load(&px.last, i);
+                store(&mut px.last, i, add.blend(index, last));
+                if stop.any() {
+                    let done = load(&px.done, i);
+                    store(&mut px.done, i, stop.blend(one, done));
+                    active -= stop.move_mask().count_ones() as usize;
+                }
             }
+        }
+    }
+    for y in rect.y0..rect.y1 {
+        for x in rect.x0..rect.x1 {
+            let i = rect.local(x, y);
+            pixels[i] = PixelState {
+                rgb: [px.rgb[0][i], px.rgb[1][i], px.rgb[2][i]],
+                depth: px.depth[i],
+                transmittance: px.transmittance[i],
+                last: px.last[i] as u32,
+            };
         }
     }
 }
@@ -230,7 +315,8 @@ pub(super) struct Cotangents<'a> {
 }
 
 /// The gradient of the loss with respect to each of the tile's splats (`grads[k]` for
-/// `splats[k]`), given the forward pass's `pixels` and the cotangents.
+/// `splats[k]`), given the forward pass's `pixels` and the cotangents. Four pixels of a row at
+/// a time in SIMD lanes; a splat's sums are kept per lane and added at its end.
 pub(super) fn backward_tile(
     rect: &TileRect,
     splats: &[TileSplat],
@@ -239,71 +325,88 @@ pub(super) fn backward_tile(
     grads: &mut [SplatGrad],
 ) {
     grads.fill(SplatGrad::default());
-    let mut t = [1.0f32; TILE_PIXELS];
-    let mut last = [0u32; TILE_PIXELS];
-    let mut g_rgb = [[0.0f32; 3]; TILE_PIXELS];
-    let mut g_depth = [0.0f32; TILE_PIXELS];
+    let mut t = [1.0f32; PADDED];
+    let mut last = [0.0f32; PADDED];
+    let mut g_rgb = [[0.0f32; PADDED]; 3];
+    let mut g_depth = [0.0f32; PADDED];
     // `g_alpha · T_final`, and the cotangent-weighted sum of what is composited behind the
     // current splat, `g_rgb · rgb_behind + g_depth · depth_behind`: one scalar per pixel.
-    let mut alpha_term = [0.0f32; TILE_PIXELS];
-    let mut behind = [0.0f32; TILE_PIXELS];
+    let mut alpha_term = [0.0f32; PADDED];
+    let mut behind = [0.0f32; PADDED];
     let mut max_last = 0;
     for y in rect.y0..rect.y1 {
         for x in rect.x0..rect.x1 {
             let i = rect.local(x, y);
             let p = (y * cot.width + x) as usize;
             t[i] = pixels[i].transmittance;
-            last[i] = pixels[i].last;
-            max_last = max_last.max(last[i]);
-            g_rgb[i] = [cot.rgb[3 * p], cot.rgb[3 * p + 1], cot.rgb[3 * p + 2]];
+            last[i] = pixels[i].last as f32;
+            max_last = max_last.max(pixels[i].last);
+            for ch in 0..3 {
+                g_rgb[ch][i] = cot.rgb[3 * p + ch];
+            }
             g_depth[i] = cot.depth[p];
             alpha_term[i] = cot.alpha[p] * t[i];
         }
     }
+    let (alpha_max, one, zero) = (f32x4::splat(ALPHA_MAX as f32), f32x4::ONE, f32x4::ZERO);
     for k in (0..max_last as usize).rev() {
         let s = &splats[k];
         let Some((y0, y1)) = rect.rows(s) else { continue };
-        let mut acc = SplatGrad::default();
-        let [ca, cb, cc] = s.conic;
+        let index = f32x4::splat(k as f32);
+        let (color, depth) = (s.color.map(f32x4::splat), f32x4::splat(s.depth));
+        let [ca, cb, cc] = s.conic.map(f32x4::splat);
+        let (mut acc_color, mut acc_depth, mut acc_opacity) = ([zero; 3], zero, zero);
+        let (mut acc_conic, mut acc_mean) = ([zero; 3], [zero; 2]);
         for y in y0..y1 {
             let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
-            let (mut raw, mut gauss) = ([0.0f32; TILE_SIZE as usize], [0.0f32; TILE_SIZE as usize]);
-            row_alphas(s, x0, y, n, &mut raw, &mut gauss);
+            let setup = RowSetup::new(s, x0, y, n);
             let row = rect.local(x0, y);
-            let dy = s.mean[1] - y as f32;
-            for j in 0..n {
+            let dy = f32x4::splat(s.mean[1] - y as f32);
+            for j in (0..n).step_by(4) {
+                let lanes = Lanes::of(&setup, j);
                 let i = row + j;
-                if raw[j] == 0.0 || k as u32 >= last[i] {
+                let live = lanes.raw.cmp_gt(zero) & index.cmp_lt(load(&last, i));
+                if live.none() {
                     continue;
                 }
-                let raw = raw[j];
-                let (alpha, dalpha_draw) = if raw > ALPHA_MAX as f32 { (ALPHA_MAX as f32, 0.0) } else { (raw, 1.0) };
-                let inv_one_minus = 1.0 / (1.0 - alpha);
-                let t_before = t[i] * inv_one_minus;
+                let raw = lanes.raw;
+                let clamped = raw.cmp_gt(alpha_max);
+                let alpha = raw.min(alpha_max);
+                let inv_one_minus = one / (one - alpha);
+                let t_now = load(&t, i);
+                let t_before = t_now * inv_one_minus;
                 let weight = alpha * t_before;
-                let gr = g_rgb[i];
+                let gr = [load(&g_rgb[0], i), load(&g_rgb[1], i), load(&g_rgb[2], i)];
+                let gd = load(&g_depth, i);
                 // dL/dα = T_before · q - (behind - g_alpha T_final) / (1 - α), with q the
                 // cotangent-weighted value of this splat: each later splat's T carries (1 - α).
-                let q = gr[0] * s.color[0] + gr[1] * s.color[1] + gr[2] * s.color[2] + g_depth[i] * s.depth;
-                let g_a = t_before * q - (behind[i] - alpha_term[i]) * inv_one_minus;
+                let q = gr[0] * color[0] + gr[1] * color[1] + gr[2] * color[2] + gd * depth;
+                let behind_now = load(&behind, i);
+                let g_a = t_before * q - (behind_now - load(&alpha_term, i)) * inv_one_minus;
                 for ch in 0..3 {
-                    acc.color[ch] += gr[ch] * weight;
+                    acc_color[ch] += live.blend(gr[ch] * weight, zero);
                 }
-                acc.depth += g_depth[i] * weight;
-                behind[i] += weight * q;
-                let g_raw = g_a * dalpha_draw;
-                acc.opacity += g_raw * gauss[j];
+                acc_depth += live.blend(gd * weight, zero);
+                store(&mut behind, i, live.blend(behind_now + weight * q, behind_now));
+                let g_raw = live.blend(clamped.blend(zero, g_a), zero);
+                acc_opacity += g_raw * lanes.gauss;
                 let g_power = g_raw * raw;
-                let dx = (s.mean[0] - x0 as f32) - j as f32;
-                acc.conic[0] += g_power * (-0.5 * dx * dx);
-                acc.conic[1] += g_power * (-dx * dy);
-                acc.conic[2] += g_power * (-0.5 * dy * dy);
-                acc.mean[0] += g_power * -(ca * dx + cb * dy);
-                acc.mean[1] += g_power * -(cc * dy + cb * dx);
-                t[i] = t_before;
+                let dx = lanes.dx;
+                acc_conic[0] += g_power * (f32x4::splat(-0.5) * dx * dx);
+                acc_conic[1] += g_power * -(dx * dy);
+                acc_conic[2] += g_power * (f32x4::splat(-0.5) * dy * dy);
+                acc_mean[0] += g_power * -(ca * dx + cb * dy);
+                acc_mean[1] += g_power * -(cc * dy + cb * dx);
+                store(&mut t, i, live.blend(t_before, t_now));
             }
         }
-        grads[k] = acc;
+        grads[k] = SplatGrad {
+            mean: acc_mean.map(f32x4::reduce_add),
+            conic: acc_conic.map(f32x4::reduce_add),
+            opacity: acc_opacity.reduce_add(),
+            color: acc_color.map(f32x4::reduce_add),
+            depth: acc_depth.reduce_add(),
+        };
     }
 }
