@@ -263,9 +263,14 @@ pub(super) fn forward_tile(rect: &TileRect, splats: &[TileSplat], pixels: &mut [
             let setup = RowSetup::new(s, x0, y, n);
             let row = rect.local(x0, y);
             for j in (0..n).step_by(4) {
-                let lanes = Lanes::of(&setup, j);
                 let i = row + j;
-                let live = lanes.raw.cmp_gt(f32x4::ZERO) & load(&px.done, i).cmp_eq(f32x4::ZERO);
+                // Finished pixels first: behind a saturated surface the exponentials are skipped.
+                let open = load(&px.done, i).cmp_eq(f32x4::ZERO);
+                if open.none() {
+                    continue;
+                }
+                let lanes = Lanes::of(&setup, j);
+                let live = lanes.raw.cmp_gt(f32x4::ZERO) & open;
                 if live.none() {
                     continue;
                 }
@@ -364,9 +369,14 @@ pub(super) fn backward_tile(
             let row = rect.local(x0, y);
             let dy = f32x4::splat(s.mean[1] - y as f32);
             for j in (0..n).step_by(4) {
-                let lanes = Lanes::of(&setup, j);
                 let i = row + j;
-                let live = lanes.raw.cmp_gt(zero) & index.cmp_lt(load(&last, i));
+                // Pixels whose compositing stopped in front of this splat first.
+                let reached = index.cmp_lt(load(&last, i));
+                if reached.none() {
+                    continue;
+                }
+                let lanes = Lanes::of(&setup, j);
+                let live = lanes.raw.cmp_gt(zero) & reached;
                 if live.none() {
                     continue;
                 }
