@@ -6,7 +6,7 @@
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::raster::{SplatGrad, TileSplat};
-use crate::gpu::reference::WorldCovariance;
+use crate::gpu::reference::{ProjectionPoint, WorldCovariance};
 use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
 
 /// The camera of one render in `f32`: intrinsics, image size in tiles, and `camera_from_world`.
@@ -116,41 +116,23 @@ pub(super) fn project_backward(g: &Gaussian, view: &View, grad: &SplatGrad) -> (
     let Some(geo) = geometry(g, view) else {
         return (Gaussian::default(), [0.0; 6]);
     };
-    let (fx, fy) = (view.fx, view.fy);
-    let (x, y, z) = (geo.t.x, geo.t.y, geo.t.z);
-    let w = view.rotation;
-    let tm = geo.j * w;
-
-    let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
-    let g_sigma2 = -(geo.conic * g_k * geo.conic);
-    let g_sigma3 = tm.transpose() * g_sigma2 * tm;
-    let g_tm = 2.0 * g_sigma2 * tm * geo.cov.sigma3;
-    let g_j = g_tm * w.transpose();
-    let g_w = geo.j.transpose() * g_tm;
-
-    let mut g_t = geo.j.transpose() * Vector2::from(grad.mean);
-    let iz2 = 1.0 / (z * z);
-    let iz3 = iz2 / z;
-    g_t.x += g_j[(0, 2)] * (-fx * iz2);
-    g_t.y += g_j[(1, 2)] * (-fy * iz2);
-    g_t.z += grad.depth
-        + g_j[(0, 0)] * (-fx * iz2)
-        + g_j[(0, 2)] * (2.0 * fx * x * iz3)
-        + g_j[(1, 1)] * (-fy * iz2)
-        + g_j[(1, 2)] * (2.0 * fy * y * iz3);
-    let g_mean = w.transpose() * g_t;
-
-    let (g_log_scale, g_q) = geo.cov.backward(&g_sigma3);
-
+    let point = ProjectionPoint {
+        t: geo.t,
+        w: view.rotation,
+        j: geo.j,
+        conic: geo.conic,
+        sigma3: geo.cov.sigma3,
+        focal: (view.fx, view.fy),
+    };
+    let vjp = point.vjp(&Vector2::from(grad.mean), grad.conic, grad.depth);
+    let (g_log_scale, g_q) = geo.cov.backward(&vjp.sigma3);
     let o = geo.splat.raster.opacity;
     let out = Gaussian {
-        mean: g_mean.into(),
+        mean: vjp.mean.into(),
         log_scale: g_log_scale.into(),
         rotation: g_q,
         opacity_logit: grad.opacity * o * (1.0 - o),
         color: grad.color,
     };
-    let a = g_w * w.transpose();
-    let g_omega = geo.t.cross(&g_t) + Vector3::new(a[(2, 1)] - a[(1, 2)], a[(0, 2)] - a[(2, 0)], a[(1, 0)] - a[(0, 1)]);
-    (out, [g_t.x, g_t.y, g_t.z, g_omega.x, g_omega.y, g_omega.z])
+    (out, vjp.twist.into())
 }

@@ -197,6 +197,72 @@ pub fn project(splats: &[Splat], camera: &PinholeCamera, camera_from_world: &Iso
     splats.iter().map(|s| project_splat(s, camera, camera_from_world)).collect()
 }
 
+/// What the projection's vector-Jacobian product needs of one projected Gaussian, in either
+/// precision (the `f64` reference here, the fast CPU path's `f32`).
+pub struct ProjectionPoint<T: RealField + Copy> {
+    /// Camera-frame centre.
+    pub t: Vector3<T>,
+    /// `camera_from_world` rotation.
+    pub w: Matrix3<T>,
+    /// Projection Jacobian at `t`.
+    pub j: Matrix2x3<T>,
+    /// Conic `Σ₂⁻¹` as a symmetric matrix.
+    pub conic: Matrix2<T>,
+    /// World-frame covariance `Σ₃`.
+    pub sigma3: Matrix3<T>,
+    /// Focal lengths, pixels.
+    pub focal: (T, T),
+}
+
+/// dL/d the projection's inputs, from dL/d its outputs.
+pub struct ProjectionVjp<T: RealField + Copy> {
+    /// dL/d the world-frame mean.
+    pub mean: Vector3<T>,
+    /// dL/d `Σ₃` (for [`WorldCovariance::backward`]).
+    pub sigma3: Matrix3<T>,
+    /// This Gaussian's share of dL/dδ for `camera_from_world ← exp(δ) · camera_from_world`,
+    /// `[ρ; ω]`.
+    pub twist: Vector6<T>,
+}
+
+impl<T: RealField + Copy> ProjectionPoint<T> {
+    /// The chain from dL/d the 2-D mean, the conic `[A, B, C]` and the depth back through
+    /// `Σ₂ = J W Σ₃ Wᵀ Jᵀ`, `J(t)` and `t = W μ + τ`.
+    pub fn vjp(&self, g_mean2d: &Vector2<T>, g_conic: [T; 3], g_depth: T) -> ProjectionVjp<T> {
+        let (two, half): (T, T) = (nalgebra::convert(2.0), nalgebra::convert(0.5));
+        let (fx, fy) = self.focal;
+        let (x, y, z) = (self.t.x, self.t.y, self.t.z);
+        let tm = self.j * self.w;
+        // Conic K = Σ₂⁻¹. B appears twice in the symmetric matrix, so its scalar gradient splits.
+        let g_k = Matrix2::new(g_conic[0], half * g_conic[1], half * g_conic[1], g_conic[2]);
+        let g_sigma2 = -(self.conic * g_k * self.conic);
+        let g_sigma3 = tm.transpose() * g_sigma2 * tm;
+        let g_tm = g_sigma2 * two * tm * self.sigma3;
+        let g_j = g_tm * self.w.transpose();
+        let g_w = self.j.transpose() * g_tm;
+
+        // Camera-frame centre: through the 2D mean, the depth, and the Jacobian's dependence on t.
+        let mut g_t = self.j.transpose() * g_mean2d;
+        let iz2 = T::one() / (z * z);
+        let iz3 = iz2 / z;
+        g_t.x += g_j[(0, 2)] * (-fx * iz2);
+        g_t.y += g_j[(1, 2)] * (-fy * iz2);
+        g_t.z += g_depth
+            + g_j[(0, 0)] * (-fx * iz2)
+            + g_j[(0, 2)] * (two * fx * x * iz3)
+            + g_j[(1, 1)] * (-fy * iz2)
+            + g_j[(1, 2)] * (two * fy * y * iz3);
+        let mean = self.w.transpose() * g_t;
+
+        // Left perturbation: t ← t + ρ + ω × t and R ← (I + [ω]×) R to first order.
+        let a = g_w * self.w.transpose();
+        let g_omega =
+            self.t.cross(&g_t) + Vector3::new(a[(2, 1)] - a[(1, 2)], a[(0, 2)] - a[(2, 0)], a[(1, 0)] - a[(0, 1)]);
+        let twist = Vector6::new(g_t.x, g_t.y, g_t.z, g_omega.x, g_omega.y, g_omega.z);
+        ProjectionVjp { mean, sigma3: g_sigma3, twist }
+    }
+}
+
 /// The vector-Jacobian product of [`project_splat`]: given `grad` (dL/d of the projected values),
 /// returns dL/d the Gaussian's parameters and this splat's contribution to dL/dδ for
 /// `camera_from_world ← exp(δ) · camera_from_world`. Zero for a culled splat.
@@ -209,47 +275,20 @@ pub fn project_splat_backward(
     let Some(g) = geometry(splat, camera, camera_from_world) else {
         return (Splat::default(), Vector6::zeros());
     };
-    let (fx, fy) = (camera.fx, camera.fy);
-    let (x, y, z) = (g.t.x, g.t.y, g.t.z);
-    let tm = g.j * g.w;
-
-    // Conic K = Σ₂⁻¹. B appears twice in the symmetric matrix, so its scalar gradient splits.
-    let g_k = Matrix2::new(grad.conic[0], 0.5 * grad.conic[1], 0.5 * grad.conic[1], grad.conic[2]);
-    let g_sigma2 = -(g.conic * g_k * g.conic);
-    let g_sigma3 = tm.transpose() * g_sigma2 * tm;
-    let g_tm = 2.0 * g_sigma2 * tm * g.cov.sigma3;
-    let g_j = g_tm * g.w.transpose();
-    let g_w = g.j.transpose() * g_tm;
-
-    // Camera-frame centre: through the 2D mean, the depth, and the Jacobian's dependence on t.
-    let mut g_t = g.j.transpose() * grad.mean2d;
-    let iz2 = 1.0 / (z * z);
-    let iz3 = iz2 / z;
-    g_t.x += g_j[(0, 2)] * (-fx * iz2);
-    g_t.y += g_j[(1, 2)] * (-fy * iz2);
-    g_t.z += grad.depth
-        + g_j[(0, 0)] * (-fx * iz2)
-        + g_j[(0, 2)] * (2.0 * fx * x * iz3)
-        + g_j[(1, 1)] * (-fy * iz2)
-        + g_j[(1, 2)] * (2.0 * fy * y * iz3);
-    let g_mean = g.w.transpose() * g_t;
-
+    let point =
+        ProjectionPoint { t: g.t, w: g.w, j: g.j, conic: g.conic, sigma3: g.cov.sigma3, focal: (camera.fx, camera.fy) };
+    let vjp = point.vjp(&grad.mean2d, grad.conic, grad.depth);
     // Σ₃ = M Mᵀ with M = Q diag(s).
-    let (g_log_scale, g_q) = g.cov.backward(&g_sigma3);
-
+    let (g_log_scale, g_q) = g.cov.backward(&vjp.sigma3);
     let o = g.projected.opacity;
     let grads = Splat {
-        mean: g_mean,
+        mean: vjp.mean,
         log_scale: g_log_scale,
         rotation: g_q,
         opacity_logit: grad.opacity * o * (1.0 - o),
         color: grad.color,
     };
-
-    // Left perturbation: t ← t + ρ + ω × t and R ← (I + [ω]×) R to first order.
-    let a = g_w * g.w.transpose();
-    let g_omega = g.t.cross(&g_t) + Vector3::new(a[(2, 1)] - a[(1, 2)], a[(0, 2)] - a[(2, 0)], a[(1, 0)] - a[(0, 1)]);
-    let twist = Vector6::new(g_t.x, g_t.y, g_t.z, g_omega.x, g_omega.y, g_omega.z);
+    let twist = vjp.twist;
     (grads, twist)
 }
 
