@@ -63,6 +63,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rotations import quat_xyzw
+
 try:
     import open3d as o3d
 except ImportError as error:  # pragma: no cover - depends on the machine
@@ -179,23 +181,7 @@ def synthesize(scout: Path, preset: str, frames: int | None, work: Path) -> Path
 
 
 def matrix_to_tum(t: float, m: np.ndarray) -> str:
-    r = m[:3, :3]
-    # rotation matrix -> unit quaternion (x, y, z, w), numerically robust branch choice
-    tr = np.trace(r)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        qw, qx, qy, qz = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-        qw, qx, qy, qz = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
-    elif r[1, 1] > r[2, 2]:
-        s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-        qw, qx, qy, qz = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
-    else:
-        s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-        qw, qx, qy, qz = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
-    q = np.array([qx, qy, qz, qw])
-    q /= np.linalg.norm(q)
+    q = quat_xyzw(m[:3, :3])
     x, y, z = m[:3, 3]
     return f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
 

@@ -64,6 +64,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from rotations import quat_xyzw
+
 DEFAULT_MIRROR = Path("/work/.mirror/andyzeng+tsdf-fusion-python/repo")
 FIRST_ALLOWED_FRAME = 300  # frames 0-299 are reserved for acceptance tests
 LAST_FRAME_END = 1000  # the data holds frame-000000 .. frame-000999
@@ -559,26 +561,6 @@ def calibrate_height(plans, layout, camera, poses, coarse_depths, step, textures
 # Writing
 
 
-def quaternion(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
-    m = rot
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2 * math.sqrt(tr + 1)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2 * math.sqrt(1 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2 * math.sqrt(1 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = 2 * math.sqrt(1 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    q = np.array(q) / np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
 def save_png(path: Path, array: np.ndarray) -> None:
     Image.fromarray(array).save(path, compress_level=1)
 
@@ -608,7 +590,7 @@ def write_lists(out: Path, stamps: list[str], poses: list[np.ndarray], camera: C
     gt = [f"# ground truth trajectory\n# {about}\n# timestamp tx ty tz qx qy qz qw\n"]
     for s, pose in zip(stamps, poses):
         # repr of a Python float: the shortest decimal that reads back to the same double
-        values = [float(v) for v in (*pose[:3, 3], *quaternion(pose[:3, :3]))]
+        values = [float(v) for v in (*pose[:3, 3], *quat_xyzw(pose[:3, :3]))]
         gt.append(f"{s} " + " ".join(repr(v) for v in values) + "\n")
     (out / "rgb.txt").write_text("".join(rgb))
     (out / "depth.txt").write_text("".join(depth))

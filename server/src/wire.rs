@@ -25,56 +25,81 @@ pub const DEFAULT_DEPTH_SCALE: f64 = 5000.0;
 /// A CreateSession request as domain values, every field checked.
 pub fn session_request(request: v1::CreateSessionRequest) -> Result<SessionRequest, ServerError> {
     let camera = camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
-    let input_kind = match v1::InputKind::try_from(request.input_kind) {
-        Ok(v1::InputKind::Rgbd) => InputKind::Rgbd,
-        Ok(v1::InputKind::Rgb) => InputKind::Rgb,
-        _ => return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into())),
+    let Ok(Some(input_kind)) = decode_enum(request.input_kind, "input_kind", INPUT_KINDS) else {
+        return Err(ServerError::InvalidArgument("input_kind must be RGB or RGBD".into()));
     };
     let depth_scale = if request.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { request.depth_scale };
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(ServerError::InvalidArgument(format!("depth_scale must be positive, got {depth_scale}")));
     }
-    let uncertainty_encoding = match v1::MapEncoding::try_from(request.uncertainty_encoding) {
-        Ok(v1::MapEncoding::Unspecified | v1::MapEncoding::Png8) => MapEncoding::Png8,
-        Ok(v1::MapEncoding::F16) => MapEncoding::F16,
-        Err(_) => return Err(ServerError::InvalidArgument("unknown uncertainty_encoding".into())),
-    };
+    let uncertainty_encoding =
+        decode_enum(request.uncertainty_encoding, "uncertainty_encoding", MAP_ENCODINGS)?.unwrap_or(MapEncoding::Png8);
     let options = session_options(&request)?;
     let settings = SessionSettings { name: request.name, camera, input_kind, depth_scale, uncertainty_encoding };
     Ok(SessionRequest { settings, options })
 }
 
-/// A proto enum field whose zero value means "not set": `None` or the domain value that `known`
-/// gives, or INVALID_ARGUMENT naming `field` for a value this build does not know.
-fn optional_enum<P: TryFrom<i32>, D>(
+/// A domain enum beside its proto spelling, one row per value. A proto enum's zero value
+/// (`UNSPECIFIED`) means "not set" and has no row; one table is read both ways
+/// ([`decode_enum`], [`encode_enum`]), so the two directions cannot disagree.
+type EnumTable<D, P> = &'static [(D, P)];
+
+const PROFILES: EnumTable<Profile, v1::PipelineProfile> =
+    &[(Profile::Scout, v1::PipelineProfile::Scout), (Profile::Fast, v1::PipelineProfile::Fast)];
+/// The older spelling of the profile (`TrackerOverrides.kind`), still accepted.
+const TRACKER_KINDS: EnumTable<Profile, v1::TrackerKind> =
+    &[(Profile::Scout, v1::TrackerKind::BundleAdjustment), (Profile::Fast, v1::TrackerKind::Odometry)];
+const CONFIDENCE_RULES: EnumTable<ConfidenceRule, v1::ConfidenceRule> =
+    &[(ConfidenceRule::Code, v1::ConfidenceRule::Code), (ConfidenceRule::Paper, v1::ConfidenceRule::Paper)];
+const MAPPER_PRESETS: EnumTable<MapperPresetChoice, v1::MapperPreset> =
+    &[(MapperPresetChoice::Paper, v1::MapperPreset::Paper), (MapperPresetChoice::Cpu, v1::MapperPreset::Cpu)];
+const INPUT_KINDS: EnumTable<InputKind, v1::InputKind> =
+    &[(InputKind::Rgbd, v1::InputKind::Rgbd), (InputKind::Rgb, v1::InputKind::Rgb)];
+const MAP_ENCODINGS: EnumTable<MapEncoding, v1::MapEncoding> =
+    &[(MapEncoding::Png8, v1::MapEncoding::Png8), (MapEncoding::F16, v1::MapEncoding::F16)];
+const SESSION_STATES: EnumTable<SessionState, v1::SessionState> =
+    &[(SessionState::Active, v1::SessionState::Active), (SessionState::Closed, v1::SessionState::Closed)];
+const TRACKING_STATES: EnumTable<TrackingStatus, v1::TrackingState> = &[
+    (TrackingStatus::Ok, v1::TrackingState::Ok),
+    (TrackingStatus::Lost, v1::TrackingState::Lost),
+    (TrackingStatus::Relocalized, v1::TrackingState::Relocalized),
+];
+
+/// A proto enum field as `None` (its zero value) or the domain value of its row, or
+/// INVALID_ARGUMENT naming `field` for a value this build does not know.
+fn decode_enum<D: Copy, P: Copy + Into<i32>>(
     raw: i32,
     field: &str,
-    known: impl FnOnce(P) -> Option<D>,
+    table: EnumTable<D, P>,
 ) -> Result<Option<D>, ServerError> {
-    P::try_from(raw).map(known).map_err(|_| ServerError::InvalidArgument(format!("unknown {field}")))
+    if raw == 0 {
+        return Ok(None);
+    }
+    match table.iter().find(|(_, proto)| (*proto).into() == raw) {
+        Some((domain, _)) => Ok(Some(*domain)),
+        None => Err(ServerError::InvalidArgument(format!("unknown {field} ({raw})"))),
+    }
+}
+
+/// The proto spelling of `value`; every domain value has a row (tested).
+fn proto_of<D: PartialEq, P: Copy>(value: D, table: EnumTable<D, P>) -> Option<P> {
+    table.iter().find(|(domain, _)| *domain == value).map(|(_, proto)| *proto)
+}
+
+/// The proto value of `value` (`0`, the enum's `UNSPECIFIED`, for `None`).
+fn encode_enum<D: PartialEq, P: Copy + Into<i32>>(value: Option<D>, table: EnumTable<D, P>) -> i32 {
+    value.and_then(|v| proto_of(v, table)).map_or(0, Into::into)
 }
 
 /// The options of a CreateSession request (its `pipeline` and `tracker` fields).
 pub fn session_options(request: &v1::CreateSessionRequest) -> Result<SessionOptions, ServerError> {
     let mut options = SessionOptions::default();
     if let Some(p) = &request.pipeline {
-        options.profile = optional_enum(p.profile, "pipeline.profile", |profile| match profile {
-            v1::PipelineProfile::Unspecified => None,
-            v1::PipelineProfile::Scout => Some(Profile::Scout),
-            v1::PipelineProfile::Fast => Some(Profile::Fast),
-        })?;
+        options.profile = decode_enum(p.profile, "pipeline.profile", PROFILES)?;
         options.uncertainty = p.uncertainty;
-        options.confidence = optional_enum(p.confidence, "pipeline.confidence", |rule| match rule {
-            v1::ConfidenceRule::Unspecified => None,
-            v1::ConfidenceRule::Code => Some(ConfidenceRule::Code),
-            v1::ConfidenceRule::Paper => Some(ConfidenceRule::Paper),
-        })?;
+        options.confidence = decode_enum(p.confidence, "pipeline.confidence", CONFIDENCE_RULES)?;
         options.mapping = p.mapping;
-        options.mapping_preset = optional_enum(p.mapping_preset, "pipeline.mapping_preset", |preset| match preset {
-            v1::MapperPreset::Unspecified => None,
-            v1::MapperPreset::Paper => Some(MapperPresetChoice::Paper),
-            v1::MapperPreset::Cpu => Some(MapperPresetChoice::Cpu),
-        })?;
+        options.mapping_preset = decode_enum(p.mapping_preset, "pipeline.mapping_preset", MAPPER_PRESETS)?;
         if let Some(t) = &p.tracker {
             options.tracker = BundleOverrides {
                 keyframe_flow_px: t.keyframe_flow_px,
@@ -93,11 +118,7 @@ pub fn session_options(request: &v1::CreateSessionRequest) -> Result<SessionOpti
             pyramid_levels: t.pyramid_levels,
             iterations_per_level: t.iterations_per_level,
         };
-        let kind_profile = optional_enum(t.kind, "tracker.kind", |kind| match kind {
-            v1::TrackerKind::Unspecified => None,
-            v1::TrackerKind::Odometry => Some(Profile::Fast),
-            v1::TrackerKind::BundleAdjustment => Some(Profile::Scout),
-        })?;
+        let kind_profile = decode_enum(t.kind, "tracker.kind", TRACKER_KINDS)?;
         match (options.profile, kind_profile) {
             (Some(a), Some(b)) if a != b => {
                 return Err(ServerError::InvalidArgument(format!(
@@ -117,23 +138,11 @@ pub fn session_options(request: &v1::CreateSessionRequest) -> Result<SessionOpti
 pub fn options_to_proto(options: &SessionOptions) -> (Option<v1::PipelineOptions>, Option<v1::TrackerOverrides>) {
     let t = &options.tracker;
     let pipeline = v1::PipelineOptions {
-        profile: match options.profile {
-            None => v1::PipelineProfile::Unspecified,
-            Some(Profile::Scout) => v1::PipelineProfile::Scout,
-            Some(Profile::Fast) => v1::PipelineProfile::Fast,
-        } as i32,
+        profile: encode_enum(options.profile, PROFILES),
         uncertainty: options.uncertainty,
-        confidence: match options.confidence {
-            None => v1::ConfidenceRule::Unspecified,
-            Some(ConfidenceRule::Code) => v1::ConfidenceRule::Code,
-            Some(ConfidenceRule::Paper) => v1::ConfidenceRule::Paper,
-        } as i32,
+        confidence: encode_enum(options.confidence, CONFIDENCE_RULES),
         mapping: options.mapping,
-        mapping_preset: match options.mapping_preset {
-            None => v1::MapperPreset::Unspecified,
-            Some(MapperPresetChoice::Paper) => v1::MapperPreset::Paper,
-            Some(MapperPresetChoice::Cpu) => v1::MapperPreset::Cpu,
-        } as i32,
+        mapping_preset: encode_enum(options.mapping_preset, MAPPER_PRESETS),
         tracker: Some(v1::BundleOverrides {
             keyframe_flow_px: t.keyframe_flow_px,
             max_frames_between_keyframes: t.max_frames_between_keyframes,
@@ -154,13 +163,6 @@ pub fn options_to_proto(options: &SessionOptions) -> (Option<v1::PipelineOptions
     (Some(pipeline), tracker)
 }
 
-fn map_encoding(encoding: MapEncoding) -> v1::MapEncoding {
-    match encoding {
-        MapEncoding::F16 => v1::MapEncoding::F16,
-        MapEncoding::Png8 => v1::MapEncoding::Png8,
-    }
-}
-
 /// The proto description of a session.
 pub fn session(info: &SessionInfo) -> v1::Session {
     let settings = &info.spec.settings;
@@ -170,26 +172,20 @@ pub fn session(info: &SessionInfo) -> v1::Session {
         intrinsics: Some(camera_to_proto(&settings.camera)),
         width: settings.camera.width,
         height: settings.camera.height,
-        input_kind: match settings.input_kind {
-            InputKind::Rgb => v1::InputKind::Rgb,
-            InputKind::Rgbd => v1::InputKind::Rgbd,
-        } as i32,
+        input_kind: encode_enum(Some(settings.input_kind), INPUT_KINDS),
         depth_scale: settings.depth_scale,
-        state: match info.state {
-            SessionState::Active => v1::SessionState::Active,
-            SessionState::Closed => v1::SessionState::Closed,
-        } as i32,
+        state: encode_enum(Some(info.state), SESSION_STATES),
         frames_tracked: info.frames_tracked,
         keyframes: info.keyframes,
         last_durable_sequence: info.last_durable_sequence,
         created_unix_ms: info.created_unix_ms,
         last_activity_unix_ms: info.last_activity_unix_ms,
         streaming: info.streaming,
-        uncertainty_encoding: map_encoding(settings.uncertainty_encoding) as i32,
+        uncertainty_encoding: encode_enum(Some(settings.uncertainty_encoding), MAP_ENCODINGS),
         reserved_memory_bytes: info.spec.memory.total_bytes(),
         pipeline: options_to_proto(&info.spec.resolved.to_options()).0,
         pipeline_description: info.spec.resolved.describe(),
-        tracking: tracking_state(info.tracking) as i32,
+        tracking: tracking_state(info.tracking),
     }
 }
 
@@ -216,19 +212,14 @@ pub fn decode_frame(frame: v1::Frame, settings: &SessionSettings) -> Result<Inpu
 }
 
 /// The proto spelling of a frame's tracking status (`UNSPECIFIED` before the first frame).
-pub fn tracking_state(status: Option<TrackingStatus>) -> v1::TrackingState {
-    match status {
-        None => v1::TrackingState::Unspecified,
-        Some(TrackingStatus::Ok) => v1::TrackingState::Ok,
-        Some(TrackingStatus::Lost) => v1::TrackingState::Lost,
-        Some(TrackingStatus::Relocalized) => v1::TrackingState::Relocalized,
-    }
+pub fn tracking_state(status: Option<TrackingStatus>) -> i32 {
+    encode_enum(status, TRACKING_STATES)
 }
 
 /// The proto update of a tracked frame; a keyframe's `u_track` and `u_map` in `encoding`.
 pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: MapEncoding) -> v1::TrackUpdate {
     let encode = |map: Option<&ImageF32>, name: &str| {
-        map.and_then(|u| match pixel_map(u, map_encoding(encoding)) {
+        map.and_then(|u| match pixel_map(u, proto_of(encoding, MAP_ENCODINGS).unwrap_or(v1::MapEncoding::Png8)) {
             Ok(map) => Some(map),
             Err(error) => {
                 tracing::warn!(%error, map = name, "an uncertainty map could not be encoded; sending the update without it");
@@ -252,7 +243,7 @@ pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: MapEncoding
         }),
         u_track: encode(result.u_track.as_ref(), "u_track"),
         u_map: encode(result.u_map.as_ref(), "u_map"),
-        tracking: tracking_state(Some(result.tracking)) as i32,
+        tracking: tracking_state(Some(result.tracking)),
     }
 }
 
@@ -414,6 +405,37 @@ mod tests {
             assert_eq!(back, explicit);
             assert_eq!(ResolvedPipeline::resolve(&config, &back, false, Device { gpu: true }).unwrap(), resolved);
         }
+    }
+
+    /// Each row round-trips; a table the server decodes covers every non-zero value the proto
+    /// declares (one it only encodes may leave some out: the server never reports CLOSING).
+    fn check_table<D: Copy + PartialEq + std::fmt::Debug, P: Copy + Into<i32> + TryFrom<i32>>(
+        table: EnumTable<D, P>,
+        decoded: bool,
+    ) {
+        for (domain, proto) in table {
+            assert_eq!(decode_enum((*proto).into(), "f", table).unwrap(), Some(*domain));
+            assert_eq!(encode_enum(Some(*domain), table), (*proto).into());
+        }
+        let declared = (1..64).filter(|raw| P::try_from(*raw).is_ok()).count();
+        assert!(declared >= table.len());
+        if decoded {
+            assert_eq!(declared, table.len(), "one row per declared value");
+        }
+        assert_eq!(encode_enum(None::<D>, table), 0);
+        assert!(decode_enum(64, "f", table).is_err());
+    }
+
+    #[test]
+    fn every_enum_table_covers_its_proto() {
+        check_table(PROFILES, true);
+        check_table(TRACKER_KINDS, true);
+        check_table(CONFIDENCE_RULES, true);
+        check_table(MAPPER_PRESETS, true);
+        check_table(INPUT_KINDS, true);
+        check_table(MAP_ENCODINGS, true);
+        check_table(SESSION_STATES, false);
+        check_table(TRACKING_STATES, false);
     }
 
     #[test]

@@ -429,36 +429,15 @@ fn frame_hash(frame: &SynthFrame) -> u64 {
     h
 }
 
-/// The presets that existed before the evaluation variants.
-const ORIGINAL_PRESETS: [&str; 8] = [
-    "static_xyz",
-    "static_halfsphere",
-    "static_rpy",
-    "static_static",
-    "dynamic_walk",
-    "dynamic_crowd",
-    "dynamic_static_cam",
-    "dynamic_rpy",
-];
-
-/// The evaluation variants.
-const VARIANT_PRESETS: [&str; 8] = [
-    "noise_texture_walk",
-    "flat_texture_halfsphere",
-    "big_movers",
-    "halfsphere_fast",
-    "rpy_fast",
-    "exposure_walk",
-    "blur_walk",
-    "depth_holes_walk",
-];
+/// How many of [`PRESETS`], first in the list, existed before the evaluation variants.
+const ORIGINAL_PRESET_COUNT: usize = 8;
 
 #[test]
 fn original_presets_are_byte_identical_to_before_the_variants() {
     // Frames 0, 45 and 150 of every original preset at 64×48, hashed before the variant fields
     // were added (commit 67a488f). Any change to these frames breaks recorded benchmarks. The
     // poses go through the platform's `sin`, so another libm could in principle move a last bit.
-    let expected: [(&str, [u64; 3]); 8] = [
+    let expected: [(&str, [u64; 3]); ORIGINAL_PRESET_COUNT] = [
         ("static_xyz", [0xb60bf1069e8bafd6, 0x2c2fc27579347e33, 0xf9498a680cd36c22]),
         ("static_halfsphere", [0x9265a824eb6848ef, 0x730fbf2708d6f3ab, 0x5953ccbd5316044a]),
         ("static_rpy", [0xc3d9c138cf15ea8b, 0x7b01dd27678993a5, 0x4f51b3e7ac5ed802]),
@@ -475,13 +454,12 @@ fn original_presets_are_byte_identical_to_before_the_variants() {
             assert_eq!(frame_hash(&synth.frame(index)), want, "{name} frame {index} changed");
         }
     }
-    assert_eq!(&PRESETS[..8], &ORIGINAL_PRESETS[..]);
+    assert_eq!(PRESETS[..ORIGINAL_PRESET_COUNT], expected.map(|(name, _)| name));
 }
 
 #[test]
 fn variant_presets_validate_and_render() {
-    for name in VARIANT_PRESETS {
-        assert!(PRESETS.contains(&name), "{name} not listed");
+    for &name in &PRESETS[ORIGINAL_PRESET_COUNT..] {
         let config = SynthConfig { width: 64, height: 48, frames: 3, ..SynthConfig::preset(name).expect("preset") };
         config.validate().expect("valid");
         assert!(config.dynamic, "{name} should have people");

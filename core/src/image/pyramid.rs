@@ -23,9 +23,10 @@ pub const DEPTH_EDGE_RELATIVE: f32 = 0.1;
 /// six degrees of freedom reliably.
 pub const MIN_LEVEL_SIZE: u32 = 8;
 
-/// Downsamples an intensity image by 2 with a 2×2 box filter. An odd last row or column is
-/// averaged with itself (clamped), so the output is `ceil(w/2) × ceil(h/2)`.
-pub fn downsample_gray(image: &ImageF32) -> ImageF32 {
+/// Halves an image: output pixel `(ox, oy)` is `reduce` of the 2×2 block at `(2 ox, 2 oy)`. An
+/// odd last row or column is clamped (paired with itself), so the output is
+/// `ceil(w/2) × ceil(h/2)`.
+fn downsample_2x2(image: &ImageF32, reduce: impl Fn([f32; 4]) -> f32) -> ImageF32 {
     let (w, h) = (image.width as usize, image.height as usize);
     let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
     let mut out = ImageF32::zeros(ow as u32, oh as u32);
@@ -35,38 +36,32 @@ pub fn downsample_gray(image: &ImageF32) -> ImageF32 {
         for ox in 0..ow {
             let x0 = 2 * ox;
             let x1 = (x0 + 1).min(w - 1);
-            let sum = image.at(x0, y0) + image.at(x1, y0) + image.at(x0, y1) + image.at(x1, y1);
-            out.data[oy * ow + ox] = 0.25 * sum;
+            out.data[oy * ow + ox] = reduce([image.at(x0, y0), image.at(x1, y0), image.at(x0, y1), image.at(x1, y1)]);
         }
     }
     out
+}
+
+/// Downsamples an intensity image by 2 with a 2×2 box filter (see [`downsample_2x2`] for the
+/// border).
+pub fn downsample_gray(image: &ImageF32) -> ImageF32 {
+    downsample_2x2(image, |[a, b, c, d]| 0.25 * (a + b + c + d))
 }
 
 /// Downsamples a depth image by 2, ignoring missing (`0`) values: each output pixel is the mean
 /// of the valid values of its 2×2 block that lie within [`DEPTH_MERGE_RELATIVE`] of the block's
 /// nearest depth, or `0` when the block has no valid value.
 pub fn downsample_depth(depth: &DepthImage) -> DepthImage {
-    let (w, h) = (depth.width as usize, depth.height as usize);
-    let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
-    let mut out = ImageF32::zeros(ow as u32, oh as u32);
-    for oy in 0..oh {
-        let y0 = 2 * oy;
-        let y1 = (y0 + 1).min(h - 1);
-        for ox in 0..ow {
-            let x0 = 2 * ox;
-            let x1 = (x0 + 1).min(w - 1);
-            let block = [depth.at(x0, y0), depth.at(x1, y0), depth.at(x0, y1), depth.at(x1, y1)];
-            let nearest = block.iter().copied().filter(|d| *d > 0.0).fold(f32::INFINITY, f32::min);
-            if !nearest.is_finite() {
-                continue;
-            }
-            let limit = nearest * (1.0 + DEPTH_MERGE_RELATIVE);
-            let (sum, count) =
-                block.iter().filter(|d| **d > 0.0 && **d <= limit).fold((0.0f32, 0u32), |(s, c), d| (s + d, c + 1));
-            out.data[oy * ow + ox] = sum / count as f32;
+    downsample_2x2(depth, |block| {
+        let nearest = block.iter().copied().filter(|d| *d > 0.0).fold(f32::INFINITY, f32::min);
+        if !nearest.is_finite() {
+            return 0.0;
         }
-    }
-    out
+        let limit = nearest * (1.0 + DEPTH_MERGE_RELATIVE);
+        let (sum, count) =
+            block.iter().filter(|d| **d > 0.0 && **d <= limit).fold((0.0f32, 0u32), |(s, c), d| (s + d, c + 1));
+        sum / count as f32
+    })
 }
 
 /// Central-difference gradients `(∂I/∂x, ∂I/∂y)` in intensity per pixel; zero on the border,

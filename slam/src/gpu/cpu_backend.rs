@@ -3,6 +3,7 @@
 
 use nalgebra::Isometry3;
 
+use super::backend::{RasterBackend, RasterResult, Viewpoint};
 use super::context::RasterError;
 use super::reference::{self, AdamState, AlphaCutoff, Image64, Projected, Splat, TileBins};
 use super::types::{
@@ -46,15 +47,11 @@ impl CpuRasterizer {
     pub fn with_cutoff(cutoff: AlphaCutoff) -> Self {
         Self { cutoff, ..Self::default() }
     }
+}
 
-    /// See [`super::GpuRasterizer::forward`].
-    pub fn forward(
-        &mut self,
-        gaussians: &[Gaussian],
-        camera: &PinholeCamera,
-        camera_from_world: &Isometry3<f64>,
-    ) -> Result<RenderOutput, RasterError> {
-        camera.validate().map_err(|e| RasterError::InvalidInput(e.to_string()))?;
+impl RasterBackend for CpuRasterizer {
+    fn forward(&mut self, gaussians: &[Gaussian], view: &Viewpoint) -> RasterResult<RenderOutput> {
+        let (camera, camera_from_world) = (view.camera(), view.camera_from_world());
         let splats: Vec<Splat> = gaussians.iter().map(Splat::from_gaussian).collect();
         let projected = reference::project(&splats, camera, camera_from_world);
         let bins = reference::bin_tiles(&projected, camera);
@@ -69,14 +66,10 @@ impl CpuRasterizer {
         })
     }
 
-    /// See [`super::GpuRasterizer::backward`].
-    pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
+    fn backward(&mut self, cotangents: &PixelCotangents) -> RasterResult<Gradients> {
         let frame = self.frame.as_ref().ok_or_else(|| RasterError::InvalidInput("backward before forward".into()))?;
         let (width, height) = (frame.camera.width, frame.camera.height);
-        let n = width as usize * height as usize;
-        if cotangents.rgb.len() != 3 * n || cotangents.depth.len() != n || cotangents.alpha.len() != n {
-            return Err(RasterError::InvalidInput(format!("cotangents do not match the {width}x{height} render")));
-        }
+        cotangents.check_size(width, height)?;
         let cot = Image64 {
             width,
             height,
@@ -94,13 +87,7 @@ impl CpuRasterizer {
         })
     }
 
-    /// See [`super::GpuRasterizer::adam_step`].
-    pub fn adam_step(
-        &mut self,
-        gaussians: &mut [Gaussian],
-        grads: &[Gaussian],
-        config: &AdamConfig,
-    ) -> Result<(), RasterError> {
+    fn adam_step(&mut self, gaussians: &mut [Gaussian], grads: &[Gaussian], config: &AdamConfig) -> RasterResult<()> {
         adam_step_gaussians(&mut self.adam, gaussians, grads, config)
     }
 }

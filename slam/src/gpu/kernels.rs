@@ -33,6 +33,8 @@ const MAX_GROUPS_PER_DIM: u32 = 65_535;
 
 const COMMON: &str = include_str!("shaders/common.wgsl");
 const SPLAT_GEOMETRY: &str = include_str!("shaders/splat_geometry.wgsl");
+const PER_ELEMENT: &str = include_str!("shaders/per_element.wgsl");
+const TILE_SPLATS: &str = include_str!("shaders/tile_splats.wgsl");
 
 /// The `const` block every kernel starts with.
 fn constants() -> String {
@@ -84,20 +86,20 @@ impl KernelName {
             Self::PrefixSumAdd => (&[], include_str!("shaders/prefix_sum_add.wgsl").into()),
             Self::RadixCount => (&[], include_str!("shaders/radix_count.wgsl").into()),
             Self::RadixScatter => (&[], include_str!("shaders/radix_scatter.wgsl").into()),
-            Self::Gather => (&[], include_str!("shaders/gather.wgsl").into()),
-            Self::MapIntersections => (&[], include_str!("shaders/map_intersections.wgsl").into()),
-            Self::TileRanges => (&[], include_str!("shaders/tile_ranges.wgsl").into()),
-            Self::RasterizeForward => (&[], include_str!("shaders/rasterize_forward.wgsl").into()),
+            Self::Gather => (&[PER_ELEMENT], include_str!("shaders/gather.wgsl").into()),
+            Self::MapIntersections => (&[PER_ELEMENT], include_str!("shaders/map_intersections.wgsl").into()),
+            Self::TileRanges => (&[PER_ELEMENT], include_str!("shaders/tile_ranges.wgsl").into()),
+            Self::RasterizeForward => (&[TILE_SPLATS], include_str!("shaders/rasterize_forward.wgsl").into()),
             Self::RasterizeBackward { native_atomics } => {
                 let accumulate = if native_atomics {
                     include_str!("shaders/atomic_native.wgsl")
                 } else {
                     include_str!("shaders/atomic_cas.wgsl")
                 };
-                (&[], include_str!("shaders/rasterize_backward.wgsl").replace("//ACCUMULATE", accumulate))
+                (&[TILE_SPLATS], include_str!("shaders/rasterize_backward.wgsl").replace("//ACCUMULATE", accumulate))
             }
             Self::ProjectBackward => (&[SPLAT_GEOMETRY], include_str!("shaders/project_backward.wgsl").into()),
-            Self::Adam => (&[], include_str!("shaders/adam.wgsl").into()),
+            Self::Adam => (&[PER_ELEMENT], include_str!("shaders/adam.wgsl").into()),
         };
         let mut source = constants();
         source.push_str(COMMON);

@@ -19,6 +19,7 @@
 //! backward rasterise (float atomics: native `atomic<f32>` or a compare-exchange loop), project
 //! backward with the pose gradient, Adam.
 
+mod backend;
 mod context;
 mod cpu_backend;
 mod fast;
@@ -31,6 +32,7 @@ mod wgpu_backend;
 #[cfg(test)]
 mod tests;
 
+pub use backend::{RasterBackend, RasterResult, Viewpoint};
 pub use context::{AdapterSummary, GpuContext, GpuOptions, RasterError};
 pub use cpu_backend::CpuRasterizer;
 pub use fast::FastCpuRasterizer;
@@ -140,27 +142,28 @@ impl Rasterizer {
         }
     }
 
+    fn backend(&mut self) -> &mut dyn RasterBackend {
+        match self {
+            Self::Cpu(r) => r.as_mut(),
+            Self::FastCpu(r) => r.as_mut(),
+            Self::Gpu(r) => r.as_mut(),
+        }
+    }
+
     /// Renders `gaussians` seen by `camera` at `camera_from_world`.
     pub fn forward(
         &mut self,
         gaussians: &[Gaussian],
         camera: &PinholeCamera,
         camera_from_world: &Isometry3<f64>,
-    ) -> Result<RenderOutput, RasterError> {
-        match self {
-            Self::Cpu(r) => r.forward(gaussians, camera, camera_from_world),
-            Self::FastCpu(r) => r.forward(gaussians, camera, camera_from_world),
-            Self::Gpu(r) => r.forward(gaussians, camera, camera_from_world),
-        }
+    ) -> RasterResult<RenderOutput> {
+        let view = Viewpoint::new(camera, camera_from_world)?;
+        self.backend().forward(gaussians, &view)
     }
 
     /// Gradients at the last [`Self::forward`] of the loss whose per-pixel cotangents are given.
-    pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
-        match self {
-            Self::Cpu(r) => r.backward(cotangents),
-            Self::FastCpu(r) => r.backward(cotangents),
-            Self::Gpu(r) => r.backward(cotangents),
-        }
+    pub fn backward(&mut self, cotangents: &PixelCotangents) -> RasterResult<Gradients> {
+        self.backend().backward(cotangents)
     }
 
     /// One Adam step on `gaussians`; the moments live in the rasteriser and restart from zero
@@ -170,11 +173,7 @@ impl Rasterizer {
         gaussians: &mut [Gaussian],
         grads: &[Gaussian],
         config: &AdamConfig,
-    ) -> Result<(), RasterError> {
-        match self {
-            Self::Cpu(r) => r.adam_step(gaussians, grads, config),
-            Self::FastCpu(r) => r.adam_step(gaussians, grads, config),
-            Self::Gpu(r) => r.adam_step(gaussians, grads, config),
-        }
+    ) -> RasterResult<()> {
+        self.backend().adam_step(gaussians, grads, config)
     }
 }

@@ -91,7 +91,7 @@ fn gpu_projection_and_bins_match_the_reference() {
     gaussians[6].rotation = [0.0; 4];
     gaussians[7].mean = [1e4, 0.0, 1.0];
     let mut gpu = GpuRasterizer::new(ctx).unwrap();
-    gpu.forward(&gaussians, &camera, &pose).unwrap();
+    gpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
     let got = gpu.intermediates().unwrap();
     let splats: Vec<Splat> = gaussians.iter().map(Splat::from_gaussian).collect();
     let expected = reference::project(&splats, &camera, &pose);
@@ -134,8 +134,8 @@ fn gpu_forward_matches_the_reference() {
     let mut cpu = CpuRasterizer::new();
     for (seed, n) in [(1u64, 1usize), (2, 12), (3, 60)] {
         let (gaussians, pose) = scene(seed, n, &camera);
-        let g = gpu.forward(&gaussians, &camera, &pose).unwrap();
-        let c = cpu.forward(&gaussians, &camera, &pose).unwrap();
+        let g = gpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+        let c = cpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         assert!(max_abs(&c.alpha) > 0.3, "seed {seed}: the scene should be visible");
         assert!(max_abs_diff(&g.rgb, &c.rgb) < 2e-5, "rgb seed {seed}: {}", max_abs_diff(&g.rgb, &c.rgb));
         assert!(max_abs_diff(&g.depth, &c.depth) < 1e-4, "depth seed {seed}: {}", max_abs_diff(&g.depth, &c.depth));
@@ -148,7 +148,7 @@ fn gpu_empty_scene_renders_transparent_black() {
     let Some(ctx) = test_context() else { return };
     let camera = camera();
     let mut gpu = GpuRasterizer::new(ctx).unwrap();
-    let out = gpu.forward(&[], &camera, &Isometry3::identity()).unwrap();
+    let out = gpu.forward(&[], &Viewpoint::new(&camera, &Isometry3::identity()).unwrap()).unwrap();
     assert!(out.rgb.iter().chain(&out.depth).chain(&out.alpha).all(|v| *v == 0.0));
     let grads = gpu.backward(&random_cotangents(1, &camera)).unwrap();
     assert!(grads.gaussians.is_empty());
@@ -171,8 +171,8 @@ fn gpu_backward_matches_the_reference() {
     for (seed, n) in [(4u64, 3usize), (5, 40)] {
         let (gaussians, pose) = scene(seed, n, &camera);
         let cot = random_cotangents(seed + 100, &camera);
-        gpu.forward(&gaussians, &camera, &pose).unwrap();
-        cpu.forward(&gaussians, &camera, &pose).unwrap();
+        gpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+        cpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         let g = gpu.backward(&cot).unwrap();
         let c = cpu.backward(&cot).unwrap();
         assert_grads_close(&format!("params seed {seed}"), &gradient_vectors(&g), &gradient_vectors(&c), 5e-5);
@@ -196,7 +196,7 @@ fn gpu_cas_atomics_match_native_atomics() {
     let mut results = Vec::new();
     for ctx in [native, cas] {
         let mut gpu = GpuRasterizer::new(ctx).unwrap();
-        gpu.forward(&gaussians, &camera, &pose).unwrap();
+        gpu.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         results.push(gpu.backward(&cot).unwrap());
     }
     // Same terms, summed in a different order: agreement to f32 rounding of the sums.
@@ -225,8 +225,8 @@ fn gpu_non_finite_parameters_are_culled_without_poisoning_the_image() {
     bad.log_scale = [200.0; 3];
     dirty.push(bad);
     let mut gpu = GpuRasterizer::new(ctx).unwrap();
-    let expected = gpu.forward(&clean, &camera, &pose).unwrap();
-    let got = gpu.forward(&dirty, &camera, &pose).unwrap();
+    let expected = gpu.forward(&clean, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+    let got = gpu.forward(&dirty, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
     assert!(got.rgb.iter().chain(&got.depth).chain(&got.alpha).all(|v| v.is_finite()));
     assert!(max_abs_diff(&got.rgb, &expected.rgb) < 1e-6);
     assert!(max_abs_diff(&got.alpha, &expected.alpha) < 1e-6);
@@ -351,14 +351,14 @@ fn gpu_timing_report() {
             start.elapsed().as_secs_f64() * 1e3 / 3.0
         };
         let fwd = time(&mut || {
-            gpu.forward(&splats, &camera, &pose).unwrap();
+            gpu.forward(&splats, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         });
         let bwd = time(&mut || {
             gpu.backward(&cot).unwrap();
         });
         let m = gpu.last_intersection_count().unwrap_or(0);
         let start = Instant::now();
-        cpu.forward(&splats, &camera, &pose).unwrap();
+        cpu.forward(&splats, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         let cpu_fwd = start.elapsed().as_secs_f64() * 1e3;
         let start = Instant::now();
         cpu.backward(&cot).unwrap();

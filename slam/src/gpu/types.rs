@@ -119,6 +119,17 @@ pub struct PixelCotangents {
 }
 
 impl PixelCotangents {
+    /// INVALID_INPUT unless there is one cotangent per value of a `width × height` render.
+    pub fn check_size(&self, width: u32, height: u32) -> Result<(), super::context::RasterError> {
+        let n = width as usize * height as usize;
+        if self.rgb.len() != 3 * n || self.depth.len() != n || self.alpha.len() != n {
+            return Err(super::context::RasterError::InvalidInput(format!(
+                "cotangents do not match the {width}x{height} render"
+            )));
+        }
+        Ok(())
+    }
+
     /// All-zero cotangents for a `width × height` image.
     pub fn zeros(width: u32, height: u32) -> Self {
         let n = width as usize * height as usize;

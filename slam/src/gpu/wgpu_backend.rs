@@ -12,6 +12,7 @@
 
 use nalgebra::{Isometry3, Vector6};
 
+use super::backend::{RasterBackend, RasterResult, Viewpoint};
 use super::context::{GpuContext, RasterError};
 use super::kernels::{COTANGENT_STRIDE, PIXEL_STRIDE, PROJ_STRIDE, RASTER_GRAD_STRIDE, WORKGROUP_SIZE};
 use super::kernels::{GrowBuffer, Kernel, KernelName, Readback, Recorder, as_f32};
@@ -190,16 +191,11 @@ impl GpuRasterizer {
     pub fn last_intersection_count(&self) -> Option<u32> {
         self.frame.as_ref().map(|f| f.intersections)
     }
+}
 
-    /// Renders `gaussians` seen by `camera` at `camera_from_world`, and keeps what
-    /// [`Self::backward`] needs.
-    pub fn forward(
-        &mut self,
-        gaussians: &[Gaussian],
-        camera: &PinholeCamera,
-        camera_from_world: &Isometry3<f64>,
-    ) -> Result<RenderOutput, RasterError> {
-        camera.validate().map_err(|e| RasterError::InvalidInput(e.to_string()))?;
+impl RasterBackend for GpuRasterizer {
+    fn forward(&mut self, gaussians: &[Gaussian], view: &Viewpoint) -> RasterResult<RenderOutput> {
+        let (camera, camera_from_world) = (view.camera(), view.camera_from_world());
         let ctx = self.ctx.clone();
         let n = count_u32(gaussians.len(), "Gaussians")?;
         let nu = gaussians.len();
@@ -299,18 +295,11 @@ impl GpuRasterizer {
         Ok(render)
     }
 
-    /// Gradients of the loss whose per-pixel cotangents are `cotangents`, at the last
-    /// [`Self::forward`].
-    pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
+    fn backward(&mut self, cotangents: &PixelCotangents) -> RasterResult<Gradients> {
         let frame = self.frame.clone().ok_or_else(|| RasterError::InvalidInput("backward before forward".into()))?;
         let [width, height, ..] = frame.raster_words;
+        cotangents.check_size(width, height)?;
         let num_pixels = width as usize * height as usize;
-        if cotangents.rgb.len() != 3 * num_pixels
-            || cotangents.depth.len() != num_pixels
-            || cotangents.alpha.len() != num_pixels
-        {
-            return Err(RasterError::InvalidInput(format!("cotangents do not match the {width}x{height} render")));
-        }
         let ctx = self.ctx.clone();
         let b = &mut self.buffers;
         let n = frame.num_splats as usize;
@@ -369,14 +358,8 @@ impl GpuRasterizer {
         Ok(Gradients { gaussians: unflatten(&as_f32(&param_words)), mean2d, camera_twist })
     }
 
-    /// One Adam step on `gaussians` with `grads`. The moments stay on the device and restart
-    /// from zero whenever the number of Gaussians changes.
-    pub fn adam_step(
-        &mut self,
-        gaussians: &mut [Gaussian],
-        grads: &[Gaussian],
-        config: &AdamConfig,
-    ) -> Result<(), RasterError> {
+    /// The moments stay on the device.
+    fn adam_step(&mut self, gaussians: &mut [Gaussian], grads: &[Gaussian], config: &AdamConfig) -> RasterResult<()> {
         check_gradients(gaussians, grads)?;
         let ctx = self.ctx.clone();
         let len = gaussians.len() * GAUSSIAN_PARAMS;

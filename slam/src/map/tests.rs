@@ -15,7 +15,7 @@ use super::*;
 use crate::eval::render_quality::psnr;
 use crate::features::FeatureExtractor;
 use crate::geom::PinholeCamera;
-use crate::gpu::{CpuRasterizer, Gaussian, GpuContext, GpuRasterizer, Rasterizer};
+use crate::gpu::{CpuRasterizer, Gaussian, GpuContext, GpuRasterizer, RasterBackend, Rasterizer, Viewpoint};
 use crate::image::RgbImage;
 use crate::synth::{SynthConfig, SynthFrame, Synthesizer};
 
@@ -196,8 +196,8 @@ fn update_poses_moves_the_keyframe_gaussians_rigidly() {
     // The moved Gaussians seen from the new pose look exactly as before from the old pose.
     let pick = |gs: &[Gaussian]| gs.iter().zip(&anchored).filter(|(_, a)| **a).map(|(g, _)| *g).collect::<Vec<_>>();
     let mut raster = CpuRasterizer::new();
-    let before = raster.forward(&pick(&before_all), &camera, &old).unwrap();
-    let after = raster.forward(&pick(mapper.gaussians()), &camera, &new).unwrap();
+    let before = raster.forward(&pick(&before_all), &Viewpoint::new(&camera, &old).unwrap()).unwrap();
+    let after = raster.forward(&pick(mapper.gaussians()), &Viewpoint::new(&camera, &new).unwrap()).unwrap();
     let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
     assert!(max_diff(&before.rgb, &after.rgb) < 2e-3, "rgb {}", max_diff(&before.rgb, &after.rgb));
     assert!(max_diff(&before.alpha, &after.alpha) < 2e-3);
@@ -226,7 +226,7 @@ fn high_uncertainty_pixels_pull_less_on_the_gaussians() {
         }
     }
     let mut raster = CpuRasterizer::new();
-    let render = raster.forward(&gaussians, &camera, &pose).unwrap();
+    let render = raster.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
     let n = 40 * 30;
     let observed: Vec<f32> = (0..3 * n).map(|k| ((k * 7) % 11) as f32 / 11.0).collect();
     let depth = vec![2.2f32; n];
@@ -240,7 +240,7 @@ fn high_uncertainty_pixels_pull_less_on_the_gaussians() {
             exposure: Exposure::default(),
         };
         let loss = render_loss(&inputs, LossWeights { rgb: 0.8, dssim: 0.2 });
-        raster.forward(&gaussians, &camera, &pose).unwrap();
+        raster.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         let grads = raster.backward(&loss.cotangents).unwrap();
         grads.gaussians.iter().map(|g| g.to_array().iter().map(|v| v * v).sum::<f32>().sqrt()).collect::<Vec<f32>>()
     };

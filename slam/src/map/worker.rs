@@ -416,7 +416,7 @@ mod tests {
     use super::*;
     use crate::gpu::{CpuRasterizer, Rasterizer};
     use crate::map::MapperConfig;
-    use crate::synth::{SynthConfig, Synthesizer};
+    use crate::synth::{SynthConfig, SynthFrame, Synthesizer};
 
     fn static_scene(width: u32, height: u32) -> Synthesizer {
         let mut synth_config = SynthConfig::preset("static_xyz").unwrap();
@@ -433,6 +433,19 @@ mod tests {
         Rasterizer::Cpu(Box::new(CpuRasterizer::new()))
     }
 
+    /// A generated frame as keyframe `index`, RGB-D, without features.
+    fn keyframe(index: u32, frame: &SynthFrame) -> KeyframeData {
+        KeyframeData {
+            index,
+            timestamp_s: frame.timestamp_s,
+            camera_from_world: frame.world_from_camera.inverse(),
+            color: frame.color.clone(),
+            depth_m: Some(frame.depth.clone()),
+            patch_features: None,
+            tua_confidence: None,
+        }
+    }
+
     #[test]
     fn keyframes_poses_renders_and_exports_go_through_the_thread() {
         let synth = static_scene(64, 48);
@@ -441,16 +454,7 @@ mod tests {
         let worker = MapWorker::spawn(mapper, 4).unwrap();
         let handle = worker.handle().unwrap();
         for (index, frame) in [0usize, 6].iter().map(|&i| synth.frame(i)).enumerate() {
-            let data = KeyframeData {
-                index: index as u32,
-                timestamp_s: frame.timestamp_s,
-                camera_from_world: frame.world_from_camera.inverse(),
-                color: frame.color.clone(),
-                depth_m: Some(frame.depth.clone()),
-                patch_features: None,
-                tua_confidence: None,
-            };
-            assert!(handle.submit_keyframe(data, true).unwrap());
+            assert!(handle.submit_keyframe(keyframe(index as u32, &frame), true).unwrap());
         }
         handle.update_poses(vec![(0, synth.frame(0).world_from_camera.inverse())]);
         // A render overtakes queued keyframes (it is answered between units of work); an
@@ -489,15 +493,7 @@ mod tests {
             let worker = MapWorker::spawn_gated(mapper, 4, inline_gate(), unit).unwrap();
             let handle = worker.handle().unwrap();
             let frame = synth.frame(0);
-            let data = KeyframeData {
-                index: 0,
-                timestamp_s: frame.timestamp_s,
-                camera_from_world: frame.world_from_camera.inverse(),
-                color: frame.color.clone(),
-                depth_m: Some(frame.depth.clone()),
-                patch_features: None,
-                tua_confidence: None,
-            };
+            let data = keyframe(0, &frame);
             handle.submit_keyframe(data, true).unwrap();
             // Let the keyframe get into its iterations (a measurement: timing is the point).
             std::thread::sleep(std::time::Duration::from_millis(100));

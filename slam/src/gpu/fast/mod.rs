@@ -26,6 +26,7 @@ use nalgebra::{Isometry3, Matrix3, Vector3, Vector6};
 use self::bins::Bins;
 use self::project::{Splat2d, View};
 use self::raster::{Cotangents, PixelState, SplatGrad, TILE_PIXELS, TileRect};
+use super::backend::{RasterBackend, RasterResult, Viewpoint};
 use super::context::RasterError;
 use super::cpu_backend::adam_step_gaussians;
 use super::reference::AdamState;
@@ -113,15 +114,11 @@ impl FastCpuRasterizer {
     pub fn threads(&self) -> usize {
         self.threads
     }
+}
 
-    /// See [`super::GpuRasterizer::forward`].
-    pub fn forward(
-        &mut self,
-        gaussians: &[Gaussian],
-        camera: &PinholeCamera,
-        camera_from_world: &Isometry3<f64>,
-    ) -> Result<RenderOutput, RasterError> {
-        camera.validate().map_err(|e| RasterError::InvalidInput(e.to_string()))?;
+impl RasterBackend for FastCpuRasterizer {
+    fn forward(&mut self, gaussians: &[Gaussian], viewpoint: &Viewpoint) -> RasterResult<RenderOutput> {
+        let (camera, camera_from_world) = (viewpoint.camera(), viewpoint.camera_from_world());
         let view = view_of(camera, camera_from_world);
         self.gaussians.clear();
         self.gaussians.extend_from_slice(gaussians);
@@ -171,14 +168,10 @@ impl FastCpuRasterizer {
         Ok(out)
     }
 
-    /// See [`super::GpuRasterizer::backward`].
-    pub fn backward(&mut self, cotangents: &PixelCotangents) -> Result<Gradients, RasterError> {
+    fn backward(&mut self, cotangents: &PixelCotangents) -> RasterResult<Gradients> {
         let view = self.view.ok_or_else(|| RasterError::InvalidInput("backward before forward".into()))?;
         let (width, height) = (view.width, view.height);
-        let n = width as usize * height as usize;
-        if cotangents.rgb.len() != 3 * n || cotangents.depth.len() != n || cotangents.alpha.len() != n {
-            return Err(RasterError::InvalidInput(format!("cotangents do not match the {width}x{height} render")));
-        }
+        cotangents.check_size(width, height)?;
         let cot = Cotangents { width, rgb: &cotangents.rgb, depth: &cotangents.depth, alpha: &cotangents.alpha };
 
         self.intersection_grads.clear();
@@ -224,14 +217,8 @@ impl FastCpuRasterizer {
         Ok(Gradients { gaussians, mean2d: self.splat_grads.iter().map(|g| g.mean).collect(), camera_twist })
     }
 
-    /// See [`super::GpuRasterizer::adam_step`] (the reference's update, which is already `f32`
-    /// in its state and cheap next to a render).
-    pub fn adam_step(
-        &mut self,
-        gaussians: &mut [Gaussian],
-        grads: &[Gaussian],
-        config: &AdamConfig,
-    ) -> Result<(), RasterError> {
+    /// The reference's update, which is already `f32` in its state and cheap next to a render.
+    fn adam_step(&mut self, gaussians: &mut [Gaussian], grads: &[Gaussian], config: &AdamConfig) -> RasterResult<()> {
         adam_step_gaussians(&mut self.adam, gaussians, grads, config)
     }
 }

@@ -6,8 +6,8 @@
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::raster::{SplatGrad, TileSplat};
-use crate::gpu::reference::{ProjectionPoint, WorldCovariance};
-use crate::gpu::types::{ALPHA_MIN, COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
+use crate::gpu::reference::{ProjectionPoint, WorldCovariance, footprint};
+use crate::gpu::types::{COV_DILATION_PX2, GUARD_BAND, Gaussian, NEAR_PLANE_M, TILE_SIZE};
 
 /// The camera of one render in `f32`: intrinsics, image size in tiles, and `camera_from_world`.
 #[derive(Debug, Clone, Copy)]
@@ -72,23 +72,8 @@ fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
     let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
     let tm = j * view.rotation;
     let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2 as f32;
-    let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
-    let det = a * c - b * b;
-    if !det.is_finite() || det <= 0.0 {
-        return None;
-    }
-    let conic = [c / det, -b / det, a / det];
     let opacity = g.opacity();
-    let extent = 2.0 * (opacity / ALPHA_MIN as f32).ln();
-    if extent.is_nan() || extent <= 0.0 {
-        return None;
-    }
-    let mid = 0.5 * (a + c);
-    let lambda_max = mid + (0.25 * (a - c) * (a - c) + b * b).sqrt();
-    let radius = (extent * lambda_max).sqrt();
-    if !radius.is_finite() {
-        return None;
-    }
+    let (conic, radius) = footprint(&sigma2, opacity)?;
     let (x0, x1) = tile_span(mean[0], radius, view.tiles_x);
     let (y0, y1) = tile_span(mean[1], radius, view.tiles_y);
     if x0 >= x1 || y0 >= y1 {

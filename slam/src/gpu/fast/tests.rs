@@ -7,7 +7,7 @@ use super::FastCpuRasterizer;
 use crate::geom::PinholeCamera;
 use crate::geom::test_rng::SplitMix64;
 use crate::gpu::tests::{assert_grads_close, camera, gradient_vectors, max_abs_diff, random_cotangents, scene};
-use crate::gpu::{CpuRasterizer, Gaussian, Gradients, PixelCotangents, RenderOutput};
+use crate::gpu::{CpuRasterizer, Gaussian, Gradients, PixelCotangents, RasterBackend, RenderOutput, Viewpoint};
 
 /// A crowded scene: `n` larger, more opaque Gaussians, so pixels reach the 0.99 alpha clamp and
 /// the transmittance stop.
@@ -50,8 +50,8 @@ fn forward_matches_the_reference() {
     let mut reference = CpuRasterizer::new();
     for (seed, n, dense) in [(1u64, 3usize, false), (2, 60, false), (3, 120, true)] {
         let (gaussians, pose) = if dense { dense_scene(seed, n, &camera) } else { scene(seed, n, &camera) };
-        let f = fast.forward(&gaussians, &camera, &pose).unwrap();
-        let r = reference.forward(&gaussians, &camera, &pose).unwrap();
+        let f = fast.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+        let r = reference.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         assert!(r.alpha.iter().any(|a| *a > 0.0));
         if dense {
             assert!(r.alpha.iter().filter(|a| **a > 0.99).count() > 100, "the crowded scene must saturate pixels");
@@ -71,8 +71,8 @@ fn backward_matches_the_reference() {
     for (seed, n, dense) in [(4u64, 3usize, false), (5, 40, false), (6, 120, true)] {
         let (gaussians, pose) = if dense { dense_scene(seed, n, &camera) } else { scene(seed, n, &camera) };
         let cot = random_cotangents(seed + 100, &camera);
-        fast.forward(&gaussians, &camera, &pose).unwrap();
-        reference.forward(&gaussians, &camera, &pose).unwrap();
+        fast.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+        reference.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         let f = fast.backward(&cot).unwrap();
         let r = reference.backward(&cot).unwrap();
         assert_grads_close(&format!("params seed {seed}"), &gradient_vectors(&f), &gradient_vectors(&r), 1e-4);
@@ -88,7 +88,7 @@ fn results_do_not_depend_on_the_thread_count() {
     let cot = random_cotangents(70, &camera);
     let run = |threads: usize| {
         let mut fast = FastCpuRasterizer::with_threads(threads);
-        let image = fast.forward(&gaussians, &camera, &pose).unwrap();
+        let image = fast.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
         (image, fast.backward(&cot).unwrap())
     };
     let (image_1, grads_1) = run(1);
@@ -106,12 +106,12 @@ fn reused_buffers_give_the_results_of_a_fresh_rasteriser() {
     let (g_small, p_small) = scene(8, 10, &small);
     let (g_large, p_large) = dense_scene(9, 80, &large);
     let mut reused = FastCpuRasterizer::new();
-    reused.forward(&g_large, &large, &p_large).unwrap();
+    reused.forward(&g_large, &Viewpoint::new(&large, &p_large).unwrap()).unwrap();
     reused.backward(&random_cotangents(1, &large)).unwrap();
-    let image = reused.forward(&g_small, &small, &p_small).unwrap();
+    let image = reused.forward(&g_small, &Viewpoint::new(&small, &p_small).unwrap()).unwrap();
     let grads = reused.backward(&random_cotangents(2, &small)).unwrap();
     let mut fresh = FastCpuRasterizer::new();
-    assert_eq!(image, fresh.forward(&g_small, &small, &p_small).unwrap());
+    assert_eq!(image, fresh.forward(&g_small, &Viewpoint::new(&small, &p_small).unwrap()).unwrap());
     assert_eq!(grads, fresh.backward(&random_cotangents(2, &small)).unwrap());
 }
 
@@ -119,7 +119,7 @@ fn reused_buffers_give_the_results_of_a_fresh_rasteriser() {
 fn an_empty_scene_renders_transparent_black_with_zero_gradients() {
     let camera = camera();
     let mut fast = FastCpuRasterizer::new();
-    let image = fast.forward(&[], &camera, &Isometry3::identity()).unwrap();
+    let image = fast.forward(&[], &Viewpoint::new(&camera, &Isometry3::identity()).unwrap()).unwrap();
     assert!(image.rgb.iter().chain(&image.depth).chain(&image.alpha).all(|v| *v == 0.0));
     let grads = fast.backward(&random_cotangents(3, &camera)).unwrap();
     assert!(grads.gaussians.is_empty() && grads.camera_twist.iter().all(|v| *v == 0.0));
@@ -142,8 +142,8 @@ fn non_finite_parameters_are_culled_without_poisoning_the_image() {
     poison(|g| g.log_scale = [200.0; 3], 4);
     poison(|g| g.rotation = [0.0; 4], 5);
     let mut fast = FastCpuRasterizer::new();
-    let expected = fast.forward(&clean, &camera, &pose).unwrap();
-    let got = fast.forward(&dirty, &camera, &pose).unwrap();
+    let expected = fast.forward(&clean, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
+    let got = fast.forward(&dirty, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
     assert!(got.rgb.iter().chain(&got.depth).chain(&got.alpha).all(|v| v.is_finite()));
     assert_eq!(got, expected);
     let grads = fast.backward(&random_cotangents(80, &camera)).unwrap();
@@ -158,6 +158,6 @@ fn mismatched_cotangents_and_backward_before_forward_are_refused() {
     let mut fast = FastCpuRasterizer::new();
     assert!(fast.backward(&PixelCotangents::zeros(camera.width, camera.height)).is_err());
     let (gaussians, pose) = scene(11, 5, &camera);
-    fast.forward(&gaussians, &camera, &pose).unwrap();
+    fast.forward(&gaussians, &Viewpoint::new(&camera, &pose).unwrap()).unwrap();
     assert!(fast.backward(&PixelCotangents::zeros(camera.width + 1, camera.height)).is_err());
 }

@@ -26,8 +26,8 @@ pub(crate) mod tests;
 
 pub use adam::{AdamState, adam_step};
 pub use project::{
-    ProjectionPoint, ProjectionVjp, WorldCovariance, project, project_backward, project_splat, project_splat_backward,
-    quat_to_matrix, quat_to_matrix_vjp,
+    ProjectionPoint, ProjectionVjp, WorldCovariance, footprint, project, project_backward, project_splat,
+    project_splat_backward, quat_to_matrix, quat_to_matrix_vjp,
 };
 pub use raster::{rasterize_backward, rasterize_forward};
 pub use tiles::{TileBins, bin_tiles};

@@ -125,6 +125,29 @@ fn tile_span(centre: f64, radius: f64, tiles: u32) -> (u32, u32) {
     (clamp(((centre - radius) / size).floor()), clamp(((centre + radius) / size).floor() + 1.0))
 }
 
+/// A splat's footprint on the image from its 2-D covariance (dilation included) and opacity: the
+/// conic `[A, B, C]` (the inverse covariance) and the opacity-aware radius
+/// `√(2 ln(opacity / ALPHA_MIN) λ_max)`. `None` for a covariance that is not positive definite,
+/// or where even the centre is below the alpha threshold (the splat is invisible everywhere).
+/// Shared by the reference (`f64`) and the fast path (`f32`).
+pub fn footprint<T: RealField + Copy>(sigma2: &Matrix2<T>, opacity: T) -> Option<([T; 3], T)> {
+    let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
+    let det = a * c - b * b;
+    if !det.is_finite() || det <= T::zero() {
+        return None;
+    }
+    let conic = [c / det, -b / det, a / det];
+    let two = T::one() + T::one();
+    let extent = two * (opacity / T::from_subset(&ALPHA_MIN)).ln();
+    if !extent.is_finite() || extent <= T::zero() {
+        return None;
+    }
+    let mid = T::from_subset(&0.5) * (a + c);
+    let lambda_max = mid + (T::from_subset(&0.25) * (a - c) * (a - c) + b * b).sqrt();
+    let radius = (extent * lambda_max).sqrt();
+    radius.is_finite().then_some((conic, radius))
+}
+
 fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3<f64>) -> Option<Geometry> {
     if !splat.to_array().iter().all(|v| v.is_finite()) {
         return None;
@@ -146,24 +169,8 @@ fn geometry(splat: &Splat, camera: &PinholeCamera, camera_from_world: &Isometry3
     let j = Matrix2x3::new(fx / t.z, 0.0, -fx * t.x / (t.z * t.z), 0.0, fy / t.z, -fy * t.y / (t.z * t.z));
     let tm = j * w;
     let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2;
-    let (a, b, c) = (sigma2[(0, 0)], sigma2[(0, 1)], sigma2[(1, 1)]);
-    let det = a * c - b * b;
-    if !det.is_finite() || det <= 0.0 {
-        return None;
-    }
-    let conic = [c / det, -b / det, a / det];
     let opacity = sigmoid(splat.opacity_logit);
-    // Where even the centre is below the alpha threshold the splat is invisible everywhere.
-    let extent = 2.0 * (opacity / ALPHA_MIN).ln();
-    if extent.is_nan() || extent <= 0.0 {
-        return None;
-    }
-    let mid = 0.5 * (a + c);
-    let lambda_max = mid + (0.25 * (a - c) * (a - c) + b * b).sqrt();
-    let radius = (extent * lambda_max).sqrt();
-    if !radius.is_finite() {
-        return None;
-    }
+    let (conic, radius) = footprint(&sigma2, opacity)?;
     let tiles_x = camera.width.div_ceil(TILE_SIZE);
     let tiles_y = camera.height.div_ceil(TILE_SIZE);
     let (x0, x1) = tile_span(mean2d.x, radius, tiles_x);

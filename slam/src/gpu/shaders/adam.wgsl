@@ -1,8 +1,7 @@
-// adam: one bias-corrected Adam step, one thread per packed parameter, WORKGROUP_SIZE (256) per
-// workgroup (2D grid, see global_index). The learning rate is looked up by the parameter's slot
-// within its Gaussian (mean, log-scale, rotation, opacity, colour); the host computes the bias
-// corrections 1 - beta^t in f64. A non-finite gradient counts as zero so that it cannot poison
-// the moments.
+// adam: one bias-corrected Adam step, one thread per packed parameter (per_element.wgsl). The
+// learning rate is looked up by the parameter's slot within its Gaussian (mean, log-scale,
+// rotation, opacity, colour); the host computes the bias corrections 1 - beta^t in f64. A
+// non-finite gradient counts as zero so that it cannot poison the moments.
 // CPU reference: adam_step in slam/src/gpu/reference/adam.rs.
 
 struct Params {
@@ -24,13 +23,7 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> m: array<f32>;
 @group(0) @binding(4) var<storage, read_write> v: array<f32>;
 
-@compute @workgroup_size(WORKGROUP_SIZE)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lidx: u32) {
-    let k = global_index(wid, nwg, lidx);
-    if k >= u.n {
-        return;
-    }
+fn element(k: u32) {
     var g = grads[k];
     if !is_finite(g) {
         g = 0.0;

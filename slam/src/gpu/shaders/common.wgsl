@@ -40,29 +40,6 @@ struct ImageParams {
     tiles_y: u32,
 }
 
-// Splats per batch that the rasteriser kernels pass through workgroup memory.
-const BATCH: u32 = 256u;
-// How far below a splat's power cut-off the rasterisers still evaluate it: a margin far above
-// f32 rounding, so the exact test decides every pixel.
-const POWER_CULL_MARGIN: f32 = 1e-3;
-
-// The pixel of one rasteriser thread: one workgroup per 16x16 tile, one thread per pixel.
-struct TilePixel {
-    tile: u32,
-    px: u32,
-    py: u32,
-    // Inside the image (the last row and column of tiles overhang it).
-    inside: bool,
-    pixel: vec2<f32>,
-}
-
-fn tile_pixel(wid: vec3<u32>, lid: vec3<u32>, image: ImageParams) -> TilePixel {
-    let px = wid.x * TILE_SIZE + lid.x;
-    let py = wid.y * TILE_SIZE + lid.y;
-    return TilePixel(wid.y * image.tiles_x + wid.x, px, py, px < image.width && py < image.height,
-                     vec2<f32>(f32(px), f32(py)));
-}
-
 // WGSL has no isnan/isinf, and a compiler may assume arithmetic never produces NaN, so test the
 // exponent bits directly.
 fn is_finite(x: f32) -> bool {

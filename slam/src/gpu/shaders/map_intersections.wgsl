@@ -1,8 +1,8 @@
-// map_intersections: one thread per splat in depth order (k-th nearest first), WORKGROUP_SIZE
-// (256) per workgroup (2D grid, see global_index). Writes one (tile id, splat id) intersection
-// per tile the splat covers, at offsets[k] (the exclusive prefix sum of the tile counts in depth
-// order). The list is then in depth order, and a stable sort by tile id makes it (tile, depth)
-// order. Culled splats have an empty rectangle and write nothing.
+// map_intersections: one thread per splat in depth order (k-th nearest first; per_element.wgsl).
+// Writes one (tile id, splat id) intersection per tile the splat covers, at offsets[k] (the
+// exclusive prefix sum of the tile counts in depth order). The list is then in depth order, and a
+// stable sort by tile id makes it (tile, depth) order. Culled splats have an empty rectangle and
+// write nothing.
 // CPU reference: bin_tiles in slam/src/gpu/reference/tiles.rs.
 
 struct Params {
@@ -19,13 +19,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> tile_ids: array<u32>;
 @group(0) @binding(5) var<storage, read_write> splat_ids: array<u32>;
 
-@compute @workgroup_size(WORKGROUP_SIZE)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lidx: u32) {
-    let k = global_index(wid, nwg, lidx);
-    if k >= u.n {
-        return;
-    }
+fn element(k: u32) {
     let i = order[k];
     let x0 = rects[4u * i];
     let y0 = rects[4u * i + 1u];

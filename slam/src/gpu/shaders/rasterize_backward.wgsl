@@ -9,10 +9,7 @@
 //
 // grad_accum[10 i ..] = dL/d mean2d.xy, conic ABC, opacity, rgb, depth of splat i.
 
-@group(0) @binding(0) var<uniform> u: ImageParams;
-@group(0) @binding(1) var<storage, read> ranges: array<u32>;
-@group(0) @binding(2) var<storage, read> splat_ids: array<u32>;
-@group(0) @binding(3) var<storage, read> proj: array<f32>;
+// Bindings 0-3 and the batch: tile_splats.wgsl.
 @group(0) @binding(4) var<storage, read> out: array<f32>;
 @group(0) @binding(5) var<storage, read> last: array<u32>;
 // dL/d r, g, b, depth, alpha per pixel.
@@ -20,20 +17,15 @@
 //ACCUMULATE
 
 var<workgroup> s_id: array<u32, BATCH>;
-var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
-var<workgroup> s_conic: array<vec4<f32>, BATCH>;
-var<workgroup> s_color: array<vec4<f32>, BATCH>;
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) lidx: u32) {
-    let here = tile_pixel(wid, lid, u);
-    let start = ranges[2u * here.tile];
-    let end = ranges[2u * here.tile + 1u];
+    let here = tile_pixel(wid, lid);
 
     var t = 1.0;
     var t_final = 1.0;
-    var stop = start;
+    var stop = here.start;
     var g_rgb = vec3<f32>(0.0);
     var g_depth = 0.0;
     var g_alpha = 0.0;
@@ -48,22 +40,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     }
     var rgb_behind = vec3<f32>(0.0);
     var depth_behind = 0.0;
-    let count = end - start;
+    let count = here.end - here.start;
     let batches = (count + BATCH - 1u) / BATCH;
     for (var b = 0u; b < batches; b++) {
-        let batch_end = end - b * BATCH;
-        let size = min(BATCH, batch_end - start);
+        let batch_end = here.end - b * BATCH;
+        let size = min(BATCH, batch_end - here.start);
         let batch_start = batch_end - size;
         workgroupBarrier();
         if lidx < size {
             let id = splat_ids[batch_start + lidx];
-            let o = id * PROJ_STRIDE;
             s_id[lidx] = id;
-            s_mean_opacity[lidx] = vec4<f32>(proj[o], proj[o + 1u], proj[o + 5u], proj[o + 6u]);
-            // w: the power below which alpha < ALPHA_MIN, ln(ALPHA_MIN / opacity), so that most
-            // pixels outside a splat's footprint skip the exp.
-            s_conic[lidx] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], log(ALPHA_MIN / proj[o + 5u]));
-            s_color[lidx] = vec4<f32>(proj[o + 7u], proj[o + 8u], proj[o + 9u], 0.0);
+            load_splat(lidx, id);
         }
         workgroupBarrier();
         if !here.inside {
@@ -77,9 +64,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             let mo = s_mean_opacity[j];
             let conic = s_conic[j].xyz;
             let d = mo.xy - here.pixel;
-            let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
-            // A margin far above f32 rounding, so the exact test below still decides every pixel.
-            if power < s_conic[j].w - POWER_CULL_MARGIN {
+            let power = splat_power(conic, d);
+            if below_cutoff(j, power) {
                 continue;
             }
             let gauss = exp(power);

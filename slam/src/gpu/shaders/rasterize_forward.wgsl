@@ -9,51 +9,34 @@
 // alpha, final transmittance; last[p] = one past the intersection index of the last splat that
 // contributed (the backward pass starts there).
 
-@group(0) @binding(0) var<uniform> u: ImageParams;
-@group(0) @binding(1) var<storage, read> ranges: array<u32>;
-@group(0) @binding(2) var<storage, read> splat_ids: array<u32>;
-@group(0) @binding(3) var<storage, read> proj: array<f32>;
+// Bindings 0-3 and the batch: tile_splats.wgsl.
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 @group(0) @binding(5) var<storage, read_write> last: array<u32>;
-
-// mean2d.xy, opacity, depth
-var<workgroup> s_mean_opacity: array<vec4<f32>, BATCH>;
-// conic A, B, C and the power cut-off
-var<workgroup> s_conic: array<vec4<f32>, BATCH>;
-var<workgroup> s_color: array<vec4<f32>, BATCH>;
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) lidx: u32) {
-    let here = tile_pixel(wid, lid, u);
-    let start = ranges[2u * here.tile];
-    let end = ranges[2u * here.tile + 1u];
+    let here = tile_pixel(wid, lid);
 
     var t = 1.0;
     var rgb = vec3<f32>(0.0);
     var depth = 0.0;
-    var last_index = start;
+    var last_index = here.start;
     var done = !here.inside;
-    for (var batch = start; batch < end; batch += BATCH) {
+    for (var batch = here.start; batch < here.end; batch += BATCH) {
         workgroupBarrier();
         let k_load = batch + lidx;
-        if k_load < end {
-            let o = splat_ids[k_load] * PROJ_STRIDE;
-            s_mean_opacity[lidx] = vec4<f32>(proj[o], proj[o + 1u], proj[o + 5u], proj[o + 6u]);
-            // w: the power below which alpha < ALPHA_MIN, ln(ALPHA_MIN / opacity), so that most
-            // pixels outside a splat's footprint skip the exp.
-            s_conic[lidx] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], log(ALPHA_MIN / proj[o + 5u]));
-            s_color[lidx] = vec4<f32>(proj[o + 7u], proj[o + 8u], proj[o + 9u], 0.0);
+        if k_load < here.end {
+            load_splat(lidx, splat_ids[k_load]);
         }
         workgroupBarrier();
-        let size = min(BATCH, end - batch);
+        let size = min(BATCH, here.end - batch);
         for (var j = 0u; j < size && !done; j++) {
             let mo = s_mean_opacity[j];
             let conic = s_conic[j].xyz;
             let d = mo.xy - here.pixel;
-            let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
-            // A margin far above f32 rounding, so the exact test below still decides every pixel.
-            if power < s_conic[j].w - POWER_CULL_MARGIN {
+            let power = splat_power(conic, d);
+            if below_cutoff(j, power) {
                 continue;
             }
             let raw = mo.z * exp(power);

@@ -176,15 +176,12 @@ fn sample_patch(
 /// Bilinear version of [`sample_cubic`], with the same border rule (so a patch that fits one
 /// fits the other).
 fn sample_bilinear(image: &ImageF32, x0: f32, y0: f32, side: usize, out: &mut [f32]) -> bool {
-    let Some((ix, iy, fx0, fy0)) = patch_origin(image, x0, y0, side) else {
-        return false;
+    let (ix, iy, ax, ay) = match start_patch(image, x0, y0, side, out) {
+        PatchStart::Outside => return false,
+        PatchStart::Copied => return true,
+        PatchStart::Fractional { ix, iy, ax, ay } => (ix, iy, ax, ay),
     };
     let w = image.width as usize;
-    if x0 == fx0 && y0 == fy0 {
-        copy_patch(image, ix, iy, side, out);
-        return true;
-    }
-    let (ax, ay) = (x0 - fx0, y0 - fy0);
     let [w00, w10, w01, w11] = [(1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay];
     for (k, out_row) in out.chunks_exact_mut(side).take(side).enumerate() {
         let start = (iy + k) * w + ix;
@@ -197,19 +194,33 @@ fn sample_bilinear(image: &ImageF32, x0: f32, y0: f32, side: usize, out: &mut [f
     true
 }
 
-/// Integer and floored origin of a `side × side` patch starting at `(x0, y0)`, or `None` unless
-/// `x0, y0 ≥ 1` and the patch plus two pixels fits: the support both samplers need.
+/// Where a `side × side` patch starting at `(x0, y0)` lies, for both samplers.
+enum PatchStart {
+    /// Unless `x0, y0 ≥ 1` and the patch plus two pixels fits: the support both samplers need.
+    Outside,
+    /// At integer coordinates: the pixels are already copied out.
+    Copied,
+    /// At integer origin `(ix, iy)` plus the fractions `(ax, ay) ∈ [0, 1)²`, not both zero.
+    Fractional { ix: usize, iy: usize, ax: f32, ay: f32 },
+}
+
+/// Locates the patch, copying it out directly when its origin is integer.
 #[inline]
-fn patch_origin(image: &ImageF32, x0: f32, y0: f32, side: usize) -> Option<(usize, usize, f32, f32)> {
+fn start_patch(image: &ImageF32, x0: f32, y0: f32, side: usize, out: &mut [f32]) -> PatchStart {
     if !(x0 >= 1.0 && y0 >= 1.0) {
-        return None;
+        return PatchStart::Outside;
     }
     // Truncation is the floor for positive values, and avoids a libm call.
     let (ix, iy) = (x0 as usize, y0 as usize);
     if ix + side + 1 >= image.width as usize || iy + side + 1 >= image.height as usize {
-        return None;
+        return PatchStart::Outside;
     }
-    Some((ix, iy, ix as f32, iy as f32))
+    let (ax, ay) = (x0 - ix as f32, y0 - iy as f32);
+    if ax == 0.0 && ay == 0.0 {
+        copy_patch(image, ix, iy, side, out);
+        return PatchStart::Copied;
+    }
+    PatchStart::Fractional { ix, iy, ax, ay }
 }
 
 /// Copies the `side × side` pixels at integer `(ix, iy)` (both samplers at a zero fraction).
@@ -239,16 +250,14 @@ fn cubic_weights(t: f32) -> [f32; 4] {
 /// computed once; `rows` is scratch for the horizontal pass (`(side + 3) · side` values).
 /// `false` (and `out` unspecified) when the 4×4 support of any point leaves the image.
 fn sample_cubic(image: &ImageF32, x0: f32, y0: f32, side: usize, rows: &mut [f32], out: &mut [f32]) -> bool {
-    let Some((ix, iy, fx0, fy0)) = patch_origin(image, x0, y0, side) else {
-        return false;
+    let (ix, iy, ax, ay) = match start_patch(image, x0, y0, side, out) {
+        PatchStart::Outside => return false,
+        PatchStart::Copied => return true,
+        PatchStart::Fractional { ix, iy, ax, ay } => (ix, iy, ax, ay),
     };
     let w = image.width as usize;
-    if x0 == fx0 && y0 == fy0 {
-        copy_patch(image, ix, iy, side, out);
-        return true;
-    }
-    let wx = cubic_weights(x0 - fx0);
-    let wy = cubic_weights(y0 - fy0);
+    let wx = cubic_weights(ax);
+    let wy = cubic_weights(ay);
     let support = side + 3;
     for (r, row_out) in rows.chunks_exact_mut(side).take(support).enumerate() {
         let start = (iy - 1 + r) * w + ix - 1;
