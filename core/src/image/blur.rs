@@ -1,11 +1,42 @@
 //! Separable convolution of one image plane with zero padding (same-size output), the window
-//! sums of SSIM and of the spatial smoothing of `u` maps.
+//! sums of SSIM and of the spatial smoothing of `u` maps; the Gaussian window's taps and the
+//! planes whose window sums SSIM takes.
 //!
 //! Both passes run tap-outer over whole rows, so the inner loop is a plain multiply-add over
 //! contiguous slices, which the compiler vectorises. Each output still sums its taps in kernel
 //! order from zero, so the result is that of the textbook per-pixel loop to the bit.
 
 use std::ops::{AddAssign, Mul};
+
+use nalgebra::RealField;
+
+/// The normalised 1-D Gaussian of `size` taps with standard deviation `sigma` pixels, computed in
+/// `T` (the SSIM windows: 11 taps σ 1.5 for the render loss, 7 taps σ 1.5 for MUNet's evidence).
+pub fn gaussian_taps<T: RealField + Copy>(size: usize, sigma: T) -> Vec<T> {
+    let centre = T::from_subset(&((size / 2) as f64));
+    let two = T::one() + T::one();
+    let taps: Vec<T> =
+        (0..size).map(|k| (-(T::from_subset(&(k as f64)) - centre).powi(2) / (two * sigma * sigma)).exp()).collect();
+    let mut sum = T::zero();
+    for tap in &taps {
+        sum += *tap;
+    }
+    taps.into_iter().map(|t| t / sum).collect()
+}
+
+/// The 15 planes whose window means SSIM needs, five per colour channel of two interleaved RGB
+/// images of `pixels` pixels: `x, y, x², y², x·y` for channel 0, then 1, then 2.
+pub fn ssim_planes<T: Copy + From<f32> + Mul<Output = T>>(x: &[f32], y: &[f32], pixels: usize) -> Vec<Vec<T>> {
+    let mut planes = Vec::with_capacity(15);
+    for channel in 0..3 {
+        let a: Vec<T> = (0..pixels).map(|i| T::from(x[3 * i + channel])).collect();
+        let b: Vec<T> = (0..pixels).map(|i| T::from(y[3 * i + channel])).collect();
+        let product = |p: &[T], q: &[T]| p.iter().zip(q).map(|(u, v)| *u * *v).collect::<Vec<T>>();
+        let (aa, bb, ab) = (product(&a, &a), product(&b, &b), product(&a, &b));
+        planes.extend([a, b, aa, bb, ab]);
+    }
+    planes
+}
 
 /// Convolves the `width × height` plane `plane` (row-major) with `kernel` (odd length, centred)
 /// along rows and then along columns, treating pixels outside the image as zero.

@@ -62,7 +62,7 @@ pub fn psnr(a: &RgbImage, b: &RgbImage, mask: Option<&[bool]>) -> Result<f64, En
 pub fn ssim(a: &RgbImage, b: &RgbImage, mask: Option<&[bool]>) -> Result<f64, EngineError> {
     let n = check(a, b, mask)?;
     let (w, h) = (a.width as usize, a.height as usize);
-    let kernel = crate::map::dssim_taps(SSIM_WINDOW, SSIM_SIGMA);
+    let kernel = crate::image::blur::gaussian_taps(SSIM_WINDOW, SSIM_SIGMA);
     let blur = |p: &[f64]| crate::image::blur::separable_blur(p, w, h, &kernel);
     let (mut sum, mut count) = (0.0f64, 0usize);
     for c in 0..3 {

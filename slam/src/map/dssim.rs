@@ -26,7 +26,7 @@
 
 use std::ops::{Add, AddAssign, Div, Mul, Sub};
 
-use crate::image::blur::separable_blur;
+use crate::image::blur::{gaussian_taps, separable_blur, ssim_planes};
 
 /// Side of the window (3DGS: 11).
 pub(crate) const WINDOW: usize = 11;
@@ -35,30 +35,25 @@ pub(crate) const SIGMA: f64 = 1.5;
 const C1: f64 = 0.01 * 0.01;
 const C2: f64 = 0.03 * 0.03;
 
-/// The normalised 1-D Gaussian taps of the window.
-pub(crate) fn gaussian_taps(size: usize, sigma: f64) -> Vec<f64> {
-    let centre = (size / 2) as f64;
-    let taps: Vec<f64> = (0..size).map(|k| (-(k as f64 - centre).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
-    let sum: f64 = taps.iter().sum();
-    taps.into_iter().map(|t| t / sum).collect()
-}
-
 /// The arithmetic [`weighted_dssim`] runs in: `f32` in the mapper (the SSIM of 3DGS is
 /// computed in `f32` too, and its blurs take twice the SIMD lanes), `f64` where the tests check
 /// the gradient against central differences.
 pub(crate) trait Precision:
-    Copy + Default + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + AddAssign
+    Copy
+    + Default
+    + From<f32>
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + AddAssign
 {
-    fn of_f32(v: f32) -> Self;
     fn of_f64(v: f64) -> Self;
     fn to_f32(self) -> f32;
     fn to_f64(self) -> f64;
 }
 
 impl Precision for f32 {
-    fn of_f32(v: f32) -> Self {
-        v
-    }
     fn of_f64(v: f64) -> Self {
         v as f32
     }
@@ -71,9 +66,6 @@ impl Precision for f32 {
 }
 
 impl Precision for f64 {
-    fn of_f32(v: f32) -> Self {
-        f64::from(v)
-    }
     fn of_f64(v: f64) -> Self {
         v
     }
@@ -103,14 +95,7 @@ pub(crate) fn weighted_dssim<T: Precision + Send + Sync>(
     // The 15 window statistics (5 per channel) and then the 9 adjoint blurs are independent
     // planes: blurred on the engine's threads, in plane order, so the sums are those of a
     // serial run.
-    let mut planes: Vec<Vec<T>> = Vec::with_capacity(15);
-    for c in 0..3 {
-        let x: Vec<T> = (0..n).map(|i| T::of_f32(rendered[3 * i + c])).collect();
-        let y: Vec<T> = (0..n).map(|i| T::of_f32(observed[3 * i + c])).collect();
-        let prod = |a: &[T], b: &[T]| a.iter().zip(b).map(|(p, q)| *p * *q).collect::<Vec<T>>();
-        let (xx, yy, xy) = (prod(&x, &x), prod(&y, &y), prod(&x, &y));
-        planes.extend([x, y, xx, yy, xy]);
-    }
+    let planes: Vec<Vec<T>> = ssim_planes(rendered, observed, n);
     let stats = crate::parallel::map_ordered(&planes, |plane| separable_blur(plane, width, height, &kernel));
     let mut loss = 0.0;
     let mut adjoints: Vec<Vec<T>> = Vec::with_capacity(9);
@@ -126,7 +111,7 @@ pub(crate) fn weighted_dssim<T: Precision + Send + Sync>(
             let s = a1 * a2 / (b1 * b2);
             let w = weights[p];
             loss += f64::from(w) * (1.0 - s.to_f64()) / 3.0;
-            let g = T::of_f32(-w / 3.0);
+            let g = T::from(-w / 3.0);
             g_mu[p] = g * s * (two * my / a1 - two * my / a2 - two * mx / b1 + two * mx / b2);
             g_xx[p] = T::default() - g * s / b2;
             g_xy[p] = g * two * s / a2;

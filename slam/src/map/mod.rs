@@ -46,7 +46,6 @@ mod tests;
 
 pub use config::{DensifyConfig, MapperConfig, MunetTrainingConfig};
 pub use densify::DensifyOutcome;
-pub(crate) use dssim::gaussian_taps as dssim_taps;
 pub use keyframe::KeyframeData;
 pub use loss::Exposure;
 pub use mapper::{

@@ -25,7 +25,7 @@
 
 use crate::EngineError;
 use crate::image::ImageF32;
-use crate::image::blur::separable_blur;
+use crate::image::blur::{gaussian_taps, separable_blur, ssim_planes};
 
 /// Gaussian window size (WildGS-SLAM `ssim_window_size`).
 pub const DEFAULT_WINDOW: usize = 7;
@@ -79,14 +79,6 @@ impl Default for SsimConfig {
     }
 }
 
-/// The normalised 1-D Gaussian of `size` taps.
-fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
-    let centre = (size / 2) as f32;
-    let taps: Vec<f32> = (0..size).map(|k| (-(k as f32 - centre).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
-    let sum: f32 = taps.iter().sum();
-    taps.into_iter().map(|t| t / sum).collect()
-}
-
 /// The per-pixel `L'_SSIM` map between a rendered and an observed image, both interleaved RGB
 /// `f32` in `[0, 1]` of `width × height`; `opacity` (per pixel, the render's accumulated alpha)
 /// scales it when given.
@@ -112,17 +104,10 @@ pub fn modified_ssim(
     if config.window.is_multiple_of(2) || config.sigma.is_nan() || config.sigma <= 0.0 {
         return Err(EngineError::InvalidInput(format!("SSIM window {} / σ {} invalid", config.window, config.sigma)));
     }
-    let kernel = gaussian(config.window, config.sigma);
+    let kernel = gaussian_taps(config.window, config.sigma);
     let (mut l_sum, mut c_sum, mut s_sum) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
     // The 15 window sums (5 per channel) are independent planes, blurred on the engine's threads.
-    let mut planes: Vec<Vec<f32>> = Vec::with_capacity(15);
-    for channel in 0..3 {
-        let a: Vec<f32> = rendered.iter().skip(channel).step_by(3).copied().collect();
-        let b: Vec<f32> = observed.iter().skip(channel).step_by(3).copied().collect();
-        let product = |p: &[f32], q: &[f32]| p.iter().zip(q).map(|(x, y)| x * y).collect::<Vec<f32>>();
-        let (aa, bb, ab) = (product(&a, &a), product(&b, &b), product(&a, &b));
-        planes.extend([a, b, aa, bb, ab]);
-    }
+    let planes: Vec<Vec<f32>> = ssim_planes(rendered, observed, n);
     let sums = crate::parallel::map_ordered(&planes, |plane| separable_blur(plane, width, height, &kernel));
     for channel in 0..3 {
         let [mu_a, mu_b, aa, bb, ab] = [0, 1, 2, 3, 4].map(|k| &sums[5 * channel + k]);
