@@ -170,6 +170,10 @@ pub struct TrackerConfig {
     pub pyramid_levels: u32,
     /// Depth beyond this range (metres) is not used as a prior.
     pub max_depth_m: f64,
+    /// RGB-D: after the flow-based solve, refine each frame's pose against the newest keyframe by
+    /// dense photometric and depth alignment (kept only when it converged and moved the pose
+    /// by less than 3 cm and 0.03 rad).
+    pub photometric_refinement: bool,
 }
 
 /// `[odometry]`: the `fast` profile's dense odometry. Sessions may override every key
@@ -433,6 +437,7 @@ impl Default for TrackerConfig {
             motion_iterations: bundle.motion_iterations,
             pyramid_levels: bundle.pyramid_levels as u32,
             max_depth_m: f64::from(bundle.max_depth_m),
+            photometric_refinement: bundle.photometric_refinement.is_some(),
         }
     }
 }

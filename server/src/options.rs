@@ -20,6 +20,7 @@ use std::path::PathBuf;
 use scout_slam::gpu::RasterizerChoice;
 use scout_slam::map::MapperConfig;
 use scout_slam::pipeline::{MappingSettings, ModelPaths, PipelineConfig, TrackerKind};
+use scout_slam::track::bundle::PhotometricRefinement;
 use scout_slam::track::uncertainty::TrackUncertaintyConfig;
 
 use crate::config::{ConfidenceRule, Config, MapperPresetChoice, MappingMode, OdometrySection, Profile, TrackerConfig};
@@ -40,6 +41,8 @@ pub struct BundleOverrides {
     pub pyramid_levels: Option<u32>,
     /// `tracker.max_depth_m`.
     pub max_depth_m: Option<f64>,
+    /// `tracker.photometric_refinement`.
+    pub photometric_refinement: Option<bool>,
 }
 
 /// Overrides of the `fast` profile's odometry; `None` keeps the server's value.
@@ -95,6 +98,7 @@ pub const SESSION_KEYS: &[&str] = &[
     "tracker.motion_iterations",
     "tracker.pyramid_levels",
     "tracker.max_depth_m",
+    "tracker.photometric_refinement",
     "odometry.keyframe_flow_px",
     "odometry.max_depth_m",
     "odometry.pyramid_levels",
@@ -137,6 +141,7 @@ impl SessionOptions {
             "tracker.motion_iterations" => self.tracker.motion_iterations = Some(int()?),
             "tracker.pyramid_levels" => self.tracker.pyramid_levels = Some(int()?),
             "tracker.max_depth_m" => self.tracker.max_depth_m = Some(float()?),
+            "tracker.photometric_refinement" => self.tracker.photometric_refinement = Some(flag()?),
             "odometry.keyframe_flow_px" => self.odometry.keyframe_flow_px = Some(float()?),
             "odometry.max_depth_m" => self.odometry.max_depth_m = Some(float()?),
             "odometry.pyramid_levels" => self.odometry.pyramid_levels = Some(int()?),
@@ -281,6 +286,7 @@ impl ResolvedPipeline {
             motion_iterations: t.motion_iterations.unwrap_or(c.motion_iterations),
             pyramid_levels: t.pyramid_levels.unwrap_or(c.pyramid_levels),
             max_depth_m: t.max_depth_m.unwrap_or(c.max_depth_m),
+            photometric_refinement: t.photometric_refinement.unwrap_or(c.photometric_refinement),
         };
         let o = &options.odometry;
         let c = &config.odometry;
@@ -345,6 +351,7 @@ impl ResolvedPipeline {
         bundle.motion_iterations = t.motion_iterations;
         bundle.pyramid_levels = t.pyramid_levels as usize;
         bundle.max_depth_m = t.max_depth_m as f32;
+        bundle.photometric_refinement = t.photometric_refinement.then(PhotometricRefinement::default);
         bundle.uncertainty = self.uncertainty.map(|rule| {
             let mut u = TrackUncertaintyConfig::default();
             u.confidence.rule = rule;
@@ -387,6 +394,7 @@ impl ResolvedPipeline {
                     motion_iterations: Some(t.motion_iterations),
                     pyramid_levels: Some(t.pyramid_levels),
                     max_depth_m: Some(t.max_depth_m),
+                    photometric_refinement: Some(t.photometric_refinement),
                 }
             } else {
                 BundleOverrides::default()
@@ -426,7 +434,12 @@ impl ResolvedPipeline {
                         }
                     ),
                 };
-                format!("SCOUT-SLAM ({input} bundle adjustment, {uncertainty}; {mapping})")
+                let refinement = if self.tracker.photometric_refinement && !self.monocular {
+                    "; dense photometric refinement of frame poses"
+                } else {
+                    ""
+                };
+                format!("SCOUT-SLAM ({input} bundle adjustment, {uncertainty}{refinement}; {mapping})")
             }
         }
     }
@@ -489,6 +502,12 @@ mod tests {
         options.set("tracker.keyframe_flow_px", "4.5").unwrap();
         let pipeline = resolve(&config, &options, CPU).unwrap().pipeline_config(&config);
         assert_eq!((pipeline.bundle.window, pipeline.bundle.keyframe_flow_px), (12, 4.5));
+        let default_refinement = config.tracker.photometric_refinement;
+        assert_eq!(pipeline.bundle.photometric_refinement.is_some(), default_refinement);
+        options.set("tracker.photometric_refinement", if default_refinement { "off" } else { "on" }).unwrap();
+        let toggled = resolve(&config, &options, CPU).unwrap();
+        assert_eq!(toggled.pipeline_config(&config).bundle.photometric_refinement.is_some(), !default_refinement);
+        assert_eq!(toggled.describe().contains("dense photometric refinement"), !default_refinement);
         let mut wrong = SessionOptions::default();
         wrong.set("odometry.pyramid_levels", "2").unwrap();
         assert!(matches!(resolve(&config, &wrong, CPU), Err(ServerError::InvalidArgument(_))));

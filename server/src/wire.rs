@@ -108,6 +108,7 @@ pub fn session_options(request: &v1::CreateSessionRequest) -> Result<SessionOpti
                 motion_iterations: t.motion_iterations,
                 pyramid_levels: t.pyramid_levels,
                 max_depth_m: t.max_depth_m,
+                photometric_refinement: t.photometric_refinement,
             };
         }
     }
@@ -150,6 +151,7 @@ pub fn options_to_proto(options: &SessionOptions) -> (Option<v1::PipelineOptions
             motion_iterations: t.motion_iterations,
             pyramid_levels: t.pyramid_levels,
             max_depth_m: t.max_depth_m,
+            photometric_refinement: t.photometric_refinement,
         }),
     };
     let o = &options.odometry;

@@ -171,6 +171,10 @@ struct Args {
     /// preset's).
     #[arg(long)]
     munet_batch: Option<usize>,
+    /// Optimisation iterations after each keyframe once the map is initialised (default: the
+    /// preset's).
+    #[arg(long)]
+    iterations: Option<usize>,
 }
 
 /// The median of `values`, or `None` when there are none.
@@ -199,6 +203,7 @@ fn main() -> Result<(), BoxError> {
         munet_every,
         munet_lr,
         munet_batch,
+        iterations,
     } = Args::parse();
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
@@ -239,6 +244,9 @@ fn main() -> Result<(), BoxError> {
             }
             if let Some(cells) = munet_batch {
                 config.munet.batch_cells = cells;
+            }
+            if let Some(iterations) = iterations {
+                config.iterations_per_keyframe = iterations;
             }
             let refine = refine.unwrap_or(config.final_refine_iterations);
             let warmup = config.warmup_keyframes;
