@@ -691,6 +691,7 @@ async fn render(args: RenderArgs) -> anyhow::Result<()> {
             height,
             outputs: vec![scout_proto::v1::RenderOutput::Rgb as i32],
             encoding: scout_proto::v1::ImageEncoding::Png as i32,
+            keyframe: None,
         })
         .await
         .context("Render failed")?

@@ -92,6 +92,7 @@ pub async fn finish_and_render(
             height: camera.height,
             outputs: vec![v1::RenderOutput::Rgb as i32],
             encoding: v1::ImageEncoding::Png as i32,
+            keyframe: None,
         };
         let response = match client.render(request).await {
             Ok(response) => response.into_inner(),

@@ -74,6 +74,8 @@ pub struct Config {
     pub shutdown: ShutdownConfig,
     /// Session checkpoints on disk (restart recovery).
     pub checkpoints: CheckpointsConfig,
+    /// The browser page, served on the gRPC port.
+    pub web: WebConfig,
 }
 
 /// Session limits and stream behaviour.
@@ -388,6 +390,22 @@ pub struct ShutdownConfig {
     pub grace_s: u64,
 }
 
+/// `[web]`: the browser page (`web/`, built by `npm --prefix web ci && npm --prefix web run
+/// build`), served with GET on the gRPC-Web port.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WebConfig {
+    /// Directory of the built page. A relative path is tried from the working directory, then
+    /// from the source checkout the server was built in; empty serves no page.
+    pub dir: String,
+}
+
+impl Default for WebConfig {
+    fn default() -> Self {
+        Self { dir: "web/dist".into() }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -404,6 +422,7 @@ impl Default for Config {
             auth: AuthConfig::default(),
             shutdown: ShutdownConfig::default(),
             checkpoints: CheckpointsConfig::default(),
+            web: WebConfig::default(),
         }
     }
 }

@@ -32,6 +32,7 @@ pub mod scheduler;
 pub mod server;
 pub mod session;
 pub mod spec;
+pub mod web;
 pub mod wire;
 
 pub use config::Config;

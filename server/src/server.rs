@@ -169,10 +169,21 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
         ])
         .max_age(Duration::from_secs(24 * 3600));
 
+    let page_dir = crate::web::resolve_dir(&config.web.dir);
+    match &page_dir {
+        Some(dir) => tracing::info!(dir = %dir.display(), "web page: served on the gRPC port"),
+        None if config.web.dir.is_empty() => tracing::info!("web page: off (web.dir is empty)"),
+        None => tracing::info!(
+            dir = %config.web.dir,
+            "web page: not built, only gRPC is served (build it: npm --prefix web ci && npm --prefix web run build)"
+        ),
+    }
+
     let mut signal = shutdown_rx;
     let router = tonic::transport::Server::builder()
         .accept_http1(true)
         .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
+        .layer(crate::web::PageLayer::new(page_dir.as_deref()))
         .layer(cors)
         .layer(tonic_web::GrpcWebLayer::new())
         .add_service(health)

@@ -297,28 +297,45 @@ pub fn frame_event(session_id: &str, update: &v1::TrackUpdate, unix_ms: i64) -> 
 /// A Render request, checked: the virtual camera, its pose, the outputs (RGB when none are
 /// named) and their encoding.
 pub struct RenderQuery {
-    /// The virtual camera.
-    pub camera: PinholeCamera,
-    /// Its pose.
-    pub world_from_camera: Isometry3<f64>,
+    /// Whose view.
+    pub target: RenderTarget,
     /// What to render.
     pub outputs: Vec<v1::RenderOutput>,
     /// How images are encoded.
     pub encoding: v1::ImageEncoding,
 }
 
+/// The view a Render request asks for.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RenderTarget {
+    /// A virtual camera at a pose.
+    Novel {
+        /// The camera.
+        camera: PinholeCamera,
+        /// Its pose.
+        world_from_camera: Isometry3<f64>,
+    },
+    /// A keyframe's own view, at the map's resolution.
+    Keyframe(u32),
+}
+
 /// Checks a Render request against the server's size limit.
 pub fn render_query(request: &v1::RenderRequest, max_pixels: u64) -> Result<RenderQuery, ServerError> {
-    let pixels = u64::from(request.width) * u64::from(request.height);
-    if pixels == 0 || pixels > max_pixels {
-        return Err(ServerError::InvalidArgument(format!(
-            "render size {}x{} must be non-empty and at most {max_pixels} pixels (mapping.max_render_pixels)",
-            request.width, request.height
-        )));
-    }
-    let camera = camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
-    let pose = request.world_from_camera.as_ref().ok_or(ConversionError::MissingField("world_from_camera"))?;
-    let world_from_camera = Isometry3::<f64>::try_from(pose)?;
+    let target = match request.keyframe {
+        Some(index) => RenderTarget::Keyframe(index),
+        None => {
+            let pixels = u64::from(request.width) * u64::from(request.height);
+            if pixels == 0 || pixels > max_pixels {
+                return Err(ServerError::InvalidArgument(format!(
+                    "render size {}x{} must be non-empty and at most {max_pixels} pixels (mapping.max_render_pixels)",
+                    request.width, request.height
+                )));
+            }
+            let camera = camera_from_proto(request.intrinsics.as_ref(), request.width, request.height)?;
+            let pose = request.world_from_camera.as_ref().ok_or(ConversionError::MissingField("world_from_camera"))?;
+            RenderTarget::Novel { camera, world_from_camera: Isometry3::<f64>::try_from(pose)? }
+        }
+    };
     let mut outputs = Vec::new();
     for &raw in &request.outputs {
         match v1::RenderOutput::try_from(raw) {
@@ -336,7 +353,7 @@ pub fn render_query(request: &v1::RenderRequest, max_pixels: u64) -> Result<Rend
         Ok(encoding) => encoding,
         Err(_) => return Err(ServerError::InvalidArgument(format!("unknown image encoding {}", request.encoding))),
     };
-    Ok(RenderQuery { camera, world_from_camera, outputs, encoding })
+    Ok(RenderQuery { target, outputs, encoding })
 }
 
 /// Encodes the requested outputs of a render. A novel view has no features for MUNet, so its
@@ -348,8 +365,8 @@ pub fn render_response(
     encoding: v1::ImageEncoding,
 ) -> Result<v1::RenderResponse, ServerError> {
     use scout_slam::image::decode::{encode_png_rgb, encode_png_u16};
-    let mut response = v1::RenderResponse { map_version, ..Default::default() };
     let (w, h) = (view.color.width, view.color.height);
+    let mut response = v1::RenderResponse { map_version, width: w, height: h, ..Default::default() };
     let raw = encoding == v1::ImageEncoding::Raw;
     for output in outputs {
         match output {

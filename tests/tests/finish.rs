@@ -44,6 +44,7 @@ fn render_request(
         height: camera.height,
         outputs: vec![v1::RenderOutput::Rgb as i32],
         encoding: v1::ImageEncoding::Png as i32,
+        keyframe: None,
     }
 }
 

@@ -80,6 +80,7 @@ async fn a_mapping_session_renders_and_exports_its_map() {
         height: camera.height,
         outputs: vec![v1::RenderOutput::Rgb as i32, v1::RenderOutput::Depth as i32],
         encoding: v1::ImageEncoding::Png as i32,
+        keyframe: None,
     };
     let render = client.render(request.clone()).await.unwrap().into_inner();
     let rgb = decode_color(&render.rgb, ColorEncoding::Png, camera.width, camera.height).unwrap();
@@ -94,6 +95,13 @@ async fn a_mapping_session_renders_and_exports_its_map() {
     let mut empty = request.clone();
     empty.width = 0;
     assert_eq!(client.render(empty).await.unwrap_err().code(), Code::InvalidArgument);
+
+    // A keyframe's own view comes at the map's resolution, whatever the request's size says.
+    let keyframe = v1::RenderRequest { keyframe: Some(0), width: 0, world_from_camera: None, ..request.clone() };
+    let view = client.render(keyframe.clone()).await.unwrap().into_inner();
+    assert!(view.width > 0 && view.height > 0 && view.width <= camera.width);
+    decode_color(&view.rgb, ColorEncoding::Png, view.width, view.height).unwrap();
+    assert!(client.render(v1::RenderRequest { keyframe: Some(999), ..keyframe }).await.is_err());
 
     let mut stream =
         client.export_map(v1::ExportMapRequest { session_id: session.clone() }).await.unwrap().into_inner();

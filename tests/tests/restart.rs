@@ -132,6 +132,7 @@ fn depth_render(session: &str, camera: &scout_slam::geom::PinholeCamera) -> v1::
         height: camera.height,
         outputs: vec![v1::RenderOutput::Depth as i32],
         encoding: v1::ImageEncoding::Raw as i32,
+        keyframe: None,
     }
 }
 

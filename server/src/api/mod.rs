@@ -165,7 +165,12 @@ impl ScoutService for ScoutApi {
         async move {
             handle.map()?;
             let query = wire::render_query(&request, self.manager.config().mapping.max_render_pixels)?;
-            let (view, map_version) = handle.render(query.camera, query.world_from_camera.inverse()).await?;
+            let (view, map_version) = match query.target {
+                wire::RenderTarget::Keyframe(index) => handle.render_keyframe(index).await?,
+                wire::RenderTarget::Novel { camera, world_from_camera } => {
+                    handle.render(camera, world_from_camera.inverse()).await?
+                }
+            };
             Ok(Response::new(wire::render_response(&view, map_version, &query.outputs, query.encoding)?))
         }
         .instrument(span)

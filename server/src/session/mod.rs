@@ -212,6 +212,18 @@ impl SessionHandle {
             .await?
     }
 
+    /// Renders keyframe `index`'s own view (its pose and exposure, with `u_map`), as a
+    /// render-class job.
+    pub async fn render_keyframe(&self, index: u32) -> Result<(RenderedView, u64), ServerError> {
+        let map = self.map()?;
+        self.scheduler
+            .run(Priority::Render, &self.id, move || {
+                let view = map.render_keyframe(index)?;
+                Ok::<_, ServerError>((view, map.status().version))
+            })
+            .await?
+    }
+
     /// The session's map as a 3DGS PLY file, as a render-class job.
     pub async fn export_ply(&self) -> Result<Vec<u8>, ServerError> {
         let map = self.map()?;
