@@ -11,7 +11,9 @@ use scout_client::offline::run_offline_then;
 use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
 use scout_client::report::{format_ate, frame_progress};
 use scout_client::source::{CameraChoice, FrameSource, TumSource};
-use scout_client::stream::{SessionOptions, StreamOptions, close_session, open_session, stream_session};
+use scout_client::stream::{
+    SessionOptions, StreamOptions, close_session, fetch_trajectory, open_session, stream_session,
+};
 use scout_slam::eval::{Alignment, DEFAULT_MAX_DT_S, absolute_trajectory_error};
 use scout_slam::io::{read_trajectory, write_trajectory};
 use scout_slam::pipeline::Pipeline;
@@ -266,6 +268,11 @@ struct StreamArgs {
     /// single session (--sessions 1).
     #[arg(long)]
     render_dir: Option<PathBuf>,
+    /// Leave the session open after the last frame, to look at it in the web page or render it
+    /// later; the trajectory written is the one so far (no final optimisation). The server
+    /// closes the session after `sessions.idle_timeout_s` without requests.
+    #[arg(long, conflicts_with = "render_dir")]
+    keep_open: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -501,6 +508,7 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
         let stream_options = stream_options.clone();
         let tum = Arc::clone(&tum);
         let render_dir = args.render_dir.clone();
+        let keep_open = args.keep_open;
         let quiet = args.quiet;
         let session_options = session_options.clone();
         tasks.push(tokio::spawn(async move {
@@ -536,6 +544,11 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
                     }
                 };
                 println!("{} keyframe renders -> {}", rendered.written, dir.display());
+            }
+            if keep_open {
+                report.trajectory = fetch_trajectory(&client, &session_id).await?;
+                println!("session {session_id} left open (the server closes it when idle)");
+                return Ok::<_, anyhow::Error>(report);
             }
             // Closing runs the final optimisation (unless finished above); its trajectory is the
             // one to keep.
