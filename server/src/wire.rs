@@ -10,7 +10,8 @@ use nalgebra::Isometry3;
 use scout_proto::convert::{ConversionError, camera_from_proto, camera_to_proto, pixel_map};
 use scout_proto::v1;
 use scout_slam::geom::PinholeCamera;
-use scout_slam::image::{ImageF32, decode_color, decode_depth};
+use scout_slam::image::resize::resize_crop_rgb;
+use scout_slam::image::{ImageF32, RgbImage, decode_color, decode_depth};
 use scout_slam::map::RenderedView;
 use scout_slam::pipeline::{FrameResult, InputFrame, TrackingStatus};
 
@@ -286,12 +287,35 @@ pub fn closed_event(info: &SessionInfo, reason: &str, unix_ms: i64) -> v1::Sessi
 }
 
 /// The event of a tracked frame.
-pub fn frame_event(session_id: &str, update: &v1::TrackUpdate, unix_ms: i64) -> v1::SessionEvent {
+pub fn frame_event(
+    session_id: &str,
+    update: &v1::TrackUpdate,
+    keyframe_color_png: Vec<u8>,
+    unix_ms: i64,
+) -> v1::SessionEvent {
     v1::SessionEvent {
         session_id: session_id.to_string(),
         unix_ms,
-        kind: Some(v1::session_event::Kind::FrameTracked(v1::FrameTracked { update: Some(update.clone()) })),
+        kind: Some(v1::session_event::Kind::FrameTracked(v1::FrameTracked {
+            update: Some(update.clone()),
+            keyframe_color_png,
+        })),
     }
+}
+
+/// Widest keyframe colour a frame event carries, pixels.
+pub const KEYFRAME_COLOR_MAX_WIDTH: u32 = 320;
+
+/// A keyframe's colour for watchers: at most [`KEYFRAME_COLOR_MAX_WIDTH`] wide, as PNG (empty
+/// when it cannot be encoded, which only an empty image causes).
+pub fn keyframe_color_png(color: &RgbImage) -> Vec<u8> {
+    let small = if color.width > KEYFRAME_COLOR_MAX_WIDTH {
+        let height = (u64::from(color.height) * u64::from(KEYFRAME_COLOR_MAX_WIDTH) / u64::from(color.width)).max(1);
+        resize_crop_rgb(color, KEYFRAME_COLOR_MAX_WIDTH, height as u32, 0)
+    } else {
+        color.clone()
+    };
+    scout_slam::image::decode::encode_png_rgb(&small).unwrap_or_default()
 }
 
 /// A Render request, checked: the virtual camera, its pose, the outputs (RGB when none are
@@ -455,6 +479,16 @@ mod tests {
         check_table(MAP_ENCODINGS, true);
         check_table(SESSION_STATES, false);
         check_table(TRACKING_STATES, false);
+    }
+
+    #[test]
+    fn a_keyframe_colour_is_a_small_png() {
+        let color = RgbImage { width: 640, height: 480, data: vec![90; 640 * 480 * 3] };
+        let png = keyframe_color_png(&color);
+        let back = decode_color(&png, scout_slam::image::ColorEncoding::Png, 320, 240).unwrap();
+        assert!(back.data.iter().all(|&v| v == 90));
+        let small = RgbImage { width: 64, height: 48, data: vec![7; 64 * 48 * 3] };
+        assert!(decode_color(&keyframe_color_png(&small), scout_slam::image::ColorEncoding::Png, 64, 48).is_ok());
     }
 
     #[test]

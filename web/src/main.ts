@@ -48,6 +48,8 @@ interface SessionTrack {
   lastKeyframe?: number;
   uTrack?: PixelMap;
   uMap?: PixelMap;
+  /** The newest keyframe's input colour (PNG), as the watch stream sends it. */
+  keyframeColor?: Uint8Array;
 }
 
 const client = scoutClient(window.location.origin, () => token);
@@ -197,7 +199,7 @@ function upsertSession(session: Session): void {
   }
 }
 
-function onFrame(id: string, update: TrackUpdate): void {
+function onFrame(id: string, update: TrackUpdate, keyframeColor: Uint8Array): void {
   const row = rows.get(id);
   if (row) {
     row.session.framesTracked += 1n;
@@ -223,6 +225,9 @@ function onFrame(id: string, update: TrackUpdate): void {
   }
   if (update.uMap) {
     track.uMap = update.uMap;
+  }
+  if (keyframeColor.length > 0) {
+    track.keyframeColor = keyframeColor;
   }
   if (id === selected) {
     scheduleSessionView(update.isKeyframe);
@@ -251,7 +256,7 @@ async function watch(): Promise<void> {
             break;
           case "frameTracked":
             if (event.kind.value.update) {
-              onFrame(event.sessionId, event.kind.value.update);
+              onFrame(event.sessionId, event.kind.value.update, event.kind.value.keyframeColorPng);
             }
             break;
           case "closed":
@@ -347,10 +352,24 @@ function drawSessionView(keyframeChanged: boolean): void {
   drawTopDown($("trajectory-top"), track);
   draw3d($("trajectory-3d"), track);
   if (keyframeChanged) {
+    drawKeyframeColor(track.keyframeColor);
     void drawPixelMap("u-track", track.uTrack);
     void drawPixelMap("u-map", track.uMap);
     viewer.onKeyframe(track);
   }
+}
+
+let keyframeColorUrl: string | undefined;
+function drawKeyframeColor(png: Uint8Array | undefined): void {
+  $("keyframe-color-figure").classList.toggle("empty", !png);
+  if (!png) {
+    return;
+  }
+  if (keyframeColorUrl) {
+    URL.revokeObjectURL(keyframeColorUrl);
+  }
+  keyframeColorUrl = URL.createObjectURL(new Blob([png as BlobPart], { type: "image/png" }));
+  ($("keyframe-color") as HTMLImageElement).src = keyframeColorUrl;
 }
 
 async function pixelMapValues(map: PixelMap): Promise<Float32Array> {

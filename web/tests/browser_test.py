@@ -212,6 +212,8 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
     # back at the newest keyframe in colour.
     STREAM[0].wait(timeout=WAIT_MS / 1000)
     page.wait_for_selector("#u-track-figure:not(.empty)", timeout=WAIT_MS)
+    page.wait_for_function("() => document.querySelector('#keyframe-color').naturalWidth > 0", timeout=WAIT_MS)
+    check(True, "the session view shows the newest keyframe's colour and its u_track")
     renders = int(page.eval_on_selector("#viewer", "c => c.dataset.renders"))
     page.select_option("#viewer-mode", "rgb")
     page.click("#viewer-latest")

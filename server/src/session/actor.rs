@@ -47,6 +47,8 @@ struct Tracked {
     /// mirror replaces its tail with them; otherwise it appends the new frame).
     refreshed: Option<(usize, Vec<FrameResult>)>,
     checkpoint: Option<PipelineCheckpoint>,
+    /// A keyframe's colour as PNG for watchers (empty without watchers or for other frames).
+    keyframe_color_png: Vec<u8>,
 }
 
 impl Actor {
@@ -247,11 +249,18 @@ impl Actor {
         let metrics = self.context.metrics.clone();
         let received = raw.received;
         let span = tracing::debug_span!("frame", sequence = raw.frame.sequence);
+        let watched = self.context.events.receiver_count() > 0;
         let tracked = self
             .with_pipeline(Priority::Track, move |pipeline| {
                 let _entered = span.enter();
                 let frame = wire::decode_frame(raw.frame, &spec.settings)?;
+                // Watchers see a keyframe's colour; copying it is cheap next to tracking.
+                let color = watched.then(|| frame.color.clone());
                 let result = pipeline.process(frame).map_err(ServerError::from)?;
+                let keyframe_color_png = match (&color, result.is_keyframe) {
+                    (Some(color), true) => wire::keyframe_color_png(color),
+                    _ => Vec::new(),
+                };
                 // Bundle adjustment may have moved earlier poses: those frames on are refreshed.
                 let newest = pipeline.frames_tracked().saturating_sub(1) as usize;
                 let refreshed = pipeline.take_moved_from().map(|first| {
@@ -260,10 +269,10 @@ impl Actor {
                 });
                 let checkpoint =
                     disk.and_then(|disk| super::durability::journal_and_serialise(&disk, pipeline, &result, &metrics));
-                Ok::<_, ServerError>(Tracked { result, refreshed, checkpoint })
+                Ok::<_, ServerError>(Tracked { result, refreshed, checkpoint, keyframe_color_png })
             })
             .await??;
-        let Tracked { result, refreshed, checkpoint } = tracked;
+        let Tracked { result, refreshed, checkpoint, keyframe_color_png } = tracked;
         self.pending = checkpoint;
         let latency_ms = received.elapsed().as_secs_f64() * 1e3;
         let metrics = &self.context.metrics;
@@ -289,7 +298,7 @@ impl Actor {
             }
         }
         if self.context.events.receiver_count() > 0 {
-            let event = wire::frame_event(&self.handle.id, &update, unix_ms());
+            let event = wire::frame_event(&self.handle.id, &update, keyframe_color_png, unix_ms());
             let _ = self.context.events.send(OwnedEvent { owner: self.handle.owner.clone(), event });
         }
         Ok(update)
