@@ -61,18 +61,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             if batch_start + j >= stop {
                 continue;
             }
-            let mo = s_mean_opacity[j];
-            let conic = s_conic[j].xyz;
-            let d = mo.xy - here.pixel;
-            let power = splat_power(conic, d);
-            if below_cutoff(j, power) {
-                continue;
-            }
-            let gauss = exp(power);
-            let raw = mo.z * gauss;
+            let at = splat_at(j, here.pixel);
+            let raw = at.w;
             if !(raw >= ALPHA_MIN) {
                 continue;
             }
+            let d = at.xy;
+            let gauss = at.z;
+            let mo = s_mean_opacity[j];
+            let conic = s_conic[j].xyz;
             var alpha = raw;
             var dalpha_draw = 1.0;
             if raw > ALPHA_MAX {

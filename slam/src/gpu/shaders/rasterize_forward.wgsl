@@ -32,17 +32,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         workgroupBarrier();
         let size = min(BATCH, here.end - batch);
         for (var j = 0u; j < size && !done; j++) {
-            let mo = s_mean_opacity[j];
-            let conic = s_conic[j].xyz;
-            let d = mo.xy - here.pixel;
-            let power = splat_power(conic, d);
-            if below_cutoff(j, power) {
-                continue;
-            }
-            let raw = mo.z * exp(power);
+            let raw = splat_at(j, here.pixel).w;
             if !(raw >= ALPHA_MIN) {
                 continue;
             }
+            let mo = s_mean_opacity[j];
             let alpha = min(raw, ALPHA_MAX);
             let next_t = t * (1.0 - alpha);
             if next_t < TRANSMITTANCE_MIN {

@@ -53,8 +53,17 @@ fn splat_power(conic: vec3<f32>, d: vec2<f32>) -> f32 {
     return -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
 }
 
-// Whether batch slot `j` is certainly below ALPHA_MIN at `power`: a margin far above f32
-// rounding, so the exact test on alpha still decides every pixel it lets through.
-fn below_cutoff(j: u32, power: f32) -> bool {
-    return power < s_conic[j].w - POWER_CULL_MARGIN;
+// Batch slot `j` at `pixel`: the offset (mean minus pixel) in xy, the Gaussian's value in z and
+// opacity times it (alpha before clamping) in w. Where the exponent is certainly below the
+// alpha cut-off (with a margin far above f32 rounding, so the exact test on alpha still
+// decides every pixel let through) z = w = 0 and the exp is skipped.
+fn splat_at(j: u32, pixel: vec2<f32>) -> vec4<f32> {
+    let mo = s_mean_opacity[j];
+    let d = mo.xy - pixel;
+    let power = splat_power(s_conic[j].xyz, d);
+    if power < s_conic[j].w - POWER_CULL_MARGIN {
+        return vec4<f32>(d, 0.0, 0.0);
+    }
+    let gauss = exp(power);
+    return vec4<f32>(d, gauss, mo.z * gauss);
 }
