@@ -192,6 +192,14 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
     page.screenshot(path=str(args.artifacts / "viewer-dragged.png"))
 
     renders = int(page.eval_on_selector("#viewer", "c => c.dataset.renders"))
+    page.select_option("#viewer-mode", "depth")
+    page.wait_for_function(
+        f"() => Number(document.querySelector('#viewer').dataset.renders) > {renders} "
+        "&& document.querySelector('#viewer').dataset.mode === 'depth'", timeout=WAIT_MS)
+    status = (page.text_content("#viewer-status") or "").strip()
+    check("depth" in status and status.endswith(" m"), f"the viewer shows depth ({status!r})")
+
+    renders = int(page.eval_on_selector("#viewer", "c => c.dataset.renders"))
     page.select_option("#viewer-mode", "u_map")
     page.wait_for_function(
         f"() => Number(document.querySelector('#viewer').dataset.renders) > {renders} "
