@@ -79,6 +79,45 @@ async fn grpc_web_and_cors_work_over_http1() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_page_is_served_on_the_grpc_port_and_nothing_outside_it() {
+    let page = tempfile::tempdir().unwrap();
+    std::fs::write(page.path().join("index.html"), "<!doctype html><title>scout page</title>").unwrap();
+    std::fs::write(page.path().join("app.js"), "console.log(1)").unwrap();
+    let mut config = test_config();
+    config.web.dir = page.path().to_str().unwrap().to_string();
+    let server = start(config).await;
+    let get = |path: &str, method: &str| {
+        format!("{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").into_bytes()
+    };
+    let text = |bytes: Vec<u8>| String::from_utf8_lossy(&bytes).into_owned();
+
+    let index = text(http1(server.addr, get("/", "GET")).await);
+    assert!(index.starts_with("HTTP/1.1 200"), "{index}");
+    assert!(index.to_ascii_lowercase().contains("content-type: text/html"), "{index}");
+    assert!(index.ends_with("<!doctype html><title>scout page</title>"), "{index}");
+    let script = text(http1(server.addr, get("/app.js", "GET")).await);
+    assert!(script.to_ascii_lowercase().contains("content-type: text/javascript"), "{script}");
+    let head = text(http1(server.addr, get("/", "HEAD")).await);
+    assert!(head.starts_with("HTTP/1.1 200") && !head.contains("scout page"), "{head}");
+    for outside in ["/../Cargo.toml", "/missing.js", "/a/../index.html"] {
+        let response = text(http1(server.addr, get(outside, "GET")).await);
+        assert!(response.starts_with("HTTP/1.1 404"), "{outside}: {response}");
+    }
+    // gRPC still answers on the same port.
+    let mut client = client(&server).await;
+    client.list_sessions(v1::ListSessionsRequest {}).await.unwrap();
+    server.shutdown().await.unwrap();
+
+    // Without a page, a GET is not answered with one.
+    let mut config = test_config();
+    config.web.dir = String::new();
+    let server = start(config).await;
+    let response = text(http1(server.addr, get("/", "GET")).await);
+    assert!(!response.starts_with("HTTP/1.1 200"), "{response}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_count_frames_sessions_and_scheduler_work() {
     let server = start(test_config()).await;
     let mut client = client(&server).await;
