@@ -50,15 +50,13 @@ export function draw3d(canvas: HTMLCanvasElement, track: SessionTrack): void {
     radius = Math.max(radius, Math.hypot(p.pose.t[0] - centre[0], p.pose.t[1] - centre[1], p.pose.t[2] - centre[2]));
   }
   // A view from above and behind the first camera: yaw 35°, pitch 30° (y is down in the API).
-  const view = quatToMat([0, 0, 0, 1]);
   const yaw = (35 * Math.PI) / 180;
   const pitch = (30 * Math.PI) / 180;
   const project = (p: Vec3): [number, number] => {
     const d: Vec3 = [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]];
-    const r = mulVec(view, d);
-    const x = Math.cos(yaw) * r[0] - Math.sin(yaw) * r[2];
-    const z = Math.sin(yaw) * r[0] + Math.cos(yaw) * r[2];
-    const y = Math.cos(pitch) * r[1] - Math.sin(pitch) * z;
+    const x = Math.cos(yaw) * d[0] - Math.sin(yaw) * d[2];
+    const z = Math.sin(yaw) * d[0] + Math.cos(yaw) * d[2];
+    const y = Math.cos(pitch) * d[1] - Math.sin(pitch) * z;
     const scale = (Math.min(width, height) * 0.42) / radius;
     return [width / 2 + x * scale, height / 2 + y * scale];
   };

@@ -49,42 +49,25 @@ export function trackOf(id: string): SessionTrack {
   return track;
 }
 
-export function profileName(session: Session): string {
-  switch (session.pipeline?.profile) {
-    case PipelineProfile.SCOUT:
-      return "scout";
-    case PipelineProfile.FAST:
-      return "fast";
-    default:
-      return "?";
-  }
-}
+const PROFILE_NAMES: Partial<Record<PipelineProfile, string>> = {
+  [PipelineProfile.SCOUT]: "scout",
+  [PipelineProfile.FAST]: "fast",
+};
+const TRACKING_NAMES: Partial<Record<TrackingState, string>> = {
+  [TrackingState.OK]: "ok",
+  [TrackingState.LOST]: "lost",
+  [TrackingState.RELOCALIZED]: "relocalised",
+};
+const STATE_NAMES: Partial<Record<SessionState, string>> = {
+  [SessionState.ACTIVE]: "active",
+  [SessionState.CLOSING]: "closing",
+  [SessionState.CLOSED]: "closed",
+};
 
-export function trackingName(state: TrackingState): string {
-  switch (state) {
-    case TrackingState.OK:
-      return "ok";
-    case TrackingState.LOST:
-      return "lost";
-    case TrackingState.RELOCALIZED:
-      return "relocalised";
-    default:
-      return "–";
-  }
-}
-
-export function stateName(state: SessionState): string {
-  switch (state) {
-    case SessionState.ACTIVE:
-      return "active";
-    case SessionState.CLOSING:
-      return "closing";
-    case SessionState.CLOSED:
-      return "closed";
-    default:
-      return "?";
-  }
-}
+export const profileName = (session: Session): string =>
+  PROFILE_NAMES[session.pipeline?.profile ?? PipelineProfile.UNSPECIFIED] ?? "?";
+export const trackingName = (state: TrackingState): string => TRACKING_NAMES[state] ?? "–";
+export const stateName = (state: SessionState): string => STATE_NAMES[state] ?? "?";
 
 export function fps(row: SessionRow): number {
   const now = performance.now();

@@ -62,6 +62,10 @@ def number(page: Page, selector: str) -> int:
     return int(text.strip() or 0)
 
 
+def passed(message: str) -> None:
+    print(f"ok: {message}")
+
+
 def check(condition: bool, message: str) -> None:
     if not condition:
         raise SystemExit(f"browser test failed: {message}")
@@ -152,7 +156,7 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
 
     row = page.locator("#sessions tbody tr").first
     row.wait_for(timeout=60_000)
-    check(True, "the streaming session appears in the list")
+    passed("the streaming session appears in the list")
     page.wait_for_function("() => Number(document.querySelector('#sessions td.frames')?.textContent) > 0",
                            timeout=WAIT_MS)
     first = number(page, "#sessions td.frames")
@@ -169,7 +173,7 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
     page.wait_for_function(
         f"() => Number(document.querySelector('#trajectory-top').dataset.points) > {points}",
         timeout=WAIT_MS)
-    check(True, "the trajectory grows")
+    passed("the trajectory grows")
 
     page.wait_for_selector("#viewer-panel:not([hidden])", timeout=10_000)
     page.wait_for_function("() => Number(document.querySelector('#viewer').dataset.renders) >= 1",
@@ -221,7 +225,7 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
     STREAM[0].wait(timeout=WAIT_MS / 1000)
     page.wait_for_selector("#u-track-figure:not(.empty)", timeout=WAIT_MS)
     page.wait_for_function("() => document.querySelector('#keyframe-color').naturalWidth > 0", timeout=WAIT_MS)
-    check(True, "the session view shows the newest keyframe's colour and its u_track")
+    passed("the session view shows the newest keyframe's colour and its u_track")
     renders = int(page.eval_on_selector("#viewer", "c => c.dataset.renders"))
     page.select_option("#viewer-mode", "rgb")
     page.click("#viewer-latest")

@@ -203,22 +203,24 @@ impl SessionHandle {
         camera: PinholeCamera,
         camera_from_world: Isometry3<f64>,
     ) -> Result<(RenderedView, u64), ServerError> {
-        let map = self.map()?;
-        self.scheduler
-            .run(Priority::Render, &self.id, move || {
-                let view = map.render(camera, camera_from_world)?;
-                Ok::<_, ServerError>((view, map.status().version))
-            })
-            .await?
+        self.render_with(move |map| map.render(camera, camera_from_world)).await
     }
 
     /// Renders keyframe `index`'s own view (its pose and exposure, with `u_map`), as a
     /// render-class job.
     pub async fn render_keyframe(&self, index: u32) -> Result<(RenderedView, u64), ServerError> {
+        self.render_with(move |map| map.render_keyframe(index)).await
+    }
+
+    /// One render of the map as a render-class job, with the map version it shows.
+    async fn render_with(
+        &self,
+        render: impl FnOnce(&MapHandle) -> Result<RenderedView, scout_slam::EngineError> + Send + 'static,
+    ) -> Result<(RenderedView, u64), ServerError> {
         let map = self.map()?;
         self.scheduler
             .run(Priority::Render, &self.id, move || {
-                let view = map.render_keyframe(index)?;
+                let view = render(&map)?;
                 Ok::<_, ServerError>((view, map.status().version))
             })
             .await?
