@@ -173,8 +173,8 @@ pub struct TrackerConfig {
     /// Depth beyond this range (metres) is not used as a prior.
     pub max_depth_m: f64,
     /// RGB-D: after the flow-based solve, refine each frame's pose against the newest keyframe by
-    /// dense photometric and depth alignment (kept only when it converged and moved the pose
-    /// by less than 3 cm and 0.03 rad).
+    /// dense photometric and depth alignment at the processing size (kept only when it
+    /// converged and moved the pose by less than 3 cm and 0.03 rad). On by default.
     pub photometric_refinement: bool,
 }
 

@@ -377,10 +377,13 @@ mod tests {
     fn a_bundle_session_resumes_close_to_the_uninterrupted_run() {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
-        let (straight, resumed, _, drift, bytes) = interrupted_run(config, 20, 9);
+        let (straight, resumed, _, _, bytes) = interrupted_run(config.clone(), 20, 9);
         eprintln!("bundle ATE: uninterrupted {straight:.5} m, resumed {resumed:.5} m, checkpoint {bytes} B");
         assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
-        // The whole window is restored, so the resumed run is the uninterrupted one.
+        // The whole window is restored, so without the photometric refinement (whose keyframe
+        // starts again at the next keyframe) the resumed run is the uninterrupted one.
+        config.bundle.photometric_refinement = None;
+        let (_, _, _, drift, _) = interrupted_run(config, 20, 9);
         assert!(drift < 1e-9, "the resumed run drifted {drift} m from the uninterrupted one");
     }
 
@@ -401,6 +404,8 @@ mod tests {
         let mut config = PipelineConfig { tracker: TrackerKind::Bundle, ..PipelineConfig::default() };
         config.bundle.input = crate::track::input::InputConfig { height: 96, width: 128, crop_px: 0 };
         config.bundle.uncertainty = Some(Default::default());
+        // Without the photometric refinement, whose keyframe is not kept, the resumed run is exact.
+        config.bundle.photometric_refinement = None;
         let (straight, resumed, pipeline, drift, bytes) = interrupted_run(config, 14, 7);
         assert!(drift < 1e-9, "the resumed run drifted {drift} m from the uninterrupted one");
         eprintln!(

@@ -128,7 +128,17 @@ pub struct PhotometricRefinement {
 impl Default for PhotometricRefinement {
     fn default() -> Self {
         Self {
-            odometry: OdometryConfig { pyramid_levels: 3, ..OdometryConfig::default() },
+            // One level at the processing size, starting from BA's pose: the flow has already
+            // found the frame, so coarse levels only cost time. 1500 points and 6 iterations keep
+            // most of the full aligner's gain (BENCHMARKS.md, session 14: suite geometric-mean
+            // ATE ratio 0.85 against 0.72 for 3 levels × 6000 points × 12 iterations) at about a
+            // sixth of its cost (6 against 32 ms per frame at 640×480).
+            odometry: OdometryConfig {
+                pyramid_levels: 1,
+                iterations_per_level: 6,
+                max_points_per_level: 1500,
+                ..OdometryConfig::default()
+            },
             min_inlier_ratio: 0.5,
             max_correction_m: 0.03,
             max_correction_rad: 0.03,
@@ -167,7 +177,7 @@ impl Default for BundleConfig {
             huber_px: 0.05,
             tukey_sigmas: Some(DEFAULT_TUKEY_SIGMAS),
             consensus: Some(ConsensusConfig::default()),
-            photometric_refinement: None,
+            photometric_refinement: Some(PhotometricRefinement::default()),
             consistency: Some(ConsistencyConfig::default()),
             uncertainty: None,
         }
