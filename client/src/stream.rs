@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use nalgebra::Isometry3;
 use scout_proto::v1;
 use scout_slam::io::TrajectoryEntry;
@@ -151,7 +151,11 @@ pub async fn stream_session(
                 tracing::warn!(code = ?status.code(), message = status.message(), reconnects, "stream broke; reconnecting");
                 tokio::time::sleep(Duration::from_millis(200 * u64::from(reconnects))).await;
             }
-            Err(status) => bail!("Track stream failed: {}: {}", status.code(), status.message()),
+            Err(status) => {
+                let summary = format!("Track stream failed: {}: {}", status.code(), status.message());
+                // The status stays the source, so callers can tell the codes apart.
+                return Err(anyhow::Error::new(status).context(summary));
+            }
         }
     }
     let trajectory = fetch_trajectory(client, session_id).await?;

@@ -25,6 +25,8 @@ pub mod checkpoint;
 pub mod clock;
 pub mod config;
 pub mod error;
+#[cfg(feature = "fault-injection")]
+pub mod fault;
 pub mod manager;
 pub mod metrics;
 pub mod options;

@@ -39,6 +39,8 @@ pub struct Metrics {
     pub checkpoint_bytes: IntCounter,
     /// Checkpoint or journal writes that failed.
     pub checkpoint_failures: IntCounter,
+    /// Sessions whose engine failed (a panic in an engine job): they stay listed as FAILED.
+    pub sessions_failed: IntCounter,
 }
 
 impl Metrics {
@@ -87,6 +89,8 @@ impl Metrics {
         registry.register(Box::new(checkpoint_seconds.clone()))?;
         registry.register(Box::new(checkpoint_bytes.clone()))?;
         registry.register(Box::new(checkpoint_failures.clone()))?;
+        let sessions_failed = IntCounter::new("sessions_failed_total", "Sessions whose engine failed")?;
+        registry.register(Box::new(sessions_failed.clone()))?;
         registry.register(Box::new(frames.clone()))?;
         registry.register(Box::new(frame_latency.clone()))?;
         registry.register(Box::new(sessions_active.clone()))?;
@@ -112,6 +116,7 @@ impl Metrics {
             checkpoint_seconds,
             checkpoint_bytes,
             checkpoint_failures,
+            sessions_failed,
         })
     }
 

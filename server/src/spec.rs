@@ -48,6 +48,9 @@ pub enum SessionState {
     Active,
     /// Closed: no further frames.
     Closed,
+    /// The engine failed ([`SessionInfo::failure`] says why): no further frames; it can be read
+    /// and closed.
+    Failed,
 }
 
 /// What a client fixed when it created the session, besides the pipeline: its camera and how
@@ -114,4 +117,6 @@ pub struct SessionInfo {
     pub streaming: bool,
     /// Tracking state of the latest frame; `None` before the first.
     pub tracking: Option<TrackingStatus>,
+    /// Why the engine failed, when [`SessionState::Failed`].
+    pub failure: Option<String>,
 }

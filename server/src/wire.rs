@@ -58,8 +58,11 @@ const INPUT_KINDS: EnumTable<InputKind, v1::InputKind> =
     &[(InputKind::Rgbd, v1::InputKind::Rgbd), (InputKind::Rgb, v1::InputKind::Rgb)];
 const MAP_ENCODINGS: EnumTable<MapEncoding, v1::MapEncoding> =
     &[(MapEncoding::Png8, v1::MapEncoding::Png8), (MapEncoding::F16, v1::MapEncoding::F16)];
-const SESSION_STATES: EnumTable<SessionState, v1::SessionState> =
-    &[(SessionState::Active, v1::SessionState::Active), (SessionState::Closed, v1::SessionState::Closed)];
+const SESSION_STATES: EnumTable<SessionState, v1::SessionState> = &[
+    (SessionState::Active, v1::SessionState::Active),
+    (SessionState::Closed, v1::SessionState::Closed),
+    (SessionState::Failed, v1::SessionState::Failed),
+];
 const TRACKING_STATES: EnumTable<TrackingStatus, v1::TrackingState> = &[
     (TrackingStatus::Ok, v1::TrackingState::Ok),
     (TrackingStatus::Lost, v1::TrackingState::Lost),
@@ -189,6 +192,7 @@ pub fn session(info: &SessionInfo) -> v1::Session {
         pipeline: options_to_proto(&info.spec.resolved.to_options()).0,
         pipeline_description: info.spec.resolved.describe(),
         tracking: tracking_state(info.tracking),
+        failure: info.failure.clone().unwrap_or_default(),
     }
 }
 
@@ -280,6 +284,18 @@ pub fn closed_event(info: &SessionInfo, reason: &str, unix_ms: i64) -> v1::Sessi
         session_id: info.id.clone(),
         unix_ms,
         kind: Some(v1::session_event::Kind::Closed(v1::SessionClosed {
+            session: Some(session(info)),
+            reason: reason.to_string(),
+        })),
+    }
+}
+
+/// The event of a session whose engine failed.
+pub fn failed_event(info: &SessionInfo, reason: &str, unix_ms: i64) -> v1::SessionEvent {
+    v1::SessionEvent {
+        session_id: info.id.clone(),
+        unix_ms,
+        kind: Some(v1::session_event::Kind::Failed(v1::SessionFailed {
             session: Some(session(info)),
             reason: reason.to_string(),
         })),

@@ -26,7 +26,7 @@ function renderSessions(): void {
     tr.className = id === selected ? "selected" : "";
     const cells: [string, string][] = [
       ["name", s.name || id.slice(0, 8)],
-      ["state", stateName(s.state)],
+      ["state", s.failure ? `${stateName(s.state)}: ${s.failure}` : stateName(s.state)],
       ["profile", profileName(s)],
       ["frames", String(s.framesTracked)],
       ["keyframes", String(s.keyframes)],
@@ -82,6 +82,7 @@ async function watch(): Promise<void> {
             }
             break;
           case "closed":
+          case "failed":
             if (event.kind.value.session) {
               upsertSession(event.kind.value.session);
             }

@@ -62,6 +62,7 @@ const STATE_NAMES: Partial<Record<SessionState, string>> = {
   [SessionState.ACTIVE]: "active",
   [SessionState.CLOSING]: "closing",
   [SessionState.CLOSED]: "closed",
+  [SessionState.FAILED]: "failed",
 };
 
 export const profileName = (session: Session): string =>

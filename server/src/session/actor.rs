@@ -189,7 +189,16 @@ impl Actor {
             }
             Err(error) => {
                 tracing::error!(%error, "an engine job failed; the session's engine state is lost");
-                self.engine_failure = Some(error.to_string());
+                let reason = error.to_string();
+                self.engine_failure = Some(reason.clone());
+                let info = self.publish(|info| {
+                    info.state = SessionState::Failed;
+                    info.streaming = false;
+                    info.failure = Some(reason.clone());
+                });
+                let event = wire::failed_event(&info, &reason, unix_ms());
+                let _ = self.context.events.send(OwnedEvent { owner: info.owner.clone(), event });
+                self.context.metrics.sessions_failed.inc();
                 Err(error.into())
             }
         }
@@ -254,6 +263,8 @@ impl Actor {
             .with_pipeline(Priority::Track, move |pipeline| {
                 let _entered = span.enter();
                 let frame = wire::decode_frame(raw.frame, &spec.settings)?;
+                #[cfg(feature = "fault-injection")]
+                crate::fault::check_frame(&spec.settings.name, frame.sequence);
                 // Watchers see a keyframe's colour; copying it is cheap next to tracking.
                 let color = watched.then(|| frame.color.clone());
                 let result = pipeline.process(frame).map_err(ServerError::from)?;

@@ -167,6 +167,7 @@ impl SessionHandle {
             last_activity_unix_ms: unix_ms(),
             streaming: false,
             tracking: None,
+            failure: None,
         };
         let mirror = Arc::new(Mutex::new(Mirror { info, trajectory: pipeline.trajectory() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
