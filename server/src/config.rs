@@ -44,6 +44,19 @@ pub enum BackpressurePolicy {
     Reject,
 }
 
+/// When a session's journal reaches the disk (`checkpoints.fsync`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FsyncPolicy {
+    /// Checkpoints are synced; journal records are written to the OS before each update (they
+    /// survive a crash of the server, not of the machine). The default.
+    #[default]
+    Checkpoint,
+    /// Every journal record is synced before its update is sent: frames survive a power loss,
+    /// at the cost of one disk flush per frame (BENCHMARKS.md).
+    Frame,
+}
+
 /// The whole server configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -374,11 +387,13 @@ pub struct CheckpointsConfig {
     /// A checkpoint every this many keyframes (and at the first frame and at shutdown); frames
     /// in between are durable through a per-frame journal.
     pub every_keyframes: usize,
+    /// `checkpoint` (default) or `frame`: whether each journal record is synced to disk.
+    pub fsync: FsyncPolicy,
 }
 
 impl Default for CheckpointsConfig {
     fn default() -> Self {
-        Self { dir: String::new(), every_keyframes: 1 }
+        Self { dir: String::new(), every_keyframes: 1, fsync: FsyncPolicy::Checkpoint }
     }
 }
 
@@ -386,7 +401,9 @@ impl Default for CheckpointsConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ShutdownConfig {
-    /// How long open streams may take to finish their queued frames after SIGTERM.
+    /// After SIGTERM, the time in which streams finish their queued frames and sessions close
+    /// (or are checkpointed); what is still running when it ends is dropped and the server
+    /// exits.
     pub grace_s: u64,
 }
 
@@ -702,9 +719,13 @@ mod tests {
         let env = vec![
             ("SCOUT_CHECKPOINTS_DIR".to_string(), "/var/lib/scout".to_string()),
             ("SCOUT_CHECKPOINTS_EVERY_KEYFRAMES".to_string(), "5".to_string()),
+            ("SCOUT_CHECKPOINTS_FSYNC".to_string(), "frame".to_string()),
         ];
         let config = Config::load(None, env, &[]).unwrap();
         assert_eq!((config.checkpoints.dir.as_str(), config.checkpoints.every_keyframes), ("/var/lib/scout", 5));
+        assert_eq!(config.checkpoints.fsync, FsyncPolicy::Frame);
+        let bad = vec![("checkpoints.fsync".to_string(), "always".to_string())];
+        assert!(Config::load(None, Vec::new(), &bad).is_err());
     }
 
     #[test]

@@ -89,13 +89,17 @@ fn run(config: Config) -> anyhow::Result<()> {
         .thread_name("scout-io")
         .build()
         .context("cannot start the async runtime")?;
-    runtime.block_on(async {
+    let outcome = runtime.block_on(async {
         let server = scout_server::start(config).await?;
         wait_for_signal().await?;
         server.shutdown().await?;
         tracing::info!("scout-server stopped");
         Ok(())
-    })
+    });
+    // A blocking task cut short by the shutdown (a map refinement waiting for its mapping
+    // thread) must not hold the process: dropping the runtime would wait for it.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    outcome
 }
 
 async fn wait_for_signal() -> anyhow::Result<()> {

@@ -153,15 +153,23 @@ impl SessionManager {
 
     /// Closes every session (server shutdown); with checkpoints on, checkpoints them instead, so
     /// the next server resumes them.
+    /// All at once, so the grace period is not split between them; dropping the future stops
+    /// waiting (the sessions' actors go on with what they were doing).
     pub async fn close_all(&self, reason: &str) {
         let handles: Vec<SessionHandle> = read(&self.sessions).values().cloned().collect();
+        let suspend = self.context.checkpoints.is_some();
+        let mut closing = tokio::task::JoinSet::new();
         for handle in handles {
-            if self.context.checkpoints.is_some() {
-                let _ = handle.suspend().await;
-            } else {
-                let _ = handle.close(reason).await;
-            }
+            let reason = reason.to_string();
+            closing.spawn(async move {
+                if suspend {
+                    let _ = handle.suspend().await;
+                } else {
+                    let _ = handle.close(&reason).await;
+                }
+            });
         }
+        while closing.join_next().await.is_some() {}
     }
 
     /// Number of open sessions.

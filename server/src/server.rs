@@ -74,14 +74,30 @@ impl RunningServer {
     }
 
     /// Drains streams (queued frames still get their updates), closes every session (with
-    /// checkpoints on: checkpoints it, for the next server to resume), stops the
-    /// scheduler and waits for the transport to finish, at most the configured grace period.
+    /// checkpoints on: checkpoints it, for the next server to resume) and stops the scheduler,
+    /// all within the configured grace period: what is still running when it ends (a map's
+    /// final refinement on a CPU can take minutes) is cut short by stopping the scheduler, whose
+    /// refused jobs end those closes with the poses they have.
     pub async fn shutdown(self) -> Result<(), ServeError> {
         tracing::info!("shutting down: draining streams");
+        let deadline = tokio::time::Instant::now() + self.grace;
         let _ = self.shutdown.send(true);
-        let served = tokio::time::timeout(self.grace, self.task).await;
-        self.manager.close_all("server shutdown").await;
-        self.scheduler.shutdown();
+        let served = tokio::time::timeout_at(deadline, self.task).await;
+        let closing = self.manager.close_all("server shutdown");
+        tokio::pin!(closing);
+        if tokio::time::timeout_at(deadline, &mut closing).await.is_err() {
+            tracing::warn!(
+                grace_s = self.grace.as_secs(),
+                "sessions did not close within the grace period: stopping the engine (unfinished final \
+                 optimisations are dropped; checkpoints and journals already written stay)"
+            );
+            self.scheduler.shutdown();
+            if tokio::time::timeout(CLOSE_AFTER_STOP, &mut closing).await.is_err() {
+                tracing::warn!("sessions were still closing after the engine stopped; exiting without them");
+            }
+        } else {
+            self.scheduler.shutdown();
+        }
         match served {
             Ok(Ok(result)) => result,
             Ok(Err(join)) => Err(ServeError::Setup(format!("server task failed: {join}"))),
@@ -92,6 +108,10 @@ impl RunningServer {
         }
     }
 }
+
+/// How long sessions still closing when the grace period ends get after the scheduler stops
+/// (their engine jobs are refused then, so only bookkeeping is left).
+const CLOSE_AFTER_STOP: Duration = Duration::from_secs(2);
 
 /// Binds the listeners and starts serving in the background.
 pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
@@ -128,8 +148,9 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
     let mut manager = SessionManager::new(config.clone(), scheduler.clone(), metrics.clone());
     if !config.checkpoints.dir.is_empty() {
         let dir = std::path::Path::new(&config.checkpoints.dir);
-        let store = crate::checkpoint::CheckpointStore::open(dir, config.checkpoints.every_keyframes)
-            .map_err(|e| ServeError::Setup(format!("checkpoints.dir: {e}")))?;
+        let store =
+            crate::checkpoint::CheckpointStore::open(dir, config.checkpoints.every_keyframes, config.checkpoints.fsync)
+                .map_err(|e| ServeError::Setup(format!("checkpoints.dir: {e}")))?;
         manager = manager.with_checkpoints(store);
         // Before serving: a client reconnecting right after the restart finds its session.
         let restored = manager.restore_checkpoints().await;

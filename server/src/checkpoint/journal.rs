@@ -82,6 +82,7 @@ fn decode_record(record: &[u8]) -> Option<FrameResult> {
 mod tests {
     use super::*;
     use crate::checkpoint::{CheckpointStore, JOURNAL};
+    use crate::config::FsyncPolicy;
 
     fn result(sequence: u64) -> FrameResult {
         let world_from_camera = Isometry3::new(
@@ -100,7 +101,7 @@ mod tests {
     #[test]
     fn journal_records_round_trip_and_a_torn_tail_is_dropped() {
         let dir = tempfile::tempdir().unwrap();
-        let store = CheckpointStore::open(dir.path(), 1).unwrap();
+        let store = CheckpointStore::open(dir.path(), 1, FsyncPolicy::Checkpoint).unwrap();
         let mut disk = store.writer("s1");
         for s in 0..5 {
             disk.journal(&result(s)).unwrap();
@@ -117,5 +118,17 @@ mod tests {
         );
         assert_eq!((r.is_keyframe, r.keyframe_index), (false, 0));
         assert!(back[1].is_keyframe);
+    }
+
+    #[test]
+    fn synced_journal_records_read_back_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = CheckpointStore::open(dir.path(), 1, FsyncPolicy::Frame).unwrap();
+        let mut disk = store.writer("s1");
+        for s in 0..4 {
+            disk.journal(&result(s)).unwrap();
+        }
+        let back = read_journal(&disk.dir().join(JOURNAL), None).unwrap();
+        assert_eq!(back.iter().map(|r| r.sequence).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
     }
 }

@@ -30,6 +30,8 @@ use std::time::Instant;
 use scout_slam::EngineError;
 use scout_slam::pipeline::{FrameResult, PipelineCheckpoint};
 
+use crate::config::FsyncPolicy;
+
 mod journal;
 mod manifest;
 
@@ -63,6 +65,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EngineError> {
 pub struct CheckpointStore {
     root: PathBuf,
     every_keyframes: usize,
+    fsync: FsyncPolicy,
 }
 
 /// A session read back from its directory, ready to become an actor.
@@ -94,10 +97,11 @@ impl LoadedSession {
 }
 
 impl CheckpointStore {
-    /// A store under `root` (created if missing), checkpointing every `every_keyframes` keyframes.
-    pub fn open(root: &Path, every_keyframes: usize) -> Result<Self, EngineError> {
+    /// A store under `root` (created if missing), checkpointing every `every_keyframes` keyframes
+    /// and syncing journal records as `fsync` says.
+    pub fn open(root: &Path, every_keyframes: usize, fsync: FsyncPolicy) -> Result<Self, EngineError> {
         std::fs::create_dir_all(root).map_err(|e| io(root, e))?;
-        Ok(Self { root: root.to_path_buf(), every_keyframes: every_keyframes.max(1) })
+        Ok(Self { root: root.to_path_buf(), every_keyframes: every_keyframes.max(1), fsync })
     }
 
     /// The directory of session `id`.
@@ -117,6 +121,7 @@ impl CheckpointStore {
             journal: None,
             every_keyframes: self.every_keyframes,
             keyframes_since: 0,
+            fsync: self.fsync,
         }
     }
 
@@ -191,6 +196,7 @@ pub struct SessionDisk {
     held: BTreeSet<u32>,
     every_keyframes: usize,
     keyframes_since: usize,
+    fsync: FsyncPolicy,
 }
 
 impl SessionDisk {
@@ -217,8 +223,9 @@ impl SessionDisk {
         self.keyframes_since >= self.every_keyframes
     }
 
-    /// Appends a frame's journal record (written to the OS before its update is sent: it
-    /// survives a crash of the server, not of the machine).
+    /// Appends a frame's journal record before its update is sent: written to the OS (it
+    /// survives a crash of the server), and with [`FsyncPolicy::Frame`] synced to the disk (it
+    /// survives one of the machine).
     pub fn journal(&mut self, result: &FrameResult) -> Result<(), EngineError> {
         let path = self.dir.join(JOURNAL);
         if self.journal.is_none() {
@@ -226,7 +233,11 @@ impl SessionDisk {
             self.journal = Some(OpenOptions::new().create(true).append(true).open(&path).map_err(|e| io(&path, e))?);
         }
         let Some(file) = &mut self.journal else { return Ok(()) };
-        file.write_all(&encode_record(result)).map_err(|e| io(&path, e))
+        file.write_all(&encode_record(result)).map_err(|e| io(&path, e))?;
+        if self.fsync == FsyncPolicy::Frame {
+            file.sync_data().map_err(|e| io(&path, e))?;
+        }
+        Ok(())
     }
 
     /// Writes a checkpoint: new keyframe blobs, the state, then the manifest; then removes what

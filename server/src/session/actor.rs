@@ -15,7 +15,7 @@ use super::{ActorContext, Command, OwnedEvent, RawFrame, SessionHandle, lock};
 use crate::checkpoint::SessionDisk;
 use crate::clock::unix_ms;
 use crate::error::ServerError;
-use crate::scheduler::Priority;
+use crate::scheduler::{Priority, SchedulerError};
 use crate::spec::{SessionInfo, SessionSpec, SessionState};
 use crate::wire;
 
@@ -188,17 +188,20 @@ impl Actor {
                 Ok(result)
             }
             Err(error) => {
-                tracing::error!(%error, "an engine job failed; the session's engine state is lost");
                 let reason = error.to_string();
                 self.engine_failure = Some(reason.clone());
-                let info = self.publish(|info| {
-                    info.state = SessionState::Failed;
-                    info.streaming = false;
-                    info.failure = Some(reason.clone());
-                });
-                let event = wire::failed_event(&info, &reason, unix_ms());
-                let _ = self.context.events.send(OwnedEvent { owner: info.owner.clone(), event });
-                self.context.metrics.sessions_failed.inc();
+                // A job refused at shutdown loses the pipeline too, but nothing failed.
+                if matches!(error, SchedulerError::Panicked(_)) {
+                    tracing::error!(%error, "an engine job failed; the session's engine state is lost");
+                    let info = self.publish(|info| {
+                        info.state = SessionState::Failed;
+                        info.streaming = false;
+                        info.failure = Some(reason.clone());
+                    });
+                    let event = wire::failed_event(&info, &reason, unix_ms());
+                    let _ = self.context.events.send(OwnedEvent { owner: info.owner.clone(), event });
+                    self.context.metrics.sessions_failed.inc();
+                }
                 Err(error.into())
             }
         }
