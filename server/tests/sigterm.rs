@@ -3,13 +3,15 @@
 #![allow(clippy::unwrap_used)] // a panic is the failure report
 
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdout, Command, Stdio};
 
+/// The server binary on an ephemeral port with `extra` arguments: the process, the rest of its
+/// log, and the address it listens on.
 #[cfg(unix)]
-#[test]
-fn sigterm_drains_and_exits_zero() {
+fn spawn_server(extra: &[&str]) -> (Child, std::io::Lines<BufReader<ChildStdout>>, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_scout-server"))
         .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
+        .args(extra)
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
         .stdout(Stdio::piped())
@@ -19,6 +21,13 @@ fn sigterm_drains_and_exits_zero() {
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let listening = lines.by_ref().map(Result::unwrap).find(|line| line.contains("listening")).unwrap();
     let addr = listening.split("addr=").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
+    (child, lines, addr)
+}
+
+#[cfg(unix)]
+#[test]
+fn sigterm_drains_and_exits_zero() {
+    let (mut child, lines, addr) = spawn_server(&[]);
 
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     runtime.block_on(async {
@@ -79,19 +88,9 @@ fn plane_frame(sequence: u64, width: u32, height: u32) -> scout_proto::v1::Frame
 fn sigterm_with_a_mapping_session_exits_within_the_grace_period() {
     use scout_proto::v1;
     let grace_s = 2;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_scout-server"))
-        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
-        .args(["--set", "mapping.enabled=true", "--set", "mapping.preset=paper"])
-        .args(["--set", &format!("shutdown.grace_s={grace_s}")])
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let listening = lines.by_ref().map(Result::unwrap).find(|line| line.contains("listening")).unwrap();
-    let addr = listening.split("addr=").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
+    let grace = format!("shutdown.grace_s={grace_s}");
+    let (mut child, lines, addr) =
+        spawn_server(&["--set", "mapping.enabled=true", "--set", "mapping.preset=paper", "--set", &grace]);
 
     let (width, height) = (160, 120);
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
