@@ -105,6 +105,12 @@ pub struct SessionsConfig {
     pub backpressure: BackpressurePolicy,
     /// Largest accepted gRPC message, bytes (one frame must fit).
     pub max_message_bytes: usize,
+    /// An HTTP/2 ping on every connection this often (seconds), so a client that vanished
+    /// without closing its connection (power loss, a dropped network) is noticed.
+    pub keepalive_interval_s: u64,
+    /// A connection whose ping is not answered within this many seconds is closed, and its
+    /// streams (a session's Track stream) are freed.
+    pub keepalive_timeout_s: u64,
 }
 
 /// The shared compute scheduler.
@@ -452,6 +458,8 @@ impl Default for SessionsConfig {
             frame_queue: 8,
             backpressure: BackpressurePolicy::Block,
             max_message_bytes: 16 * 1024 * 1024,
+            keepalive_interval_s: 20,
+            keepalive_timeout_s: 10,
         }
     }
 }
@@ -557,6 +565,8 @@ impl Config {
             ("sessions.frame_queue", self.sessions.frame_queue),
             ("scheduler.max_concurrent", self.scheduler.max_concurrent),
             ("sessions.max_message_bytes", self.sessions.max_message_bytes),
+            ("sessions.keepalive_interval_s", self.sessions.keepalive_interval_s as usize),
+            ("sessions.keepalive_timeout_s", self.sessions.keepalive_timeout_s as usize),
             ("mapping.inbox", self.mapping.inbox),
             ("checkpoints.every_keyframes", self.checkpoints.every_keyframes),
         ];

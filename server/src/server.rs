@@ -203,6 +203,8 @@ pub async fn start(config: Config) -> Result<RunningServer, ServeError> {
     let mut signal = shutdown_rx;
     let router = tonic::transport::Server::builder()
         .accept_http1(true)
+        .http2_keepalive_interval(Some(Duration::from_secs(config.sessions.keepalive_interval_s)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(config.sessions.keepalive_timeout_s)))
         .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
         .layer(crate::web::PageLayer::new(page_dir.as_deref()))
         .layer(cors)

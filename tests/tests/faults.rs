@@ -1,6 +1,7 @@
-//! Faults inside the engine: a panic in one session's engine job (injected through the test-only
+//! Faults: a panic in one session's engine job (injected through the test-only
 //! `scout_server::fault` hook) leaves that session FAILED, with the reason in GetSession and in
-//! WatchSession, while a session beside it tracks to the end.
+//! WatchSession, while a session beside it tracks to the end; a client whose network goes
+//! silent without closing the connection has its stream freed by the HTTP/2 keepalive.
 
 #![allow(clippy::unwrap_used)] // test helpers unwrap: a panic is the failure report
 
@@ -10,7 +11,11 @@ use scout_client::stream::{SessionOptions, StreamOptions, create_session_with, s
 use scout_e2e::{client, small_scene, start, test_config};
 use scout_proto::v1;
 use scout_server::config::Profile;
+use tokio::io::copy_bidirectional;
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, watch};
 use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -82,4 +87,70 @@ fn status_of(error: &anyhow::Error) -> &tonic::Status {
         .chain()
         .find_map(|e| e.downcast_ref::<tonic::Status>())
         .unwrap_or_else(|| panic!("no gRPC status in {error:#}"))
+}
+
+/// A TCP relay to `target` for one connection that, once `cut` turns true, stops relaying in
+/// both directions but keeps both sockets open: the network went silent, nobody sent a FIN.
+async fn silent_relay(target: std::net::SocketAddr) -> (std::net::SocketAddr, watch::Sender<bool>) {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (cut, mut cut_seen) = watch::channel(false);
+    tokio::spawn(async move {
+        let (mut inbound, _) = listener.accept().await.unwrap();
+        let mut outbound = TcpStream::connect(target).await.unwrap();
+        tokio::select! {
+            _ = copy_bidirectional(&mut inbound, &mut outbound) => {}
+            _ = cut_seen.wait_for(|cut| *cut) => {}
+        }
+        // Held open, silent, until the test ends.
+        std::future::pending::<()>().await;
+        drop((inbound, outbound));
+    });
+    (addr, cut)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_whose_network_goes_silent_has_its_stream_freed() {
+    let mut config = test_config();
+    config.sessions.keepalive_interval_s = 1;
+    config.sessions.keepalive_timeout_s = 1;
+    let server = start(config).await;
+    let mut direct = client(&server).await;
+    let source = small_scene("static_xyz", 4, 80, 60);
+    let id = create_session_with(&mut direct, source.as_ref(), "vanishing", &SessionOptions::profile(Profile::Fast))
+        .await
+        .unwrap();
+
+    let (relay, cut) = silent_relay(server.addr).await;
+    let mut remote = scout_client::connect::connect(&format!("http://{relay}"), None).await.unwrap();
+    let (requests, outgoing) = mpsc::channel(4);
+    requests
+        .send(v1::TrackRequest {
+            kind: Some(v1::track_request::Kind::Start(v1::TrackStart { session_id: id.clone() })),
+        })
+        .await
+        .unwrap();
+    let mut responses = remote.track(ReceiverStream::new(outgoing)).await.unwrap().into_inner();
+    let ready = responses.message().await.unwrap().unwrap();
+    assert!(matches!(ready.kind, Some(v1::track_response::Kind::Ready(_))));
+    let session = direct.get_session(v1::GetSessionRequest { session_id: id.clone() }).await.unwrap().into_inner();
+    assert!(session.streaming);
+
+    // The client's network goes silent; its stream stays open on its side (`requests` lives).
+    cut.send(true).unwrap();
+    let mut polls = 0;
+    loop {
+        let session = direct.get_session(v1::GetSessionRequest { session_id: id.clone() }).await.unwrap().into_inner();
+        if !session.streaming {
+            break;
+        }
+        // Keepalive notices within about 2 s; a minute means it never did.
+        assert!(polls < 600, "the silent client's stream was not freed");
+        polls += 1;
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    // The session itself stays, for the client to reconnect to.
+    direct.close_session(v1::CloseSessionRequest { session_id: id }).await.unwrap();
+    drop(requests);
+    server.shutdown().await.unwrap();
 }
