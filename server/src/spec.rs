@@ -119,4 +119,6 @@ pub struct SessionInfo {
     pub tracking: Option<TrackingStatus>,
     /// Why the engine failed, when [`SessionState::Failed`].
     pub failure: Option<String>,
+    /// The latest failed checkpoint or journal write, until a checkpoint succeeds.
+    pub checkpoint_error: Option<String>,
 }

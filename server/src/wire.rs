@@ -193,6 +193,7 @@ pub fn session(info: &SessionInfo) -> v1::Session {
         pipeline_description: info.spec.resolved.describe(),
         tracking: tracking_state(info.tracking),
         failure: info.failure.clone().unwrap_or_default(),
+        checkpoint_error: info.checkpoint_error.clone().unwrap_or_default(),
     }
 }
 

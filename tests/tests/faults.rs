@@ -154,3 +154,47 @@ async fn a_client_whose_network_goes_silent_has_its_stream_freed() {
     drop(requests);
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unwritable_checkpoint_directory_is_reported_while_tracking_goes_on() {
+    let root = tempfile::tempdir().unwrap();
+    let mut config = test_config();
+    config.checkpoints.dir = root.path().display().to_string();
+    let server = start(config).await;
+    let mut c = client(&server).await;
+    let source = small_scene("static_xyz", 24, 80, 60);
+    // A keyframe (so a checkpoint) every few frames.
+    let mut options = SessionOptions::profile(Profile::Fast);
+    options.pipeline.odometry.keyframe_flow_px = Some(1.0);
+    let id = create_session_with(&mut c, source.as_ref(), "disk trouble", &options).await.unwrap();
+    let part = |frames| StreamOptions { stop_after: Some(frames), ..StreamOptions::default() };
+    let get = |c: &mut scout_client::connect::ScoutClient, id: &str| {
+        let request = v1::GetSessionRequest { session_id: id.to_string() };
+        let mut c = c.clone();
+        async move { c.get_session(request).await.unwrap().into_inner() }
+    };
+    stream_session(&c, &id, Arc::clone(&source), &part(4), &|_| {}).await.unwrap();
+    assert!(get(&mut c, &id).await.checkpoint_error.is_empty());
+
+    // The session's directory turns into a file: nothing can be written inside it any more.
+    let dir = root.path().join(&id);
+    let moved = root.path().join("moved-away");
+    std::fs::rename(&dir, &moved).unwrap();
+    std::fs::write(&dir, b"not a directory").unwrap();
+    let failures = server.metrics().checkpoint_failures.get();
+    stream_session(&c, &id, Arc::clone(&source), &part(10), &|_| {}).await.unwrap();
+    let session = get(&mut c, &id).await;
+    assert_eq!(session.frames_tracked, 14, "tracking goes on");
+    assert!(session.checkpoint_error.contains("checkpoint failed"), "{:?}", session.checkpoint_error);
+    assert!(server.metrics().checkpoint_failures.get() > failures);
+
+    // Writable again: the next checkpoint succeeds and the report clears.
+    std::fs::remove_file(&dir).unwrap();
+    std::fs::rename(&moved, &dir).unwrap();
+    stream_session(&c, &id, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
+    let session = get(&mut c, &id).await;
+    assert_eq!(session.frames_tracked, 24);
+    assert!(session.checkpoint_error.is_empty(), "{:?}", session.checkpoint_error);
+    c.close_session(v1::CloseSessionRequest { session_id: id }).await.unwrap();
+    server.shutdown().await.unwrap();
+}

@@ -122,6 +122,7 @@ impl CheckpointStore {
             every_keyframes: self.every_keyframes,
             keyframes_since: 0,
             fsync: self.fsync,
+            failure: None,
         }
     }
 
@@ -197,9 +198,22 @@ pub struct SessionDisk {
     every_keyframes: usize,
     keyframes_since: usize,
     fsync: FsyncPolicy,
+    /// The latest failed write (journal, serialisation or checkpoint), until a checkpoint
+    /// succeeds.
+    failure: Option<String>,
 }
 
 impl SessionDisk {
+    /// The latest durability failure since the last checkpoint that was written.
+    pub fn failure(&self) -> Option<&str> {
+        self.failure.as_deref()
+    }
+
+    /// Records a failed write (it shows in the session's status until a checkpoint succeeds).
+    pub fn note_failure(&mut self, error: impl std::fmt::Display) {
+        self.failure = Some(error.to_string());
+    }
+
     /// The session directory.
     pub fn dir(&self) -> &Path {
         &self.dir
@@ -288,6 +302,7 @@ impl SessionDisk {
             },
         }
         self.keyframes_since = 0;
+        self.failure = None;
         Ok(WriteReport { bytes, seconds: started.elapsed().as_secs_f64() })
     }
 

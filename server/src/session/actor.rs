@@ -121,6 +121,7 @@ impl Actor {
                     if let Some(checkpoint) = self.pending.take() {
                         self.write_checkpoint(checkpoint, false).await;
                     }
+                    self.publish_durability();
                 }
                 Some(Command::Suspend { reply }) => {
                     self.checkpoint_now(true).await;
@@ -155,7 +156,7 @@ impl Actor {
     }
 
     /// Applies `change` to the published description; returns the new description.
-    fn publish(&self, change: impl FnOnce(&mut SessionInfo)) -> SessionInfo {
+    pub(super) fn publish(&self, change: impl FnOnce(&mut SessionInfo)) -> SessionInfo {
         let mut mirror = lock(&self.handle.mirror);
         change(&mut mirror.info);
         mirror.info.clone()

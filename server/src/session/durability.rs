@@ -1,6 +1,7 @@
 //! The actor's durability: each frame's journal record, and checkpoints of its engine state
-//! through [`crate::checkpoint`]. A disk failure is logged and counted and never fails a frame:
-//! the session goes on in memory from its previous checkpoint.
+//! through [`crate::checkpoint`]. A disk failure is logged, counted and shown in the session's
+//! status (`checkpoint_error`, until a checkpoint succeeds), and never fails a frame: the
+//! session goes on in memory from its previous checkpoint.
 
 use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
@@ -29,6 +30,7 @@ pub(super) fn journal_and_serialise(
     if let Err(error) = disk.journal(result) {
         metrics.checkpoint_failures.inc();
         tracing::error!(%error, sequence = result.sequence, "journal append failed");
+        disk.note_failure(format!("journal append failed: {error}"));
     }
     if !(disk.due(result.is_keyframe) || pipeline.frames_tracked() == 1) {
         return None;
@@ -42,6 +44,7 @@ pub(super) fn journal_and_serialise(
         Err(error) => {
             metrics.checkpoint_failures.inc();
             tracing::error!(%error, "checkpoint serialisation failed");
+            disk.note_failure(format!("checkpoint serialisation failed: {error}"));
             None
         }
     }
@@ -105,6 +108,18 @@ impl Actor {
     fn checkpoint_failed(&self, error: &str) {
         self.context.metrics.checkpoint_failures.inc();
         tracing::error!(%error, "checkpoint failed; the session goes on from its previous checkpoint");
+        if let Some(disk) = &self.disk {
+            lock_disk(disk).note_failure(format!("checkpoint failed: {error}"));
+        }
+    }
+
+    /// Shows the disk's latest failure (or its absence) in the session's description.
+    pub(super) fn publish_durability(&self) {
+        let Some(disk) = &self.disk else { return };
+        let failure = lock_disk(disk).failure().map(str::to_string);
+        if self.handle.info().checkpoint_error != failure {
+            self.publish(|info| info.checkpoint_error = failure);
+        }
     }
 
     /// Removes the session's checkpoint: a closed session must not come back after a restart.

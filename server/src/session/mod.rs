@@ -168,6 +168,7 @@ impl SessionHandle {
             streaming: false,
             tracking: None,
             failure: None,
+            checkpoint_error: None,
         };
         let mirror = Arc::new(Mutex::new(Mirror { info, trajectory: pipeline.trajectory() }));
         let (inbox, commands) = mpsc::channel(context.frame_queue);
