@@ -11,6 +11,7 @@
 
 pub mod connect;
 pub mod demo;
+pub mod loadtest;
 pub mod offline;
 pub mod render_score;
 pub mod renders;

@@ -10,7 +10,7 @@ use scout_client::demo::{DemoOptions, run_demo};
 use scout_client::offline::run_offline_then;
 use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
 use scout_client::report::{format_ate, frame_progress};
-use scout_client::source::{CameraChoice, FrameSource, TumSource};
+use scout_client::source::{CameraChoice, FrameSource, SynthSource, TumSource};
 use scout_client::stream::{
     SessionOptions, StreamOptions, close_session, fetch_trajectory, open_session, stream_session,
 };
@@ -50,6 +50,53 @@ enum Command {
     Synth(SynthArgs),
     /// Score keyframe renders (`run --render-dir`) against a generated sequence's static views: PSNR / SSIM off the movers, PSNR on them.
     Score(ScoreArgs),
+    /// Load-test a server: N concurrent sessions streaming at F frames/s; pose latency percentiles, throughput, errors, server memory.
+    Loadtest(LoadtestArgs),
+}
+
+#[derive(Debug, Args)]
+#[command(after_help = "Examples:
+  scout loadtest --sessions 8 --fps 5 --duration 60 --profile fast
+  scout loadtest --sessions 32 --fps 1 --duration 600 --synth static_xyz --json > soak.json
+  scout loadtest --server http://10.0.0.5:50051 --metrics http://10.0.0.5:9464/metrics --tum walk
+
+Each session streams the same frames (played forwards and backwards, so the camera never jumps)
+at most F per second; a server that pushes back shows as fewer frames/s than asked. Refused
+sessions and failed streams are counted by gRPC status code.")]
+struct LoadtestArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Concurrent sessions.
+    #[arg(long, default_value_t = 4)]
+    sessions: usize,
+    /// Frames per second each session sends (at most).
+    #[arg(long, default_value_t = 5.0)]
+    fps: f64,
+    /// How long to stream, seconds.
+    #[arg(long, default_value_t = 30)]
+    duration: u64,
+    /// Stream this dataset folder (TUM layout) ...
+    #[arg(long, conflicts_with = "synth")]
+    tum: Option<PathBuf>,
+    /// ... or a generated scene (`scout synth --list` shows the presets).
+    #[arg(long, default_value = "static_xyz")]
+    synth: String,
+    /// Frames of the generated scene (its size is the preset's).
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    #[command(flatten)]
+    camera: CameraArgs,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
+    /// The server's Prometheus endpoint, sampled every second for its memory and queue depths.
+    #[arg(long, default_value = "http://127.0.0.1:9464/metrics")]
+    metrics: String,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Debug, Args)]
@@ -410,6 +457,7 @@ async fn run(command: Command) -> anyhow::Result<()> {
         Command::Render(args) => render(args).await,
         Command::Synth(args) => synth(args),
         Command::Score(args) => score(args),
+        Command::Loadtest(args) => loadtest(args).await,
     }
 }
 
@@ -476,6 +524,68 @@ fn output_path(out: &Path, index: usize, total: usize) -> PathBuf {
         None => format!("{stem}.{index}"),
     };
     out.with_file_name(name)
+}
+
+async fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
+    let source: Arc<dyn FrameSource> = match &args.tum {
+        Some(dir) => Arc::new(TumSource::open(dir, &args.camera.choice(), args.camera.depth_scale)?),
+        None => Arc::new(SynthSource::preset(&args.synth, Some(args.frames))?),
+    };
+    let options = scout_client::loadtest::LoadtestOptions {
+        server: args.server.server.clone(),
+        token: args.server.token.clone(),
+        sessions: args.sessions,
+        fps: args.fps,
+        duration: std::time::Duration::from_secs(args.duration),
+        session: args.pipeline.session_options()?,
+        metrics_url: (!args.metrics.is_empty()).then(|| args.metrics.clone()),
+    };
+    let camera = source.camera();
+    eprintln!(
+        "loadtest: {} sessions at {} frames/s for {} s against {}, {} ({}x{}, {} frames)",
+        args.sessions,
+        args.fps,
+        args.duration,
+        args.server.server,
+        source.name(),
+        camera.width,
+        camera.height,
+        source.len()
+    );
+    let progress = Arc::new(scout_client::loadtest::LoadtestProgress::default());
+    let bar = indicatif::ProgressBar::new(args.duration);
+    if args.quiet || args.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    if let Ok(style) = indicatif::ProgressStyle::with_template("[{bar:40}] {pos}/{len} s  {msg}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    let ticker = {
+        let (bar, progress) = (bar.clone(), Arc::clone(&progress));
+        tokio::spawn(async move {
+            let started = std::time::Instant::now();
+            loop {
+                tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+                bar.set_position(started.elapsed().as_secs());
+                bar.set_message(format!(
+                    "{} sent, {} tracked, {} errors",
+                    progress.sent.load(std::sync::atomic::Ordering::Relaxed),
+                    progress.tracked.load(std::sync::atomic::Ordering::Relaxed),
+                    progress.errors.load(std::sync::atomic::Ordering::Relaxed)
+                ));
+            }
+        })
+    };
+    let report = scout_client::loadtest::run_loadtest(source, &options, progress).await;
+    ticker.abort();
+    bar.finish_and_clear();
+    let report = report?;
+    if args.json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.to_text());
+    }
+    Ok(())
 }
 
 async fn stream(args: StreamArgs) -> anyhow::Result<()> {

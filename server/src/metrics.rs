@@ -41,6 +41,8 @@ pub struct Metrics {
     pub checkpoint_failures: IntCounter,
     /// Sessions whose engine failed (a panic in an engine job): they stay listed as FAILED.
     pub sessions_failed: IntCounter,
+    /// The server process's resident memory, bytes (read from /proc at every scrape; Linux).
+    pub resident_memory_bytes: IntGauge,
 }
 
 impl Metrics {
@@ -91,6 +93,9 @@ impl Metrics {
         registry.register(Box::new(checkpoint_failures.clone()))?;
         let sessions_failed = IntCounter::new("sessions_failed_total", "Sessions whose engine failed")?;
         registry.register(Box::new(sessions_failed.clone()))?;
+        let resident_memory_bytes =
+            IntGauge::new("process_resident_memory_bytes", "Resident memory of the server process")?;
+        registry.register(Box::new(resident_memory_bytes.clone()))?;
         registry.register(Box::new(frames.clone()))?;
         registry.register(Box::new(frame_latency.clone()))?;
         registry.register(Box::new(sessions_active.clone()))?;
@@ -117,17 +122,29 @@ impl Metrics {
             checkpoint_bytes,
             checkpoint_failures,
             sessions_failed,
+            resident_memory_bytes,
         })
     }
 
     /// The metrics in Prometheus text exposition format.
     pub fn render(&self) -> String {
+        if let Some(bytes) = resident_bytes() {
+            self.resident_memory_bytes.set(bytes);
+        }
         let mut buffer = Vec::new();
         if let Err(e) = TextEncoder::new().encode(&self.registry.gather(), &mut buffer) {
             return format!("# error encoding metrics: {e}\n");
         }
         String::from_utf8_lossy(&buffer).into_owned()
     }
+}
+
+/// `VmRSS` of this process from `/proc/self/status`, bytes; `None` where there is no such file.
+fn resident_bytes() -> Option<i64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: i64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// Serves `GET /metrics` on `addr` until `shutdown` resolves.
