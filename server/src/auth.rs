@@ -43,11 +43,26 @@ impl Authenticator {
         let token = header
             .strip_prefix("Bearer ")
             .ok_or_else(|| Status::unauthenticated("authorization metadata must be `Bearer <token>`"))?;
-        self.tenants_by_token
-            .get(token.trim())
-            .map(|tenant| Tenant(tenant.clone()))
-            .ok_or_else(|| Status::unauthenticated("unknown token"))
+        // Every known token is compared, each in time independent of where it differs, so the
+        // answer's timing does not tell a caller how much of a guess was right.
+        let token = token.trim().as_bytes();
+        let mut tenant = None;
+        for (known, owner) in self.tenants_by_token.iter() {
+            if constant_time_eq(known.as_bytes(), token) {
+                tenant = Some(owner);
+            }
+        }
+        tenant.map(|t| Tenant(t.clone())).ok_or_else(|| Status::unauthenticated("unknown token"))
     }
+}
+
+/// Byte equality that looks at every byte of equal-length inputs (lengths are not secret).
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let difference = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
+    std::hint::black_box(difference) == 0
 }
 
 impl tonic::service::Interceptor for Authenticator {
@@ -76,8 +91,17 @@ mod tests {
         config.tokens.insert("t0k3n".into(), "acme".into());
         let auth = Authenticator::new(&config);
         assert_eq!(auth.tenant_for(Some("Bearer t0k3n")).unwrap(), Tenant("acme".into()));
-        for bad in [None, Some("t0k3n"), Some("Bearer nope")] {
+        for bad in [None, Some("t0k3n"), Some("Bearer nope"), Some("Bearer t0k3m"), Some("Bearer t0k3nn")] {
             assert_eq!(auth.tenant_for(bad).unwrap_err().code(), tonic::Code::Unauthenticated);
         }
+    }
+
+    #[test]
+    fn token_comparison_needs_every_byte() {
+        assert!(constant_time_eq(b"abc", b"abc"));
+        assert!(!constant_time_eq(b"abc", b"abd"));
+        assert!(!constant_time_eq(b"abc", b"xbc"));
+        assert!(!constant_time_eq(b"abc", b"abcd"));
+        assert!(constant_time_eq(b"", b""));
     }
 }
