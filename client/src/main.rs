@@ -9,7 +9,7 @@ use scout_client::connect::connect;
 use scout_client::demo::{DemoOptions, run_demo};
 use scout_client::offline::run_offline_then;
 use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
-use scout_client::report::{format_ate, frame_progress};
+use scout_client::report::{format_ate, frame_progress, seconds_progress};
 use scout_client::source::{CameraChoice, FrameSource, SynthSource, TumSource};
 use scout_client::stream::{
     SessionOptions, StreamOptions, close_session, fetch_trajectory, open_session, stream_session,
@@ -553,13 +553,7 @@ async fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
         source.len()
     );
     let progress = Arc::new(scout_client::loadtest::LoadtestProgress::default());
-    let bar = indicatif::ProgressBar::new(args.duration);
-    if args.quiet || args.json {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    if let Ok(style) = indicatif::ProgressStyle::with_template("[{bar:40}] {pos}/{len} s  {msg}") {
-        bar.set_style(style.progress_chars("=> "));
-    }
+    let bar = seconds_progress(args.duration, args.quiet || args.json);
     let ticker = {
         let (bar, progress) = (bar.clone(), Arc::clone(&progress));
         tokio::spawn(async move {

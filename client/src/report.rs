@@ -30,14 +30,23 @@ pub fn format_ate(result: &AteResult, alignment: Alignment) -> String {
 
 /// A progress bar over `len` frames (hidden when stderr is not a terminal or `quiet`).
 pub fn frame_progress(len: usize, message: &str, quiet: bool) -> ProgressBar {
-    let bar = ProgressBar::new(len as u64);
+    let bar = progress(len as u64, "{msg:>12} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}", quiet);
+    bar.set_message(message.to_string());
+    bar
+}
+
+/// A progress bar over `seconds` of wall time, its message after the count (`scout loadtest`).
+pub fn seconds_progress(seconds: u64, quiet: bool) -> ProgressBar {
+    progress(seconds, "[{bar:40}] {pos}/{len} s  {msg}", quiet)
+}
+
+fn progress(len: u64, template: &str, quiet: bool) -> ProgressBar {
+    let bar = ProgressBar::new(len);
     if quiet {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
-    let style = ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
+    let style =
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
     bar.set_style(style);
-    bar.set_message(message.to_string());
     bar
 }
