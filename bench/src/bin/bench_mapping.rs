@@ -164,6 +164,10 @@ struct Args {
     /// MUNet trains every this many iterations (default: the preset's).
     #[arg(long)]
     munet_every: Option<usize>,
+    /// Run MUNet only on its training iterations, reusing each keyframe's last `u` in between
+    /// (`true` / `false`; default: the preset's).
+    #[arg(long)]
+    munet_weights_on_training: Option<bool>,
     /// MUNet's AdamW learning rate (default: the preset's).
     #[arg(long)]
     munet_lr: Option<f64>,
@@ -201,6 +205,7 @@ fn main() -> Result<(), BoxError> {
         preset,
         refine,
         munet_every,
+        munet_weights_on_training,
         munet_lr,
         munet_batch,
         iterations,
@@ -241,6 +246,9 @@ fn main() -> Result<(), BoxError> {
             }
             if let Some(every) = munet_every {
                 config.munet_every = every;
+            }
+            if let Some(reuse) = munet_weights_on_training {
+                config.munet_weights_on_training = reuse;
             }
             if let Some(cells) = munet_batch {
                 config.munet.batch_cells = cells;

@@ -433,5 +433,6 @@ fn read_keyframe<R: Read>(r: &mut Reading<R>, pixels: usize, channels: usize) ->
         confidence,
         exposure: Exposure { a: ab[0], b: ab[1] },
         exposure_adam,
+        last_u: None,
     })
 }

@@ -118,6 +118,10 @@ pub struct MapperConfig {
     pub exposure_lr: f32,
     /// Train MUNet every this many mapping iterations (1 = every iteration).
     pub munet_every: usize,
+    /// Run MUNet only on the iterations that train it: between its training steps on a
+    /// keyframe, the render loss weights that keyframe by the `u` of its last forward pass
+    /// instead of a fresh one (`false`: a forward pass every iteration, the paper's loop).
+    pub munet_weights_on_training: bool,
     /// MUNet's online training.
     pub munet: MunetTrainingConfig,
     /// Adaptive density control.
@@ -193,6 +197,7 @@ impl MapperConfig {
             adam: slam_adam(),
             exposure_lr: 0.01,
             munet_every: 1,
+            munet_weights_on_training: false,
             munet: munet_training(1e-4, 100, 512, 0),
             densify: DensifyConfig {
                 interval: 1500,
@@ -217,6 +222,10 @@ impl MapperConfig {
     /// 1/16 of the paper's steps; static PSNR +0.2 to +0.7 dB on six sequences against every
     /// iteration, BENCHMARKS.md session 16) on a random batch of 512 of the keyframe's cells (a
     /// third of them at 640×480 input, all of them at 320×240), at most 30,000 Gaussians.
+    /// MUNet still runs every iteration for the loss weights: running it only on its training
+    /// steps ([`Self::munet_weights_on_training`]) saved 7 % per iteration and gained 0.26 dB
+    /// on ten mapping sequences but lost 0.5 dB on `scout run`'s 200-frame walk (BENCHMARKS.md,
+    /// session 18).
     pub fn cpu() -> Self {
         let paper = Self::paper();
         Self {
@@ -229,6 +238,7 @@ impl MapperConfig {
             final_refine_iterations: 300,
             munet: munet_training(1e-3, 50, 256, 512),
             munet_every: 2,
+            munet_weights_on_training: false,
             densify: DensifyConfig {
                 interval: 150,
                 offset: 100,

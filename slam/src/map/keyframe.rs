@@ -55,6 +55,10 @@ pub(crate) struct MapKeyframe {
     pub(crate) confidence: Option<Vec<f32>>,
     pub(crate) exposure: Exposure,
     pub(crate) exposure_adam: ExposureAdam,
+    /// MUNet's `u` per patch cell from the last forward pass on this keyframe, which the render
+    /// loss reuses between training steps where [`super::MapperConfig::munet_weights_on_training`]
+    /// says so (not checkpointed: a restored keyframe computes it again).
+    pub(crate) last_u: Option<Vec<f32>>,
 }
 
 fn check_pose(pose: &Isometry3<f64>) -> Result<(), EngineError> {
@@ -133,6 +137,7 @@ impl MapKeyframe {
             confidence,
             exposure: Exposure::default(),
             exposure_adam: ExposureAdam::default(),
+            last_u: None,
         })
     }
 }

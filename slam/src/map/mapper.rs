@@ -480,14 +480,21 @@ impl Mapper {
         let (w, h) = (self.map_camera.width as usize, self.map_camera.height as usize);
         let train_munet = self.iteration.is_multiple_of(self.config.munet_every as u64);
         let kf = &self.keyframes[slot];
+        let reuse = self.config.munet_weights_on_training && !train_munet && kf.last_u.is_some();
         let forward = match &kf.features {
-            Some(f) if train_munet || self.config.use_uncertainty => Some(self.munet.mlp.forward_cached(&f.data)?),
+            Some(f) if train_munet || (self.config.use_uncertainty && !reuse) => {
+                Some(self.munet.mlp.forward_cached(&f.data)?)
+            }
             _ => None,
         };
+        if let Some(fwd) = &forward {
+            self.keyframes[slot].last_u = Some(fwd.u.clone());
+        }
+        let kf = &self.keyframes[slot];
         let uncertainty_ready = self.munet.steps() >= self.config.munet.warmup_steps;
-        let weights = match (&forward, &kf.features) {
-            (Some(fwd), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
-                let u = upsample_u(&fwd.u, features, w, h)?;
+        let weights = match (&kf.last_u, &kf.features) {
+            (Some(cell_u), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
+                let u = upsample_u(cell_u, features, w, h)?;
                 let loss = &self.config.munet.loss;
                 let mut weights = pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight);
                 if self.config.normalize_pixel_weights {

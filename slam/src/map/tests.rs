@@ -380,3 +380,42 @@ fn unit_cost_of_the_cpu_preset() {
         crate::map::worker::DEFAULT_UNIT_ITERATIONS
     );
 }
+
+/// Maps two keyframes with MUNet's `u` weighting the loss from the first step, and returns the
+/// Gaussians.
+fn map_with_munet(munet_every: usize, weights_on_training: bool) -> Vec<crate::gpu::Gaussian> {
+    let synth = synth(48, 36, false);
+    let mut config = MapperConfig {
+        warmup_keyframes: 2,
+        init_iterations: 20,
+        munet_every,
+        munet_weights_on_training: weights_on_training,
+        ..test_config()
+    };
+    config.munet.warmup_steps = 0;
+    let mut mapper = Mapper::new(
+        synth.camera(),
+        config,
+        Rasterizer::FastCpu(Box::new(crate::gpu::FastCpuRasterizer::with_threads(1))),
+    )
+    .unwrap();
+    for index in [0, 10] {
+        mapper.add_keyframe(keyframe(&synth.frame(index), true)).unwrap();
+    }
+    mapper.refine(10).unwrap();
+    mapper.gaussians().to_vec()
+}
+
+#[test]
+fn munet_weights_on_training_steps_change_nothing_when_every_iteration_trains() {
+    assert_eq!(map_with_munet(1, true), map_with_munet(1, false));
+}
+
+#[test]
+fn between_training_steps_the_loss_reuses_each_keyframes_last_u() {
+    let reused = map_with_munet(2, true);
+    let fresh = map_with_munet(2, false);
+    assert!(reused.iter().all(|g| g.to_array().iter().all(|v| v.is_finite())));
+    // The weights of the iterations between MUNet's steps come from an older forward pass.
+    assert_ne!(reused, fresh);
+}
