@@ -637,12 +637,33 @@ impl Config {
         env: impl IntoIterator<Item = (String, String)>,
         overrides: &[(String, String)],
     ) -> Result<Self, ConfigError> {
+        let text = match file {
+            Some(path) => Some(
+                std::fs::read_to_string(path)
+                    .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?,
+            ),
+            None => None,
+        };
+        let origin = file.map(|path| path.display().to_string()).unwrap_or_default();
+        Self::load_text(text.as_deref().map(|text| (text, origin.as_str())), env, overrides)
+    }
+
+    /// The configuration of a file's `text` alone (defaults, then the file), checked as
+    /// [`Self::load`] checks it; `origin` names the file in errors.
+    pub fn from_toml_text(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        Self::load_text(Some((text, origin)), std::iter::empty(), &[])
+    }
+
+    /// [`Self::load`] after the file is read: `file` is its text and its name.
+    pub(crate) fn load_text(
+        file: Option<(&str, &str)>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: &[(String, String)],
+    ) -> Result<Self, ConfigError> {
         let mut value = toml::Value::try_from(Config::default()).map_err(|e| ConfigError::Invalid(e.to_string()))?;
-        if let Some(path) = file {
-            let text = std::fs::read_to_string(path)
-                .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        if let Some((text, origin)) = file {
             let from_file: toml::Value =
-                toml::from_str(&text).map_err(|e| ConfigError::Invalid(format!("{}: {e}", path.display())))?;
+                toml::from_str(text).map_err(|e| ConfigError::Invalid(format!("{origin}: {e}")))?;
             merge(&mut value, from_file);
         }
         let keys = leaf_keys(&value);

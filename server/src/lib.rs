@@ -21,6 +21,9 @@
 //! - [`session`]: one session's handle and its actor, which owns the engine pipeline,
 //! - [`manager`]: creates, finds, lists, closes and restores sessions,
 //! - [`api`]: the `scout.v1.ScoutService` handlers, including the Track stream.
+//!
+//! Beside them, with the `fuzzing` feature (and in tests), `fuzz_targets`: the parsers of
+//! untrusted bytes as fuzz targets, which the afl binaries in `fuzz/` drive.
 
 pub mod api;
 pub mod auth;
@@ -31,6 +34,8 @@ pub mod config;
 pub mod error;
 #[cfg(feature = "fault-injection")]
 pub mod fault;
+#[cfg(any(test, feature = "fuzzing"))]
+pub mod fuzz_targets;
 pub mod manager;
 pub mod metrics;
 pub mod options;

@@ -22,6 +22,22 @@ use crate::session::{ActorContext, OwnedEvent, SessionHandle};
 use crate::spec::{InputKind, SessionInfo, SessionRequest, SessionSettings, SessionSpec};
 use crate::wire;
 
+/// The spec of a session with `settings` and `options` on a server with `config` and `device`:
+/// the pipeline resolved and its memory estimated (creation and restore both start here).
+pub(crate) fn session_spec(
+    config: &Config,
+    settings: SessionSettings,
+    options: &SessionOptions,
+    device: Device,
+) -> Result<SessionSpec, ServerError> {
+    let monocular = settings.input_kind == InputKind::Rgb;
+    let resolved = ResolvedPipeline::resolve(config, options, monocular, device)?;
+    let pipeline = resolved.pipeline_config(config);
+    let mapper = pipeline.mapping.as_ref().and_then(|m| m.config.clone());
+    let memory = estimate_session_memory(&settings.camera, &pipeline, mapper.as_ref());
+    Ok(SessionSpec { settings, resolved, pipeline, memory })
+}
+
 mod restore;
 
 /// Capacity of the event broadcast; a watcher that falls further behind skips events.
@@ -136,13 +152,7 @@ impl SessionManager {
     /// What a session with `settings` asking for `options` runs on this server (new, or
     /// resumed from a checkpoint with its resolved pipeline as the options).
     fn spec(&self, settings: SessionSettings, options: &SessionOptions) -> Result<SessionSpec, ServerError> {
-        let device = Device { gpu: self.budget.profile().gpu };
-        let monocular = settings.input_kind == InputKind::Rgb;
-        let resolved = ResolvedPipeline::resolve(&self.config, options, monocular, device)?;
-        let pipeline = resolved.pipeline_config(&self.config);
-        let mapper = pipeline.mapping.as_ref().and_then(|m| m.config.clone());
-        let memory = estimate_session_memory(&settings.camera, &pipeline, mapper.as_ref());
-        Ok(SessionSpec { settings, resolved, pipeline, memory })
+        session_spec(&self.config, settings, options, Device { gpu: self.budget.profile().gpu })
     }
 
     /// The session `id` if `owner` owns it, resuming it from a shared checkpoint directory when

@@ -13,7 +13,7 @@ use scout_slam::pipeline::FrameResult;
 use super::io;
 
 /// Bytes of one record: sequence, timestamp, pose (7), keyframe flag, keyframe index, checksum.
-const RECORD_BYTES: usize = 8 + 8 + 7 * 8 + 1 + 4 + 8;
+pub(crate) const RECORD_BYTES: usize = 8 + 8 + 7 * 8 + 1 + 4 + 8;
 
 /// The journal's intact records after `after`; a torn last record (a crash mid-append) ends it.
 pub(super) fn read_journal(path: &Path, after: Option<u64>) -> Result<Vec<FrameResult>, EngineError> {
@@ -22,6 +22,11 @@ pub(super) fn read_journal(path: &Path, after: Option<u64>) -> Result<Vec<FrameR
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(io(path, e)),
     };
+    Ok(decode_journal(&bytes, after, path))
+}
+
+/// The intact records of a journal's `bytes` after `after`; `path` names the file in the log.
+pub(crate) fn decode_journal(bytes: &[u8], after: Option<u64>, path: &Path) -> Vec<FrameResult> {
     let mut out: Vec<FrameResult> = Vec::new();
     for record in bytes.chunks(RECORD_BYTES) {
         let Some(result) = decode_record(record) else {
@@ -33,10 +38,10 @@ pub(super) fn read_journal(path: &Path, after: Option<u64>) -> Result<Vec<FrameR
             out.push(result);
         }
     }
-    Ok(out)
+    out
 }
 
-pub(super) fn encode_record(r: &FrameResult) -> [u8; RECORD_BYTES] {
+pub(crate) fn encode_record(r: &FrameResult) -> [u8; RECORD_BYTES] {
     let mut out = [0u8; RECORD_BYTES];
     let t = r.world_from_camera.translation.vector;
     let q = r.world_from_camera.rotation.into_inner();

@@ -39,6 +39,9 @@ mod journal;
 mod manifest;
 mod ownership;
 
+// The fuzz targets decode journals from bytes, as `read_journal` does once the file is read.
+#[cfg(any(test, feature = "fuzzing"))]
+pub(crate) use journal::{RECORD_BYTES as JOURNAL_RECORD_BYTES, decode_journal};
 use journal::{encode_record, read_journal};
 pub use manifest::{FORMAT_VERSION, Manifest};
 pub use ownership::{Claim, SessionLock, is_session_id};
@@ -153,30 +156,42 @@ fn generation_of(state: &str) -> u64 {
 fn read_manifest(dir: &Path) -> Result<Manifest, EngineError> {
     let path = dir.join(MANIFEST);
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    parse_manifest(&text, &path)
+}
+
+/// A manifest from its text; `path` names the file in errors.
+pub(crate) fn parse_manifest(text: &str, path: &Path) -> Result<Manifest, EngineError> {
     // The version first: another version's manifest has other fields, and says so plainly.
-    let value: toml::Table = toml::from_str(&text).map_err(|e| corrupt(&path, e))?;
+    let value: toml::Table = toml::from_str(text).map_err(|e| corrupt(path, e))?;
     let version = value.get("format_version").and_then(toml::Value::as_integer);
     if version != Some(i64::from(FORMAT_VERSION)) {
         let found = version.map_or_else(|| "no format version".to_string(), |v| format!("format version {v}"));
         return Err(corrupt(
-            &path,
+            path,
             format!(
                 "{found}, this build reads {FORMAT_VERSION}: a checkpoint of another server version; \
                  resume it with that version, or remove the directory"
             ),
         ));
     }
-    toml::from_str(&text).map_err(|e| corrupt(&path, e))
+    toml::from_str(text).map_err(|e| corrupt(path, e))
 }
 
-fn load(dir: &Path) -> Result<LoadedSession, EngineError> {
-    let manifest = read_manifest(dir)?;
+/// Checks that a manifest read from `dir` belongs there: it names the directory's session and
+/// a state file inside it.
+pub(crate) fn check_manifest(dir: &Path, manifest: &Manifest) -> Result<(), EngineError> {
     if dir.file_name().and_then(|n| n.to_str()) != Some(manifest.id.as_str()) {
         return Err(corrupt(dir, format!("the manifest names session {:?}", manifest.id)));
     }
     if manifest.state.contains(['/', '\\']) || generation_of(&manifest.state) == 0 {
         return Err(corrupt(dir, format!("bad state file name {:?}", manifest.state)));
     }
+    Ok(())
+}
+
+fn load(dir: &Path) -> Result<LoadedSession, EngineError> {
+    let manifest = read_manifest(dir)?;
+    check_manifest(dir, &manifest)?;
     let path = dir.join(&manifest.state);
     let state = std::fs::read(&path).map_err(|e| io(&path, e))?;
     let journal = read_journal(&dir.join(JOURNAL), manifest.last_sequence)?;

@@ -1,0 +1,8 @@
+//! afl binary for the `journal` target (`scout_server::fuzz_targets`).
+
+#[global_allocator]
+static ALLOCATOR: scout_fuzz::CappedAllocator = scout_fuzz::CappedAllocator;
+
+fn main() {
+    scout_fuzz::fuzz("journal");
+}
