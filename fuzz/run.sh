@@ -24,7 +24,6 @@ cargo afl build --release --bins
 # afl's checks that matter on a workstation, not here: the CPU governor, and crash reports
 # that a core_pattern pipe would delay.
 export AFL_SKIP_CPUFREQ=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 AFL_NO_UI=1
-export AFL_SKIP_BIN_CHECK=0 AFL_NO_AFFINITY=1
 
 dictionaries() {
     case "$1" in
@@ -41,10 +40,15 @@ for target in "${targets[@]}"; do
     rm -rf "out/$target"
     mkdir -p "out/$target" "findings/$target"
     echo "== $target: ${seconds}s"
-    # -V: stop after the time; -t: a run over 1 s is a hang; dictionaries where the format has
+    # Every crate is instrumented (tonic, wgpu, ...), so the edge map is larger than afl's
+    # default: the binary says how large.
+    AFL_MAP_SIZE="$(AFL_DUMP_MAP_SIZE=1 "target/release/$target" || true)"
+    export AFL_MAP_SIZE
+    # -V: stop after the time; -t: a run over 5 s is a hang (1 s times out the first run of a
+    # binary this large on a loaded machine); dictionaries where the format has
     # tokens a byte mutator rarely finds.
     # shellcheck disable=SC2046
-    cargo afl fuzz -V "$seconds" -t 1000 -i "corpus/$target" -o "out/$target" $(dictionaries "$target") \
+    cargo afl fuzz -V "$seconds" -t 5000 -i "corpus/$target" -o "out/$target" $(dictionaries "$target") \
         -- "target/release/$target" >"out/$target.log" 2>&1 || echo "afl-fuzz exited with $? (see out/$target.log)"
     stats="out/$target/default/fuzzer_stats"
     found=0
