@@ -39,8 +39,8 @@ pub fn decode_color(bytes: &[u8], encoding: ColorEncoding, width: u32, height: u
             }
             return Ok(RgbImage { width, height, data: bytes.to_vec() });
         }
-        ColorEncoding::Png => decode_with(bytes, ImageFormat::Png, "PNG colour")?,
-        ColorEncoding::Jpeg => decode_with(bytes, ImageFormat::Jpeg, "JPEG colour")?,
+        ColorEncoding::Png => decode_with(bytes, ImageFormat::Png, "PNG colour", width, height)?,
+        ColorEncoding::Jpeg => decode_with(bytes, ImageFormat::Jpeg, "JPEG colour", width, height)?,
     };
     check_size("colour", image.width(), image.height(), width, height)?;
     let rgb = image.into_rgb8();
@@ -71,7 +71,7 @@ pub fn decode_depth(
             bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect()
         }
         DepthEncoding::Png16 => {
-            let image = decode_with(bytes, ImageFormat::Png, "PNG depth")?;
+            let image = decode_with(bytes, ImageFormat::Png, "PNG depth", width, height)?;
             check_size("depth", image.width(), image.height(), width, height)?;
             match image {
                 DynamicImage::ImageLuma16(gray) => gray.into_raw(),
@@ -90,18 +90,41 @@ pub fn decode_depth(
     Ok(DepthImage { width, height, data })
 }
 
-fn decode_with(bytes: &[u8], format: ImageFormat, what: &str) -> Result<DynamicImage, CoreError> {
-    image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| CoreError::InvalidInput(format!("cannot decode {what}: {e}")))
+/// Decodes `bytes` as `format`, refusing a header larger than `width × height` before any pixel
+/// buffer is made: a small file can claim a huge image (a PNG of zeros, or any JPEG header),
+/// and the session's size is what a frame may cost.
+fn decode_with(
+    bytes: &[u8],
+    format: ImageFormat,
+    what: &str,
+    width: u32,
+    height: u32,
+) -> Result<DynamicImage, CoreError> {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    reader.limits(limits);
+    reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => {
+            match image::ImageReader::with_format(std::io::Cursor::new(bytes), format).into_dimensions() {
+                Ok((got_w, got_h)) => size_error(what, got_w, got_h, width, height),
+                Err(_) => CoreError::InvalidInput(format!("cannot decode {what}: {e}")),
+            }
+        }
+        e => CoreError::InvalidInput(format!("cannot decode {what}: {e}")),
+    })
 }
 
 fn check_size(what: &str, got_w: u32, got_h: u32, width: u32, height: u32) -> Result<(), CoreError> {
     if got_w != width || got_h != height {
-        return Err(CoreError::InvalidInput(format!(
-            "{what} image is {got_w}x{got_h}, the session expects {width}x{height}"
-        )));
+        return Err(size_error(what, got_w, got_h, width, height));
     }
     Ok(())
+}
+
+fn size_error(what: &str, got_w: u32, got_h: u32, width: u32, height: u32) -> CoreError {
+    CoreError::InvalidInput(format!("{what} image is {got_w}x{got_h}, the session expects {width}x{height}"))
 }
 
 /// Encodes an RGB image as PNG bytes.
@@ -162,6 +185,25 @@ mod tests {
     fn undecodable_bytes_are_invalid_input() {
         let err = decode_color(b"not a png", ColorEncoding::Png, 2, 2).unwrap_err();
         assert!(matches!(err, CoreError::InvalidInput(_)));
+    }
+
+    #[test]
+    fn a_header_larger_than_the_session_is_refused_before_decoding() {
+        // Found by fuzzing (fuzz/regressions/decode_image/): a few bytes of PNG or JPEG header
+        // claiming a large image made the decoder allocate its whole buffer first.
+        let gray = encode_png_gray8(64, 48, &[7; 64 * 48]).unwrap();
+        let err = decode_color(&gray, ColorEncoding::Png, 8, 6).unwrap_err();
+        assert!(err.to_string().contains("is 64x48, the session expects 8x6"), "{err}");
+        let depth = encode_png_u16(64, 48, &[1000; 64 * 48]).unwrap();
+        let err = decode_depth(&depth, DepthEncoding::Png16, 8, 6, 5000.0).unwrap_err();
+        assert!(err.to_string().contains("is 64x48, the session expects 8x6"), "{err}");
+        let mut jpeg = Vec::new();
+        let mut encoder = image::codecs::jpeg::JpegEncoder::new(&mut jpeg);
+        encoder.encode_image(&image::RgbImage::new(32, 16)).unwrap();
+        let err = decode_color(&jpeg, ColorEncoding::Jpeg, 8, 6).unwrap_err();
+        assert!(err.to_string().contains("is 32x16, the session expects 8x6"), "{err}");
+        // Smaller than the session is refused by the size check as before.
+        assert!(decode_color(&jpeg, ColorEncoding::Jpeg, 64, 64).unwrap_err().to_string().contains("expects 64x64"));
     }
 
     #[test]

@@ -76,7 +76,13 @@ fn decode_record(record: &[u8]) -> Option<FrameResult> {
     if v.iter().any(|x| !x.is_finite()) {
         return None;
     }
-    let rotation = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(v[4], v[5], v[6], v[7]));
+    // A unit quaternion, as the writer's: normalising a zero (or denormal) one gives NaN
+    // (found by fuzzing: fuzz/regressions/journal/), and the state's decoder refuses it too.
+    let q = nalgebra::Quaternion::new(v[4], v[5], v[6], v[7]);
+    if (q.norm() - 1.0).abs() > 1e-6 {
+        return None;
+    }
+    let rotation = nalgebra::UnitQuaternion::from_quaternion(q);
     let world_from_camera = Isometry3::from_parts(nalgebra::Translation3::new(v[1], v[2], v[3]), rotation);
     let keyframe_index = u32::from_le_bytes(body[73..77].try_into().ok()?);
     Some(FrameResult::pose_only(sequence, v[0], world_from_camera, body[72] != 0, keyframe_index))
@@ -123,6 +129,18 @@ mod tests {
         );
         assert_eq!((r.is_keyframe, r.keyframe_index), (false, 0));
         assert!(back[1].is_keyframe);
+    }
+
+    #[test]
+    fn a_record_whose_rotation_is_not_a_unit_quaternion_ends_the_replay() {
+        let mut bytes: Vec<u8> = [result(1), result(2)].iter().flat_map(encode_record).collect();
+        // Record 2's quaternion (bytes 40..72 of the record) zeroed, its checksum made right.
+        let second = &mut bytes[RECORD_BYTES..];
+        second[40..72].fill(0);
+        let hash = fnv1a(&second[..RECORD_BYTES - 8]);
+        second[RECORD_BYTES - 8..].copy_from_slice(&hash.to_le_bytes());
+        let back = decode_journal(&bytes, None, Path::new("journal.bin"));
+        assert_eq!(back.iter().map(|r| r.sequence).collect::<Vec<_>>(), vec![1]);
     }
 
     #[test]

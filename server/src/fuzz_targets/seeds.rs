@@ -225,7 +225,7 @@ fn file_seeds() -> Result<Vec<Seed>, SeedError> {
             quotas,
         },
     );
-    let overrides = "listen = \"0.0.0.0:50051\"\n[mapping]\nenabled = \"on\"\n\0sessions.max_sessions=8\n\
+    let overrides = "listen = \"127.0.0.1:50052\"\n[mapping]\nenabled = \"on\"\n\0sessions.max_sessions=8\n\
                      pipeline.profile=fast\nauth.tokens.lab=secret\n";
     Ok(vec![
         seed("config_toml", "deploy_scout", include_str!("../../../deploy/scout.toml").as_bytes().to_vec()),

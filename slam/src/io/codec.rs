@@ -240,8 +240,10 @@ impl<'a> Decoder<'a> {
         usize::try_from(self.u64()?).map_err(|_| corrupt("length does not fit in memory"))
     }
 
-    /// A count of items of `item_bytes` bytes each that must still fit in the input.
-    fn count(&mut self, item_bytes: usize) -> Result<usize, EngineError> {
+    /// A count (written by [`Encoder::size`]) of items of at least `item_bytes` bytes each,
+    /// refused unless that many still fit in the input: a count read before its items must not
+    /// size an allocation the file cannot fill.
+    pub fn count(&mut self, item_bytes: usize) -> Result<usize, EngineError> {
         let n = self.size()?;
         if n.saturating_mul(item_bytes.max(1)) > self.rest.len() {
             return Err(corrupt(format!("a count of {n} is more than the file holds")));

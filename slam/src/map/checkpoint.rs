@@ -298,7 +298,9 @@ impl Mapper {
             )));
         }
         let iteration = r.u64()?;
-        let map_version = r.u64()?;
+        // The loaded map's version is one past the saved one's (found by fuzzing: u64::MAX
+        // overflowed).
+        let map_version = r.u64()?.checked_add(1).ok_or_else(|| corrupt("map version out of range"))?;
         let seed = r.u64()?;
         let initialised = r.u8()? != 0;
         let dims = [r.u32()?, r.u32()?, r.u32()?, r.u32()?];
@@ -326,7 +328,9 @@ impl Mapper {
         let gaussian_count = usize::try_from(gaussian_count).map_err(|_| corrupt("Gaussian count too large"))?;
         let mut store = GaussianStore::default();
         for _ in 0..gaussian_count {
-            let p = r.f32s(GAUSSIAN_PARAMS)?;
+            // Finite, as everything else loaded: a NaN parameter renders NaN into every view
+            // (found by fuzzing: fuzz/regressions/map_checkpoint/).
+            let p = r.finite_f32s(GAUSSIAN_PARAMS, "Gaussian parameters")?;
             let mut params = [0.0f32; GAUSSIAN_PARAMS];
             params.copy_from_slice(&p);
             let anchor = r.u32()?;
@@ -334,7 +338,7 @@ impl Mapper {
                 return Err(corrupt(format!("Gaussian anchored to keyframe slot {anchor} of {}", keyframes.len())));
             }
             let born = r.u64()?;
-            let mv = r.f32s(2 * GAUSSIAN_PARAMS)?;
+            let mv = r.finite_f32s(2 * GAUSSIAN_PARAMS, "Gaussian Adam moments")?;
             let mut moments = Moments::default();
             moments.m.copy_from_slice(&mv[..GAUSSIAN_PARAMS]);
             moments.v.copy_from_slice(&mv[GAUSSIAN_PARAMS..]);
@@ -366,7 +370,7 @@ impl Mapper {
             store,
             keyframes,
             iteration,
-            version: map_version + 1,
+            version: map_version,
             initialised,
             stats: MapperStats { gaussians: store_len, peak_gaussians: store_len, ..MapperStats::default() },
             cap_warned: false,

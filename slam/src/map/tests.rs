@@ -338,6 +338,36 @@ fn checkpoint_round_trip_reproduces_renders_and_training() {
 }
 
 #[test]
+fn a_checkpoint_with_a_nan_gaussian_or_the_last_version_is_refused() {
+    // Found by fuzzing (fuzz/regressions/map_checkpoint/), with the checksum made right.
+    let synth = synth(32, 24, false);
+    let config = test_config();
+    let mut mapper = Mapper::new(synth.camera(), config.clone(), cpu()).unwrap();
+    mapper.add_keyframe(keyframe(&synth.frame(0), true)).unwrap();
+    assert!(mapper.gaussian_count() > 0);
+    let mut bytes = Vec::new();
+    mapper.write_checkpoint(&mut bytes).unwrap();
+    let reseal = |mut bytes: Vec<u8>| {
+        let end = bytes.len() - 8;
+        let hash = crate::io::codec::fnv1a(&bytes[..end]);
+        bytes[end..].copy_from_slice(&hash.to_le_bytes());
+        bytes
+    };
+    assert!(Mapper::read_checkpoint(&reseal(bytes.clone())[..], config.clone(), cpu()).is_ok());
+    // The map version follows magic, format version, two cameras (40 bytes each), iteration.
+    let mut last_version = bytes.clone();
+    last_version[100..108].copy_from_slice(&u64::MAX.to_le_bytes());
+    let error = Mapper::read_checkpoint(&reseal(last_version)[..], config.clone(), cpu()).err().unwrap();
+    assert!(error.to_string().contains("map version"), "{error}");
+    // The last Gaussian's record (192 bytes before the trailer) starts with its mean.
+    let mut nan = bytes.clone();
+    let at = nan.len() - 8 - 192;
+    nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let error = Mapper::read_checkpoint(&reseal(nan)[..], config, cpu()).err().unwrap();
+    assert!(error.to_string().contains("Gaussian parameters not finite"), "{error}");
+}
+
+#[test]
 fn bad_keyframes_are_refused_without_changing_the_map() {
     let synth = synth(32, 24, false);
     let mut mapper = Mapper::new(synth.camera(), test_config(), cpu()).unwrap();

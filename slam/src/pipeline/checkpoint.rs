@@ -25,6 +25,9 @@ const STATE_MAGIC: [u8; 8] = *b"SCOUTPIP";
 const STATE_VERSION: u32 = 2;
 const ODOMETRY_KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTOKF";
 const ODOMETRY_KEYFRAME_VERSION: u32 = 1;
+/// Bytes of one trajectory entry in the state: sequence, timestamp, pose (7 × f64), keyframe
+/// flag, keyframe index, iterations, inlier ratio, mean flow, compute time.
+const TRAJECTORY_RECORD_BYTES: usize = 8 + 8 + 7 * 8 + 1 + 4 + 4 + 8 + 8 + 8;
 
 /// A pipeline's checkpoint, serialised.
 #[derive(Debug, Clone, Default)]
@@ -184,8 +187,9 @@ impl Pipeline {
             return Err(invalid("saved as monocular/RGB-D, configured the other way"));
         }
         let keyframe_count = d.size()?;
-        let frames = d.size()?;
-        let mut trajectory: Vec<FrameResult> = Vec::with_capacity(frames.min(1 << 20));
+        // Found by fuzzing: a count capped at 2^20 still reserved ~200 MB for a few bytes.
+        let frames = d.count(TRAJECTORY_RECORD_BYTES)?;
+        let mut trajectory: Vec<FrameResult> = Vec::with_capacity(frames);
         for _ in 0..frames {
             let result = FrameResult {
                 sequence: d.u64()?,
@@ -413,6 +417,24 @@ mod tests {
         );
         assert!(resumed <= 2.0 * straight + 0.005, "resumed {resumed} vs {straight}");
         assert!(pipeline.bundle().and_then(|b| b.munet()).is_some());
+    }
+
+    #[test]
+    fn a_frame_count_larger_than_the_state_is_refused_before_allocating() {
+        // Found by fuzzing (fuzz/regressions/engine_state/): a few bytes claiming 2^20 frames
+        // reserved the trajectory for all of them before reading one.
+        let synth = scene(1);
+        let camera = synth.camera();
+        let pipeline = Pipeline::new(camera, PipelineConfig::default()).unwrap();
+        let mut e = Encoder::new(&STATE_MAGIC, STATE_VERSION);
+        e.u8(tracker_kind(&pipeline));
+        e.camera(&camera);
+        e.bool(false);
+        e.size(0);
+        e.size(1 << 40);
+        let mut none = |k: u32| Err(EngineError::Dataset(format!("no blob {k}")));
+        let error = Pipeline::resume(camera, PipelineConfig::default(), &e.finish(), &mut none, None).err().unwrap();
+        assert!(error.to_string().contains("more than the file holds"), "{error}");
     }
 
     #[test]

@@ -28,6 +28,12 @@ use crate::track::motion_model::ConstantVelocity;
 const KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTBKF";
 /// Version of the keyframe blob format.
 const KEYFRAME_VERSION: u32 = 1;
+/// Bytes of one frame record in the state: timestamp, reference, two poses (7 × f64 each),
+/// keyframe flag and index.
+const FRAME_RECORD_BYTES: usize = 8 + 8 + 2 * 7 * 8 + 1 + 8;
+/// The fewest bytes of one keyframe in the state (frame index, timestamp, pose, flag; its
+/// images follow), so a keyframe count is checked against what the input still holds.
+const KEYFRAME_RECORD_MIN_BYTES: usize = 8 + 8 + 7 * 8 + 1;
 
 /// The immutable part of a restored keyframe.
 struct KeyframeBlob {
@@ -193,8 +199,8 @@ impl BundleTracker {
         if d.bool()? != self.monocular {
             return Err(invalid("saved as monocular/RGB-D, configured the other way"));
         }
-        let frame_count = d.size()?;
-        let mut frames = Vec::with_capacity(frame_count.min(1 << 20));
+        let frame_count = d.count(FRAME_RECORD_BYTES)?;
+        let mut frames = Vec::with_capacity(frame_count);
         for _ in 0..frame_count {
             let timestamp_s = d.f64()?;
             let reference = d.size()?;
@@ -214,13 +220,13 @@ impl BundleTracker {
         let frames_since_keyframe = d.size()?;
         let keyframes_since_global = d.size()?;
         let occluded_frames = d.size()?;
-        let keyframe_count = d.size()?;
+        let keyframe_count = d.count(KEYFRAME_RECORD_MIN_BYTES)?;
         let window_start = d.size()?;
         if window_start > keyframe_count || keyframe_count == 0 {
             return Err(invalid(format!("window starts at {window_start} of {keyframe_count} keyframes")));
         }
         let pixels = self.grid_pixels();
-        let mut keyframes = Vec::with_capacity(keyframe_count.min(1 << 20));
+        let mut keyframes = Vec::with_capacity(keyframe_count);
         for k in 0..keyframe_count {
             let frame_index = d.size()?;
             let timestamp_s = d.f64()?;
