@@ -2,11 +2,10 @@
 //!
 //! The kernels in [`super::raster`] are written once, generic over [`Lanes`]: four `f32` in an
 //! SSE2 register (`wide::f32x4`, every x86-64 CPU and the portable fallback elsewhere) or eight
-//! in an AVX2 register with fused multiply-add ([`F32x8`], x86-64 CPUs since about 2013). A
-//! splat's row span is about five pixels wide at the mapping resolution, so eight lanes halve
-//! neither the work nor the time: measured on one thread (BENCHMARKS.md, session 17), the
-//! backward pass on eight lanes is 7 % faster than on four, the forward pass slower, so with
-//! AVX2 the forward pass runs four lanes in AVX encoding (4 % faster than SSE2).
+//! in an AVX2 register with fused multiply-add ([`F32x8`], x86-64 CPUs since about 2013). Both
+//! passes run eight lanes where the CPU has them: a row of a splat's box is a few to sixteen
+//! pixels at the mapping resolution, and measured in the mapper (BENCHMARKS.md, session 19)
+//! eight lanes beat four in both passes.
 //!
 //! [`Simd::detect`] asks the CPU; only a detected [`Simd::Avx2Fma`] can reach the AVX2 code,
 //! which is what makes its `unsafe` intrinsics sound (the token inside cannot be made

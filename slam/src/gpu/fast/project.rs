@@ -46,10 +46,12 @@ struct Geometry {
     splat: Splat2d,
 }
 
+/// The tiles `[first, end)` that `centre ± radius` touches along one axis. (Clamped before
+/// truncating, which is then `floor`: `floor` itself is a library call on baseline x86-64.)
 fn tile_span(centre: f32, radius: f32, tiles: u32) -> (u32, u32) {
     let size = TILE_SIZE as f32;
     let clamp = |v: f32| v.clamp(0.0, tiles as f32) as u32;
-    (clamp(((centre - radius) / size).floor()), clamp(((centre + radius) / size).floor() + 1.0))
+    (clamp((centre - radius) / size), clamp((centre + radius) / size + 1.0))
 }
 
 fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
@@ -74,17 +76,15 @@ fn geometry(g: &Gaussian, view: &View) -> Option<Geometry> {
     let sigma2 = tm * sigma3 * tm.transpose() + Matrix2::identity() * COV_DILATION_PX2 as f32;
     let opacity = g.opacity();
     let (conic, radius) = footprint(&sigma2, opacity)?;
-    let (x0, x1) = tile_span(mean[0], radius, view.tiles_x);
-    let (y0, y1) = tile_span(mean[1], radius, view.tiles_y);
+    let raster = TileSplat::new(mean, conic, opacity, g.color, t.z, radius);
+    // The tiles of the ellipse's axis-aligned extent: for a thin, slanted splat fewer than the
+    // square of its radius.
+    let (x0, x1) = tile_span(mean[0], raster.half_extent[0], view.tiles_x);
+    let (y0, y1) = tile_span(mean[1], raster.half_extent[1], view.tiles_y);
     if x0 >= x1 || y0 >= y1 {
         return None;
     }
-    let splat = Splat2d {
-        visible: true,
-        raster: TileSplat::new(mean, conic, opacity, g.color, t.z, radius),
-        tile_min: [x0, y0],
-        tile_max: [x1, y1],
-    };
+    let splat = Splat2d { visible: true, raster, tile_min: [x0, y0], tile_max: [x1, y1] };
     let conic = Matrix2::new(conic[0], conic[1], conic[1], conic[2]);
     Some(Geometry { t, cov, j, conic, splat })
 }

@@ -1,8 +1,8 @@
 //! One 16×16 tile's compositing and its vector-Jacobian product, in `f32`.
 //!
-//! The loops run splat-outer, pixel-inner: each splat visits only the pixels of its own ellipse
-//! (row by row) clipped to the tile (the reference and the GPU test every pixel of the tile against every
-//! splat of the tile), which is where most of the speed comes from. Per pixel the order of the
+//! The loops run splat-outer, pixel-inner: each splat visits only the pixels of its own ellipse's
+//! bounding box clipped to the tile (the reference and the GPU test every pixel of the tile
+//! against every splat of the tile), which is where most of the speed comes from. Per pixel the order of the
 //! splats is still front to back, so the arithmetic is the reference's: `α = min(0.99, o G)`,
 //! splats with `o G < 1/255` skipped, compositing stopped before `T` would fall below 1e-4. The
 //! backward pass walks the tile's splats back to front from each pixel's last contributor and
@@ -10,10 +10,16 @@
 //! A splat's gradient is summed over the tile's pixels in registers and written once, into
 //! the slot of its intersection, so no two threads ever write the same value.
 //!
-//! Both passes work on neighbouring pixels of a span at once in SIMD lanes ([`Lanes`]: four
+//! Both passes work on neighbouring pixels of a row at once in SIMD lanes ([`Lanes`]: four
 //! with SSE2, eight with AVX2 and FMA, whichever [`Simd`] the CPU has): the tile's pixel state
-//! is a structure of arrays, a lane outside the span or already finished is masked, never
+//! is a structure of arrays, a lane outside the ellipse or already finished is masked, never
 //! branched on.
+//!
+//! The box, not the ellipse's chord per row, and no test for a group of lanes that are all
+//! masked: both would skip work, but the branches they add depend on a square root and a
+//! division per row and are mispredicted often; without them the loop runs the same number of
+//! groups on every row of a splat. Measured (BENCHMARKS.md, session 19): 24 % more groups, and
+//! the forward and backward passes 20–35 % faster.
 
 use wide::f32x4;
 
@@ -47,9 +53,9 @@ impl SplatGrad {
     }
 }
 
-/// Slack on the pixel spans for the rounding of their `f32` ends. A pixel just outside the
-/// exact span has an exponent below [`TileSplat::min_power`], itself below the alpha
-/// threshold's, so the spans drop no pixel that the reference composites.
+/// Slack on a splat's pixel box for the rounding of its `f32` ends. A pixel just outside the
+/// exact box has an exponent below [`TileSplat::min_power`], itself below the alpha
+/// threshold's, so the box drops no pixel that the reference composites.
 const SPAN_MARGIN_PX: f32 = 0.01;
 
 /// Pixels per tile.
@@ -64,19 +70,27 @@ pub(super) struct TileSplat {
     pub opacity: f32,
     pub color: [f32; 3],
     pub depth: f32,
-    /// Extent in pixels (see [`super::project::Splat2d::radius`]).
-    pub radius: f32,
     /// Below this exponent `o exp(power) < ALPHA_MIN` for certain, so `exp` is not evaluated.
     pub min_power: f32,
+    /// Half the width and half the height of the ellipse where the exponent reaches
+    /// [`Self::min_power`], pixels: the splat's box, which bins it and bounds its loops.
+    pub half_extent: [f32; 2],
 }
 
 impl TileSplat {
     /// Margin on [`Self::min_power`] for `f32` rounding: the alpha test itself decides near it.
     const POWER_MARGIN: f32 = 1e-3;
 
+    /// `radius` (the extent along the major axis) bounds the box where the conic is degenerate.
     pub(super) fn new(mean: [f32; 2], conic: [f32; 3], opacity: f32, color: [f32; 3], depth: f32, radius: f32) -> Self {
         let min_power = (ALPHA_MIN as f32 / opacity).ln() - Self::POWER_MARGIN;
-        Self { mean, conic, opacity, color, depth, radius, min_power }
+        let [a, b, c] = conic;
+        let det = a * c - b * b;
+        // The ellipse `dᵀ C d ≤ -2 m` spans `±√(-2 m Σ_xx)` in x and `±√(-2 m Σ_yy)` in y,
+        // with `Σ = C⁻¹ = [c, -b; -b, a] / det`.
+        let extent = |sigma: f32| (-2.0 * min_power * sigma / det).max(0.0).sqrt();
+        let half_extent = if det > 0.0 { [extent(c), extent(a)] } else { [radius, radius] };
+        Self { mean, conic, opacity, color, depth, min_power, half_extent }
     }
 }
 
@@ -114,26 +128,14 @@ impl TileRect {
 
     /// The rows of the tile within `s`'s extent, or `None`.
     fn rows(&self, s: &TileSplat) -> Option<(u32, u32)> {
-        pixel_range(s.mean[1] - s.radius - SPAN_MARGIN_PX, s.mean[1] + s.radius + SPAN_MARGIN_PX, self.y0, self.y1)
+        let h = s.half_extent[1] + SPAN_MARGIN_PX;
+        pixel_range(s.mean[1] - h, s.mean[1] + h, self.y0, self.y1)
     }
 
-    /// The pixels of row `y` in the tile where `s`'s exponent can reach [`TileSplat::min_power`]
-    /// (the chord of its ellipse), or `None`. Solving the quadratic per row skips the corners of
-    /// the bounding square, most of it for a thin splat.
-    fn span(&self, s: &TileSplat, y: u32) -> Option<(u32, u32)> {
-        let [a, b, c] = s.conic;
-        let dy = s.mean[1] - y as f32;
-        // power(dx) ≥ m  ⇔  a dx² + 2 b dy dx + (c dy² + 2 m) ≤ 0, with dx = mean.x - x.
-        let half_b = b * dy;
-        let disc = half_b * half_b - a * (c * dy * dy + 2.0 * s.min_power);
-        if disc.is_nan() || disc < 0.0 {
-            return None;
-        }
-        let root = disc.sqrt();
-        // dx ∈ [(-half_b - root) / a, (-half_b + root) / a], so x = mean.x - dx.
-        let x_lo = s.mean[0] - (-half_b + root) / a;
-        let x_hi = s.mean[0] - (-half_b - root) / a;
-        pixel_range(x_lo - SPAN_MARGIN_PX, x_hi + SPAN_MARGIN_PX, self.x0, self.x1)
+    /// The columns of the tile within `s`'s extent, or `None`.
+    fn columns(&self, s: &TileSplat) -> Option<(u32, u32)> {
+        let h = s.half_extent[0] + SPAN_MARGIN_PX;
+        pixel_range(s.mean[0] - h, s.mean[0] + h, self.x0, self.x1)
     }
 
     /// Tile-local index of pixel `(x, y)`.
@@ -161,13 +163,13 @@ fn pixel_range(lo: f32, hi: f32, first: u32, end: u32) -> Option<(u32, u32)> {
 }
 
 /// Per-pixel state of a tile while it is composited, one array per quantity (structure of
-/// arrays) so that neighbouring pixels load into one SIMD register. Padded by a row: a span's
+/// arrays) so that neighbouring pixels load into one SIMD register. Padded by a row: a box's
 /// last group of lanes may reach past the tile's row (those lanes are masked).
 const PADDED: usize = TILE_PIXELS + TILE_SIZE as usize;
 
-/// One group of `L::WIDTH` pixels `x0 + j ..` of a splat's row span, as both passes see it:
+/// One group of `L::WIDTH` pixels `x0 + j ..` of a row of a splat's box, as both passes see it:
 /// `raw = o G` (0 where `o G` is below [`ALPHA_MIN`], the exponent below `min_power`, or the
-/// pixel past the span's `n` pixels), `G` itself and `dx = mean.x - x`.
+/// pixel past the box's `n` pixels), `G` itself and `dx = mean.x - x`.
 struct Group<L> {
     raw: L,
     gauss: L,
@@ -203,7 +205,7 @@ impl<L: Lanes> RowSetup<L> {
 }
 
 impl<L: Lanes> Group<L> {
-    /// The pixels `j .. j + L::WIDTH` of the span (`j` a multiple of the width below `n`).
+    /// The pixels `j .. j + L::WIDTH` of the row (`j` a multiple of the width below `n`).
     #[inline(always)]
     fn of(row: &RowSetup<L>, j: usize) -> Self {
         let offset = L::splat(j as f32) + L::offsets();
@@ -244,12 +246,12 @@ pub(super) fn forward_tile(simd: Simd, rect: &TileRect, splats: &[TileSplat], pi
     }
 }
 
-/// Four lanes in AVX encoding: measured, eight lanes made the forward pass slower (spans are a
-/// few pixels wide, so more of each group is masked), four AVX lanes 4 % faster than SSE2's.
+/// Eight lanes: with a splat's whole box per row (a few to sixteen pixels) eight lanes took the
+/// forward pass from 7.3 to 5.0 ms per iteration against four (BENCHMARKS.md, session 19).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn forward_avx2(rect: &TileRect, splats: &[TileSplat], pixels: &mut [PixelState]) {
-    forward_lanes::<f32x4>(rect, splats, pixels);
+    forward_lanes::<F32x8>(rect, splats, pixels);
 }
 
 /// [`forward_tile`] on lanes `L`; per lane the arithmetic is the scalar loop's.
@@ -270,9 +272,9 @@ fn forward_lanes<L: Lanes>(rect: &TileRect, splats: &[TileSplat], pixels: &mut [
             break;
         }
         let Some((y0, y1)) = rect.rows(s) else { continue };
+        let Some((x0, x1)) = rect.columns(s) else { continue };
         let (color, depth, index) = (s.color.map(L::splat), L::splat(s.depth), L::splat((k + 1) as f32));
         for y in y0..y1 {
-            let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
             let setup = RowSetup::<L>::new(s, x0, y, n);
             let row = rect.local(x0, y);
@@ -285,9 +287,6 @@ fn forward_lanes<L: Lanes>(rect: &TileRect, splats: &[TileSplat], pixels: &mut [
                 }
                 let lanes = Group::of(&setup, j);
                 let live = lanes.raw.cmp_gt(zero) & open;
-                if live.none() {
-                    continue;
-                }
                 let alpha = lanes.raw.min(alpha_max);
                 let t = L::load(&px.transmittance, i);
                 let next_t = t * (one - alpha);
@@ -404,13 +403,13 @@ fn backward_lanes<L: Lanes>(
     for k in (0..max_last as usize).rev() {
         let s = &splats[k];
         let Some((y0, y1)) = rect.rows(s) else { continue };
+        let Some((x0, x1)) = rect.columns(s) else { continue };
         let index = L::splat(k as f32);
         let (color, depth) = (s.color.map(L::splat), L::splat(s.depth));
         let [ca, cb, cc] = s.conic.map(L::splat);
         let (mut acc_color, mut acc_depth, mut acc_opacity) = ([zero; 3], zero, zero);
         let (mut acc_conic, mut acc_mean) = ([zero; 3], [zero; 2]);
         for y in y0..y1 {
-            let Some((x0, x1)) = rect.span(s, y) else { continue };
             let n = (x1 - x0) as usize;
             let setup = RowSetup::<L>::new(s, x0, y, n);
             let row = rect.local(x0, y);
@@ -424,9 +423,6 @@ fn backward_lanes<L: Lanes>(
                 }
                 let lanes = Group::of(&setup, j);
                 let live = lanes.raw.cmp_gt(zero) & reached;
-                if live.none() {
-                    continue;
-                }
                 let raw = lanes.raw;
                 let clamped = raw.cmp_gt(alpha_max);
                 let alpha = raw.min(alpha_max);
