@@ -120,9 +120,44 @@ where
     });
 }
 
+/// Runs `side`, where there is one, on a scoped thread while `main` runs on the calling
+/// thread, and returns both results; serially (`side` first) where the process has one core,
+/// and with no thread at all when `side` is `None`. For independent work of a few milliseconds
+/// beside a parallel pass that balances its own items (a rasteriser's tile queue absorbs the
+/// core `side` takes). A panic in `side` is re-raised on the caller.
+pub fn beside<A, B>(side: Option<impl FnOnce() -> A + Send>, main: impl FnOnce() -> B) -> (Option<A>, B)
+where
+    A: Send,
+{
+    let Some(side) = side else { return (None, main()) };
+    if available_cores() <= 1 {
+        let a = side();
+        return (Some(a), main());
+    }
+    std::thread::scope(|scope| {
+        let helper = scope.spawn(side);
+        let b = main();
+        match helper.join() {
+            Ok(a) => (Some(a), b),
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn beside_returns_both_results_runs_no_side_when_none_and_re_raises_a_panic_of_the_side() {
+        let data: Vec<u64> = (1..=100).collect();
+        let (side, main) = beside(Some(|| data.iter().sum::<u64>()), || data.iter().map(|v| v * v).sum::<u64>());
+        assert_eq!((side, main), (Some(5050), 338_350));
+        let (none, main) = beside(None::<fn() -> u64>, || 7);
+        assert_eq!((none, main), (None, 7));
+        let caught = std::panic::catch_unwind(|| beside(Some(|| panic!("side failed")), || 1));
+        assert!(caught.is_err());
+    }
 
     #[test]
     fn results_come_back_in_item_order_for_every_length() {

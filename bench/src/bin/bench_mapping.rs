@@ -285,16 +285,17 @@ fn main() -> Result<(), BoxError> {
             let stats = mapper.stats();
             let cam = *mapper.mapping_camera();
             eprintln!(
-                "{name} uncertainty {}: {:.1} s mapping + {:.1} s refine, {} iterations (ms each: forward {:.1}, \
-                 backward {:.1}, loss and Adam {:.1}, MUNet {:.1}, densify {:.1}), PSNR static {:.2}, dynamic {}",
+                "{name} uncertainty {}: {:.1} s mapping + {:.1} s refine, {} iterations (ms each: forward with \
+                 MUNet's beside it {:.1}, backward with MUNet's training beside it {:.1} (training alone {:.1}), \
+                 loss and Adam {:.1}, densify {:.1}), PSNR static {:.2}, dynamic {}",
                 if uncertainty { "on" } else { "off" },
                 mapping_s,
                 total_s - mapping_s,
                 stats.iterations,
                 stats.forward_ms_per_iteration(),
                 stats.backward_ms_per_iteration(),
-                stats.loss_ms_total / stats.iterations.max(1) as f64,
                 stats.munet_ms_total / stats.iterations.max(1) as f64,
+                stats.loss_ms_total / stats.iterations.max(1) as f64,
                 stats.densify_ms_total / stats.iterations.max(1) as f64,
                 scores.psnr_static,
                 fmt(scores.psnr_dynamic)

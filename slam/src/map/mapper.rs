@@ -53,13 +53,16 @@ pub struct MapperStats {
     pub iterations: u64,
     /// Keyframes added.
     pub keyframes: usize,
-    /// Sum of the rasteriser forward passes of the iterations, ms.
+    /// Sum of the rasteriser forward passes of the iterations, MUNet's forward pass beside
+    /// them included (wall time), ms.
     pub forward_ms_total: f64,
-    /// Sum of the rasteriser backward passes of the iterations, ms.
+    /// Sum of the rasteriser backward passes of the iterations, MUNet's training step beside
+    /// them included (wall time), ms.
     pub backward_ms_total: f64,
-    /// Sum of the CPU side of the iterations (MUNet forward, loss, Adam), ms.
+    /// Sum of the rest of the CPU side of the iterations (loss weights, render loss, Adam), ms.
     pub loss_ms_total: f64,
-    /// Sum of MUNet's training steps (residual maps, `L_uncer`, `L_reg`, backward, AdamW), ms.
+    /// Sum of MUNet's training steps (residual maps, `L_uncer`, `L_reg`, backward, AdamW) on
+    /// their own thread: part of [`Self::backward_ms_total`]'s wall time, not added to it, ms.
     pub munet_ms_total: f64,
     /// Sum of the densification steps (screen radii, prune, clone, split), ms.
     pub densify_ms_total: f64,
@@ -107,25 +110,19 @@ impl MapperStats {
         if self.iterations == 0 { 0.0 } else { total / self.iterations as f64 }
     }
 
-    /// Mean rasteriser forward time per iteration, ms.
+    /// Mean rasteriser forward time per iteration (MUNet's forward pass beside it), ms.
     pub fn forward_ms_per_iteration(&self) -> f64 {
         self.per_iteration(self.forward_ms_total)
     }
 
-    /// Mean rasteriser backward time per iteration, ms.
+    /// Mean rasteriser backward time per iteration (MUNet's training step beside it), ms.
     pub fn backward_ms_per_iteration(&self) -> f64 {
         self.per_iteration(self.backward_ms_total)
     }
 
     /// Mean wall time of one iteration including MUNet and densification, ms.
     pub fn total_ms_per_iteration(&self) -> f64 {
-        self.per_iteration(
-            self.forward_ms_total
-                + self.backward_ms_total
-                + self.loss_ms_total
-                + self.munet_ms_total
-                + self.densify_ms_total,
-        )
+        self.per_iteration(self.forward_ms_total + self.backward_ms_total + self.loss_ms_total + self.densify_ms_total)
     }
 
     /// Mean wall time of [`Mapper::add_keyframe`], ms.
@@ -475,24 +472,35 @@ impl Mapper {
     }
 
     /// One mapping iteration on keyframe `slot`.
+    ///
+    /// MUNet's forward pass runs beside the rasteriser's forward pass and its training step
+    /// beside the backward pass, on a thread of their own: each pair is independent (MUNet's
+    /// weights change only in its training step, which reads the render but no gradient), so
+    /// the result is that of running them one after the other.
     fn iterate(&mut self, slot: usize) -> Result<(), EngineError> {
         let t_start = Instant::now();
         let (w, h) = (self.map_camera.width as usize, self.map_camera.height as usize);
         let train_munet = self.iteration.is_multiple_of(self.config.munet_every as u64);
         let kf = &self.keyframes[slot];
         let reuse = self.config.munet_weights_on_training && !train_munet && kf.last_u.is_some();
-        let forward = match &kf.features {
-            Some(f) if train_munet || (self.config.use_uncertainty && !reuse) => {
-                Some(self.munet.mlp.forward_cached(&f.data)?)
-            }
-            _ => None,
-        };
-        if let Some(fwd) = &forward {
+        let munet_input = kf.features.as_ref().filter(|_| train_munet || (self.config.use_uncertainty && !reuse));
+        let pose = kf.camera_from_world;
+        let t_forward = Instant::now();
+        let (mlp, rasterizer, gaussians, map_camera) =
+            (&self.munet.mlp, &mut self.rasterizer, &self.store.gaussians, &self.map_camera);
+        let (forward, render) =
+            crate::parallel::beside(munet_input.map(|f| move || mlp.forward_cached(&f.data)), || {
+                rasterizer.forward(gaussians, map_camera, &pose)
+            });
+        let (forward, render) = (forward.transpose()?, render?);
+        let forward_ms = ms_since(t_forward);
+        if let (Some(fwd), true) = (&forward, self.config.munet_weights_on_training) {
             self.keyframes[slot].last_u = Some(fwd.u.clone());
         }
         let kf = &self.keyframes[slot];
+        let cell_u = forward.as_ref().map(|f| &f.u).or(kf.last_u.as_ref().filter(|_| reuse));
         let uncertainty_ready = self.munet.steps() >= self.config.munet.warmup_steps;
-        let weights = match (&kf.last_u, &kf.features) {
+        let weights = match (cell_u, &kf.features) {
             (Some(cell_u), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
                 let u = upsample_u(cell_u, features, w, h)?;
                 let loss = &self.config.munet.loss;
@@ -504,11 +512,6 @@ impl Mapper {
             }
             _ => vec![1.0; w * h],
         };
-        let pose = kf.camera_from_world;
-        let t_forward = Instant::now();
-        let render = self.rasterizer.forward(&self.store.gaussians, &self.map_camera, &pose)?;
-        let forward_ms = ms_since(t_forward);
-        let kf = &self.keyframes[slot];
         let inputs = RenderLossInputs {
             render: &render,
             observed: &kf.color,
@@ -517,25 +520,41 @@ impl Mapper {
             exposure: kf.exposure,
         };
         let loss = render_loss(&inputs, LossWeights { rgb: self.config.rgb_weight, dssim: self.config.dssim_weight });
+        let exposure_used = kf.exposure;
+        let training = forward.as_ref().filter(|_| train_munet).map(|fwd| MunetStep {
+            keyframe: kf,
+            forward: fwd,
+            render: &render,
+            exposed: exposed(&render, exposure_used),
+        });
         let t_backward = Instant::now();
-        let mut grads = self.rasterizer.backward(&loss.cotangents)?;
+        let (munet, rng, config, rasterizer) = (&mut self.munet, &mut self.rng, &self.config, &mut self.rasterizer);
+        let (trained, grads) = crate::parallel::beside(
+            training.map(|t| {
+                move || {
+                    let t_munet = Instant::now();
+                    let step = t.run(munet, config, rng);
+                    (step, ms_since(t_munet))
+                }
+            }),
+            || rasterizer.backward(&loss.cotangents),
+        );
         let backward_ms = ms_since(t_backward);
+        let munet_ms = trained.as_ref().map_or(0.0, |(_, ms)| *ms);
+        if let Some(uncer) = trained.map(|(step, _)| step).transpose()?.flatten() {
+            self.stats.last_uncer_loss = uncer;
+        }
+        let mut grads = grads?;
         let visible: Vec<bool> =
             grads.gaussians.iter().map(|g| g.to_array().iter().any(|v| *v != 0.0 && v.is_finite())).collect();
         let iso = isotropic_loss(&self.store.gaussians, &visible, self.config.iso_weight, &mut grads.gaussians);
         self.store.record_gradients(&grads.mean2d, &visible, self.map_camera.width, self.map_camera.height);
         self.store.adam.step(&mut self.store.gaussians, &grads.gaussians, &self.config.adam);
         let kf = &mut self.keyframes[slot];
-        let exposure_used = kf.exposure;
         let mut exposure = [kf.exposure.a, kf.exposure.b];
         kf.exposure_adam.step(&mut exposure, loss.exposure_grad, self.config.exposure_lr);
         kf.exposure = Exposure { a: exposure[0], b: exposure[1] };
         let loss_ms = ms_since(t_start) - forward_ms - backward_ms;
-        let t_munet = Instant::now();
-        if let (true, Some(fwd)) = (train_munet, &forward) {
-            self.train_munet(slot, fwd, &render, &exposed(&render, exposure_used))?;
-        }
-        let munet_ms = ms_since(t_munet);
         self.iteration += 1;
         let d = &self.config.densify;
         let mut densify_ms = 0.0;
@@ -554,40 +573,6 @@ impl Mapper {
         s.last_loss = loss.value + iso;
         s.last_color_loss = loss.color;
         s.last_depth_loss = loss.depth;
-        Ok(())
-    }
-
-    /// One MUNet step from the render of keyframe `slot` (`exposed`: the render after exposure).
-    fn train_munet(
-        &mut self,
-        slot: usize,
-        forward: &crate::uncertainty::mlp::MlpForward,
-        render: &RenderOutput,
-        exposed: &[f32],
-    ) -> Result<(), EngineError> {
-        let kf = &self.keyframes[slot];
-        let Some(features) = &kf.features else { return Ok(()) };
-        let evidence = RenderEvidence {
-            width: render.width as usize,
-            height: render.height as usize,
-            rendered: exposed,
-            observed: &kf.color,
-            alpha: &render.alpha,
-            depth: &render.depth,
-            depth_prior: kf.depth.as_deref(),
-        };
-        let residuals = patch_residuals(&evidence, features.width, features.height, &self.config.munet)?;
-        let step = self.munet.train(
-            forward,
-            features,
-            &residuals,
-            kf.confidence.as_deref(),
-            &self.config.munet,
-            &mut self.rng,
-        )?;
-        if step.stepped {
-            self.stats.last_uncer_loss = step.uncer;
-        }
         Ok(())
     }
 
@@ -714,6 +699,41 @@ impl Mapper {
             .as_ref()
             .ok_or_else(|| EngineError::InvalidInput(format!("keyframe {index} has no patch features")))?;
         self.munet.mlp.predict(features)
+    }
+}
+
+/// One MUNet training step from the render of a keyframe, as [`Mapper::iterate`] hands it to
+/// the thread beside the backward pass.
+struct MunetStep<'a> {
+    keyframe: &'a MapKeyframe,
+    forward: &'a crate::uncertainty::mlp::MlpForward,
+    render: &'a RenderOutput,
+    /// The render after the keyframe's exposure.
+    exposed: Vec<f32>,
+}
+
+impl MunetStep<'_> {
+    /// Trains `munet` on the step; `L_uncer` when the trainer took a step.
+    fn run(
+        self,
+        munet: &mut MunetTrainer,
+        config: &MapperConfig,
+        rng: &mut SplitMix64,
+    ) -> Result<Option<f64>, EngineError> {
+        let Some(features) = &self.keyframe.features else { return Ok(None) };
+        let evidence = RenderEvidence {
+            width: self.render.width as usize,
+            height: self.render.height as usize,
+            rendered: &self.exposed,
+            observed: &self.keyframe.color,
+            alpha: &self.render.alpha,
+            depth: &self.render.depth,
+            depth_prior: self.keyframe.depth.as_deref(),
+        };
+        let residuals = patch_residuals(&evidence, features.width, features.height, &config.munet)?;
+        let step =
+            munet.train(self.forward, features, &residuals, self.keyframe.confidence.as_deref(), &config.munet, rng)?;
+        Ok(step.stepped.then_some(step.uncer))
     }
 }
 
