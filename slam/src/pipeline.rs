@@ -20,7 +20,7 @@ use crate::geom::PinholeCamera;
 use crate::gpu::{Rasterizer, RasterizerChoice};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
-use crate::map::{KeyframeData, Mapper, MapperConfig};
+use crate::map::{FreeSpaceView, KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
 use crate::onnx::depth::{MetricDepthConfig, MetricDepthModel};
 use crate::track::OdometryConfig;
@@ -221,6 +221,52 @@ pub struct Pipeline {
     munet_version: u64,
     /// MUNet training steps the mapper takes before its network gives keyframes a `u_map`.
     munet_warmup_steps: u64,
+    /// Frames tracked since the last keyframe for the mapper's free-space test: at most
+    /// [`FREE_SPACE_VIEWS`], spread evenly over the interval ([`FreeSpaceViews`]).
+    free_space_views: FreeSpaceViews,
+}
+
+/// Tracked frames between two keyframes that go to the mapper as free-space evidence: enough to
+/// see behind a person who stood still through the keyframes, a bounded cost per keyframe.
+const FREE_SPACE_VIEWS: usize = 6;
+/// One frame in this many becomes a free-space view while the interval is short (neighbours
+/// see nearly the same free space).
+const FREE_SPACE_VIEW_EVERY: usize = 3;
+
+/// The free-space views of one keyframe interval, spread evenly however long it is: one frame
+/// every `stride`, and when [`FREE_SPACE_VIEWS`] are held every second one goes and the stride
+/// doubles.
+#[derive(Debug, Default)]
+struct FreeSpaceViews {
+    views: Vec<FreeSpaceView>,
+    stride: usize,
+    frames_since_view: usize,
+}
+
+impl FreeSpaceViews {
+    /// Whether the next frame is one to keep.
+    fn wants_next(&mut self) -> bool {
+        self.frames_since_view += 1;
+        self.frames_since_view >= self.stride.max(FREE_SPACE_VIEW_EVERY)
+    }
+
+    fn push(&mut self, view: FreeSpaceView) {
+        self.frames_since_view = 0;
+        if self.views.len() >= FREE_SPACE_VIEWS {
+            let mut index = 0;
+            self.views.retain(|_| {
+                index += 1;
+                index % 2 == 0
+            });
+            self.stride = 2 * self.stride.max(FREE_SPACE_VIEW_EVERY);
+        }
+        self.views.push(view);
+    }
+
+    /// The interval's views; the next interval starts afresh.
+    fn take(&mut self) -> Vec<FreeSpaceView> {
+        std::mem::take(self).views
+    }
 }
 
 impl Pipeline {
@@ -337,6 +383,7 @@ impl Pipeline {
             wait_for_mapper,
             munet_version: 0,
             munet_warmup_steps,
+            free_space_views: FreeSpaceViews::default(),
         })
     }
 
@@ -379,6 +426,7 @@ impl Pipeline {
                 depth_m: Some(depth_m),
                 patch_features: None,
                 tua_confidence: None,
+                free_space_views: Vec::new(),
             };
             self.submit_keyframe(data)?;
         }
@@ -425,7 +473,14 @@ impl Pipeline {
                 depth_m,
                 patch_features,
                 tua_confidence,
+                free_space_views: self.free_space_views.take(),
             });
+        } else if let (Some(_), Some(depth), TrackingStatus::Ok) = (&self.mapper, depth, tracked.tracking)
+            && self.free_space_views.wants_next()
+            && let Some(depth_m) = bundle.prepare_depth_for_map(depth)?
+        {
+            let camera_from_world = tracked.world_from_camera.inverse();
+            self.free_space_views.push(FreeSpaceView { camera_from_world, depth_m });
         }
         let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
         // The pose as the trajectory computes it, to the last bit, so an update and a later
@@ -635,6 +690,26 @@ mod tests {
     fn frame(sequence: u64, world_from_camera: &Isometry3<f64>) -> Result<InputFrame, EngineError> {
         let (color, depth) = Scene::room().render(&small_camera()?, world_from_camera);
         Ok(InputFrame { sequence, timestamp_s: sequence as f64 / 30.0, color, depth: Some(depth) })
+    }
+
+    /// However long the interval, at most [`FREE_SPACE_VIEWS`] views, spread over it.
+    #[test]
+    fn free_space_views_spread_over_the_interval() -> Result<(), EngineError> {
+        let mut views = FreeSpaceViews::default();
+        let mut kept_frames = Vec::new();
+        for frame in 0..200 {
+            if views.wants_next() {
+                let camera_from_world = Isometry3::translation(f64::from(frame), 0.0, 0.0);
+                views.push(FreeSpaceView { camera_from_world, depth_m: DepthImage::zeros(1, 1) });
+                kept_frames.push(frame);
+            }
+        }
+        assert_eq!(kept_frames[..3], [2, 5, 8], "every third frame at first");
+        let held: Vec<f64> = views.take().iter().map(|v| v.camera_from_world.translation.x).collect();
+        assert!(held.len() <= FREE_SPACE_VIEWS && held.len() >= FREE_SPACE_VIEWS / 2, "{held:?}");
+        assert!(held[0] < 60.0 && held[held.len() - 1] > 150.0, "spread over the interval: {held:?}");
+        assert!(views.take().is_empty() && !views.wants_next(), "taken views start afresh");
+        Ok(())
     }
 
     fn is_invalid_input(result: Result<FrameResult, EngineError>, needle: &str) -> bool {

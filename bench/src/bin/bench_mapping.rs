@@ -179,6 +179,10 @@ struct Args {
     /// preset's).
     #[arg(long)]
     iterations: Option<usize>,
+    /// The free-space test between keyframes: its margin (a fraction of depth), or `off`
+    /// (default: the preset's).
+    #[arg(long)]
+    free_space: Option<String>,
 }
 
 /// The median of `values`, or `None` when there are none.
@@ -209,7 +213,13 @@ fn main() -> Result<(), BoxError> {
         munet_lr,
         munet_batch,
         iterations,
+        free_space,
     } = Args::parse();
+    let free_space = match free_space.as_deref() {
+        None => None,
+        Some("off") => Some(None),
+        Some(margin) => Some(Some(margin.parse::<f32>().map_err(|e| format!("--free-space {margin:?}: {e}"))?)),
+    };
     if every == 0 {
         return Err("keyframe_every must be at least 1".into());
     }
@@ -256,6 +266,9 @@ fn main() -> Result<(), BoxError> {
             if let Some(iterations) = iterations {
                 config.iterations_per_keyframe = iterations;
             }
+            if let Some(margin) = free_space {
+                config.free_space_margin = margin;
+            }
             let refine = refine.unwrap_or(config.final_refine_iterations);
             let warmup = config.warmup_keyframes;
             let mut mapper = Mapper::new(synth.camera(), config, rasterizer)?;
@@ -271,6 +284,7 @@ fn main() -> Result<(), BoxError> {
                     depth_m: Some(f.depth.clone()),
                     patch_features: Some(feat.clone()),
                     tua_confidence: None,
+                    free_space_views: Vec::new(),
                 })?;
                 keyframe_ms.push(added.elapsed().as_secs_f64() * 1e3);
             }

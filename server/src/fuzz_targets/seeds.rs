@@ -350,6 +350,7 @@ fn map_checkpoint() -> Result<Vec<u8>, SeedError> {
         depth_m: Some(frame.depth),
         patch_features: None,
         tua_confidence: None,
+        free_space_views: Vec::new(),
     })?;
     let mut file = Vec::new();
     mapper.write_checkpoint(&mut file)?;

@@ -362,7 +362,7 @@ impl Mapper {
         }
         let optimizer = AdamW::new(config.munet.optimizer, mlp.parameter_count())?;
         let store_len = store.len();
-        Ok(Mapper {
+        let mut mapper = Mapper {
             camera,
             map_camera,
             rng: SplitMix64::new(seed),
@@ -376,7 +376,11 @@ impl Mapper {
             cap_warned: false,
             config,
             rasterizer,
-        })
+        };
+        for slot in 1..mapper.keyframes.len() {
+            mapper.mark_free_space(slot, 0..slot);
+        }
+        Ok(mapper)
     }
 }
 
@@ -438,5 +442,7 @@ fn read_keyframe<R: Read>(r: &mut Reading<R>, pixels: usize, channels: usize) ->
         exposure: Exposure { a: ab[0], b: ab[1] },
         exposure_adam,
         last_u: None,
-    })
+        moved: Vec::new(),
+    }
+    .with_free_space_marks_cleared())
 }

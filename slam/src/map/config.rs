@@ -105,6 +105,11 @@ pub struct MapperConfig {
     pub use_uncertainty: bool,
     /// Per-pixel weights `1/u'²` below this are set to zero (WildGS-SLAM: 0.1).
     pub min_pixel_weight: f32,
+    /// The free-space test between keyframes ([`super::free_space`]): pixels of a keyframe whose
+    /// surface another keyframe sees through by more than this fraction of its depth get no
+    /// weight in the render loss and seed no Gaussians. `None` off (keyframes without depth are
+    /// never tested).
+    pub free_space_margin: Option<f32>,
     /// Rescale each render's weights to mean 1 (the paper uses `1/u'²` as is). On by default:
     /// without it the prior's pull of `u` towards its 0.1 floor on well-rendered pixels scales the
     /// loss up to 100×, which floods densification (measured: 28,579 Gaussians against 6,276
@@ -192,6 +197,7 @@ impl MapperConfig {
             iso_weight: 10.0,
             use_uncertainty: true,
             min_pixel_weight: 0.1,
+            free_space_margin: Some(super::free_space::DEFAULT_FREE_SPACE_MARGIN),
             normalize_pixel_weights: true,
             max_depth_m: 10.0,
             adam: slam_adam(),
@@ -278,6 +284,9 @@ impl MapperConfig {
         }
         if !(self.init_opacity > 0.0 && self.init_opacity < 1.0) {
             return bad("init_opacity must be in (0, 1)");
+        }
+        if self.free_space_margin.is_some_and(|m| !(m.is_finite() && m > 0.0)) {
+            return bad("free_space_margin must be positive and finite");
         }
         if self.window_size == 0 {
             return bad("window_size must be at least 1");

@@ -88,7 +88,6 @@ pub(crate) fn gaussians_from_depth(
 }
 
 /// The camera-frame point of a Gaussian's mean.
-#[cfg(test)]
 pub(crate) fn mean_in_camera(g: &Gaussian, camera_from_world: &Isometry3<f64>) -> nalgebra::Point3<f64> {
     camera_from_world * nalgebra::Point3::new(f64::from(g.mean[0]), f64::from(g.mean[1]), f64::from(g.mean[2]))
 }

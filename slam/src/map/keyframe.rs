@@ -38,6 +38,48 @@ pub struct KeyframeData {
     /// The TUA's BA confidence `w` at patch resolution (the features' size), for MUNet's
     /// adaptive prior; `None` gives `λ = λ0`.
     pub tua_confidence: Option<ImageF32>,
+    /// A few frames tracked since the previous keyframe, as free-space evidence
+    /// ([`super::free_space`]) applied before this keyframe is mapped; may be empty.
+    pub free_space_views: Vec<FreeSpaceView>,
+}
+
+/// A tracked frame's depth and pose, handed to the mapper as free-space evidence: what its
+/// depth sees through did not stand there when it was taken.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FreeSpaceView {
+    /// The frame's pose (world to camera).
+    pub camera_from_world: Isometry3<f64>,
+    /// Depth in metres at the processing size (the mapper's camera), 0 where missing.
+    pub depth_m: DepthImage,
+}
+
+impl FreeSpaceView {
+    /// The view's depth at the mapping resolution (0 where missing), after checking its size
+    /// against the mapper's `camera` and its pose.
+    pub(crate) fn depth_at(&self, camera: &PinholeCamera, mapping: &PinholeCamera) -> Result<Vec<f32>, EngineError> {
+        let d = &self.depth_m;
+        if d.width != camera.width || d.height != camera.height || d.data.len() != d.width as usize * d.height as usize
+        {
+            return Err(EngineError::InvalidInput(format!(
+                "free-space view depth is {}x{}, the mapper's camera is {}x{}",
+                d.width, d.height, camera.width, camera.height
+            )));
+        }
+        check_pose(&self.camera_from_world)?;
+        Ok(depth_at_mapping(d, mapping))
+    }
+}
+
+/// `depth` resized to the mapping camera, 0 where missing or not finite.
+fn depth_at_mapping(depth: &DepthImage, mapping: &PinholeCamera) -> Vec<f32> {
+    let resized;
+    let small = if (depth.width, depth.height) == (mapping.width, mapping.height) {
+        depth
+    } else {
+        resized = resize_depth(depth, mapping.width, mapping.height);
+        &resized
+    };
+    small.data.iter().map(|v| if v.is_finite() && *v > 0.0 { *v } else { 0.0 }).collect()
 }
 
 /// A keyframe as the mapper keeps it.
@@ -59,6 +101,10 @@ pub(crate) struct MapKeyframe {
     /// loss reuses between training steps where [`super::MapperConfig::munet_weights_on_training`]
     /// says so (not checkpointed: a restored keyframe computes it again).
     pub(crate) last_u: Option<Vec<f32>>,
+    /// Per mapping pixel: another keyframe sees through its surface ([`super::free_space`]), so
+    /// the render loss skips it; empty without depth. Derived from the keyframes' depths and
+    /// poses, so not checkpointed: a restored map marks its keyframes again.
+    pub(crate) moved: Vec<bool>,
 }
 
 fn check_pose(pose: &Isometry3<f64>) -> Result<(), EngineError> {
@@ -119,14 +165,7 @@ impl MapKeyframe {
             }
         };
         let color = resize_color(&data.color, mapping.width, mapping.height);
-        let depth = data.depth_m.map(|d| {
-            let small = if (d.width, d.height) == (mapping.width, mapping.height) {
-                d
-            } else {
-                resize_depth(&d, mapping.width, mapping.height)
-            };
-            small.data.into_iter().map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 }).collect()
-        });
+        let depth = data.depth_m.as_ref().map(|d| depth_at_mapping(d, mapping));
         Ok(Self {
             index: data.index,
             timestamp_s: data.timestamp_s,
@@ -138,7 +177,20 @@ impl MapKeyframe {
             exposure: Exposure::default(),
             exposure_adam: ExposureAdam::default(),
             last_u: None,
-        })
+            moved: Vec::new(),
+        }
+        .with_free_space_marks_cleared())
+    }
+}
+
+impl MapKeyframe {
+    /// No pixel marked moved yet: one mark per mapping pixel where there is depth, none without.
+    pub(crate) fn with_free_space_marks_cleared(mut self) -> Self {
+        self.moved = match &self.depth {
+            Some(depth) => vec![false; depth.len()],
+            None => Vec::new(),
+        };
+        self
     }
 }
 
@@ -184,6 +236,7 @@ mod tests {
             depth_m: Some(depth),
             patch_features: None,
             tua_confidence: None,
+            free_space_views: Vec::new(),
         };
         let kf = MapKeyframe::from_data(data.clone(), &processing, &mapping).unwrap();
         assert_eq!(kf.color.len(), 16 * 12 * 3);

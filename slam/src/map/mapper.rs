@@ -13,7 +13,8 @@ use nalgebra::{Isometry3, Point3, Quaternion};
 
 use super::config::MapperConfig;
 use super::densify::{DensifyOutcome, densify_and_prune, rotation_of};
-use super::init::{InitSettings, InitSource, gaussians_from_depth};
+use super::free_space::{DepthView, mark_seen_through, sees_through};
+use super::init::{InitSettings, InitSource, gaussians_from_depth, mean_in_camera};
 use super::keyframe::{KeyframeData, MapKeyframe, to_rgb8};
 use super::loss::{
     Exposure, LossWeights, RenderLossInputs, isotropic_loss, normalize_weights, pixel_weights, render_loss,
@@ -30,6 +31,10 @@ use crate::uncertainty::mlp::Mlp;
 
 /// Below this accumulated opacity a rendered pixel has no depth (0 in [`RenderedView::depth_m`]).
 pub const RENDER_DEPTH_MIN_ALPHA: f32 = 0.5;
+
+/// Keyframes, the newest, whose pixels a tracked frame's free space marks: enough for the ones
+/// it overlaps, and a bounded cost per frame however long the session.
+const FREE_SPACE_VIEW_KEYFRAMES: usize = 32;
 
 /// A render of the map.
 #[derive(Debug, Clone, PartialEq)]
@@ -314,9 +319,16 @@ impl Mapper {
         if self.keyframes.len() >= u32::MAX as usize {
             return Err(EngineError::InvalidInput("too many keyframes".into()));
         }
+        let views = data
+            .free_space_views
+            .iter()
+            .map(|v| Ok((v.camera_from_world, v.depth_at(&self.camera, &self.map_camera)?)))
+            .collect::<Result<Vec<_>, EngineError>>()?;
         let keyframe = MapKeyframe::from_data(data, &self.camera, &self.map_camera)?;
         self.keyframes.push(keyframe);
         let slot = self.keyframes.len() - 1;
+        self.mark_free_space(slot, 0..slot);
+        self.apply_free_space_views(&views);
         let warming_up = !self.initialised;
         let new_gaussians = self.initialise_from(slot, warming_up)?;
         let iterations = if self.initialised {
@@ -395,7 +407,8 @@ impl Mapper {
         }
         let kf = &self.keyframes[slot];
         let depth = match &kf.depth {
-            Some(d) => d.clone(),
+            // No Gaussians on what another keyframe saw through: it moved.
+            Some(d) => d.iter().zip(&kf.moved).map(|(d, moved)| if *moved { 0.0 } else { *d }).collect(),
             None => match self.pseudo_depth(slot)? {
                 Some(d) => d,
                 None => return Ok(0),
@@ -500,18 +513,21 @@ impl Mapper {
         let kf = &self.keyframes[slot];
         let cell_u = forward.as_ref().map(|f| &f.u).or(kf.last_u.as_ref().filter(|_| reuse));
         let uncertainty_ready = self.munet.steps() >= self.config.munet.warmup_steps;
-        let weights = match (cell_u, &kf.features) {
+        let mut weights = match (cell_u, &kf.features) {
             (Some(cell_u), Some(features)) if self.config.use_uncertainty && uncertainty_ready => {
                 let u = upsample_u(cell_u, features, w, h)?;
                 let loss = &self.config.munet.loss;
-                let mut weights = pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight);
-                if self.config.normalize_pixel_weights {
-                    normalize_weights(&mut weights);
-                }
-                weights
+                pixel_weights(&u, loss.u_floor, loss.u_offset, self.config.min_pixel_weight)
             }
             _ => vec![1.0; w * h],
         };
+        for (weight, _) in weights.iter_mut().zip(&kf.moved).filter(|(_, moved)| **moved) {
+            *weight = 0.0;
+        }
+        // Uniform weights are already at mean 1, so this changes them only where pixels moved.
+        if self.config.normalize_pixel_weights {
+            normalize_weights(&mut weights);
+        }
         let inputs = RenderLossInputs {
             render: &render,
             observed: &kf.color,
@@ -574,6 +590,69 @@ impl Mapper {
         s.last_color_loss = loss.color;
         s.last_depth_loss = loss.depth;
         Ok(())
+    }
+
+    /// Marks, both ways, the pixels of keyframe `slot` that one of the keyframes `others` sees
+    /// through and theirs that `slot` sees through ([`super::free_space`]); nothing without
+    /// [`MapperConfig::free_space_margin`] or depth.
+    pub(super) fn mark_free_space(&mut self, slot: usize, others: std::ops::Range<usize>) {
+        let Some(margin) = self.config.free_space_margin else { return };
+        let camera = self.map_camera;
+        let mut newly_in_slot = 0;
+        let mut newly_in_others = 0;
+        for other in others.filter(|o| *o != slot) {
+            let (low, high) = (slot.min(other), slot.max(other));
+            let (head, tail) = self.keyframes.split_at_mut(high);
+            let (a, b) = (&mut head[low], &mut tail[0]);
+            let (this, that) = if slot < other { (a, b) } else { (b, a) };
+            let (Some(this_depth), Some(that_depth)) = (&this.depth, &that.depth) else { continue };
+            let this_view = DepthView { camera_from_world: &this.camera_from_world, depth_m: this_depth };
+            let that_view = DepthView { camera_from_world: &that.camera_from_world, depth_m: that_depth };
+            newly_in_slot += mark_seen_through(&camera, this_view, that_view, margin, &mut this.moved);
+            newly_in_others += mark_seen_through(&camera, that_view, this_view, margin, &mut that.moved);
+        }
+        let kf = &self.keyframes[slot];
+        let marked = kf.moved.iter().filter(|m| **m).count();
+        tracing::debug!(
+            keyframe = kf.index,
+            newly_in_slot,
+            newly_in_others,
+            moved_fraction = marked as f64 / kf.moved.len().max(1) as f64,
+            "mapper free-space marks"
+        );
+    }
+
+    /// Frames tracked between keyframes as free-space evidence ([`super::free_space`]): marks
+    /// the pixels of the newest [`FREE_SPACE_VIEW_KEYFRAMES`] keyframes that a view sees through
+    /// and removes the Gaussians whose centres one sees through. Nothing without
+    /// [`MapperConfig::free_space_margin`].
+    fn apply_free_space_views(&mut self, views: &[(Isometry3<f64>, Vec<f32>)]) {
+        let Some(margin) = self.config.free_space_margin else { return };
+        if views.is_empty() {
+            return;
+        }
+        let camera = self.map_camera;
+        let first = self.keyframes.len().saturating_sub(FREE_SPACE_VIEW_KEYFRAMES);
+        let mut marked = 0;
+        let mut keep = vec![true; self.store.len()];
+        for (camera_from_world, depth_m) in views {
+            let view = DepthView { camera_from_world, depth_m };
+            for kf in &mut self.keyframes[first..] {
+                let Some(depth) = &kf.depth else { continue };
+                let source = DepthView { camera_from_world: &kf.camera_from_world, depth_m: depth };
+                marked += mark_seen_through(&camera, source, view, margin, &mut kf.moved);
+            }
+            for (keep, g) in keep.iter_mut().zip(&self.store.gaussians) {
+                if *keep && sees_through(&camera, view, &mean_in_camera(g, camera_from_world), margin) {
+                    *keep = false;
+                }
+            }
+        }
+        let carved = keep.iter().filter(|k| !**k).count();
+        if carved > 0 {
+            self.store.retain(&keep);
+        }
+        tracing::debug!(views = views.len(), marked, carved, "mapper free space from tracked frames");
     }
 
     /// Prune and densify, with each Gaussian's largest screen radius over the window keyframes.

@@ -14,6 +14,8 @@
 //! - [`config`]: [`MapperConfig`] with the `paper` and `cpu` presets.
 //! - `keyframe`: [`KeyframeData`] (input) and the mapper's downsampled copy.
 //! - `init`: Gaussians from a depth map.
+//! - `free_space`: the pixels of a keyframe that another keyframe, or a frame tracked between
+//!   keyframes, sees through (movers).
 //! - `loss` and `dssim`: the render loss (L1 + differentiable D-SSIM + depth, weighted by
 //!   `1/u²`, exposure, isotropic regulariser) and its cotangents.
 //! - `optim`: Adam with per-Gaussian moments that survive densification.
@@ -30,6 +32,7 @@ pub mod checkpoint;
 pub mod config;
 mod densify;
 mod dssim;
+mod free_space;
 mod init;
 mod keyframe;
 mod loss;
@@ -46,7 +49,7 @@ mod tests;
 
 pub use config::{DensifyConfig, MapperConfig, MunetTrainingConfig};
 pub use densify::DensifyOutcome;
-pub use keyframe::KeyframeData;
+pub use keyframe::{FreeSpaceView, KeyframeData};
 pub use loss::Exposure;
 pub use mapper::{
     DensifyOutcomeTotals, IterationJob, KeyframeReport, Mapper, MapperStats, RENDER_DEPTH_MIN_ALPHA, RenderedView,

@@ -67,6 +67,7 @@ fn keyframe(frame: &SynthFrame, features: bool) -> KeyframeData {
         depth_m: Some(frame.depth.clone()),
         patch_features,
         tua_confidence: None,
+        free_space_views: Vec::new(),
     }
 }
 
@@ -448,4 +449,126 @@ fn between_training_steps_the_loss_reuses_each_keyframes_last_u() {
     assert!(reused.iter().all(|g| g.to_array().iter().all(|v| v.is_finite())));
     // The weights of the iterations between MUNet's steps come from an older forward pass.
     assert_ne!(reused, fresh);
+}
+
+/// Keyframes of the dynamic room: every mover pixel some other keyframe sees through is marked
+/// (most of them), almost no static pixel is, no Gaussian is seeded on a marked pixel, and a
+/// restored checkpoint marks the same pixels again.
+#[test]
+fn movers_that_other_keyframes_see_through_are_marked_and_not_seeded() {
+    let synth = synth(64, 48, true);
+    let frames: Vec<SynthFrame> = [0, 15, 30, 45].iter().map(|&i| synth.frame(i)).collect();
+    let config = MapperConfig { warmup_keyframes: 10, ..test_config() };
+    let mut mapper = Mapper::new(synth.camera(), config.clone(), cpu()).unwrap();
+    for f in &frames {
+        mapper.add_keyframe(keyframe(f, false)).unwrap();
+    }
+    let (mut mover_pixels, mut mover_marked, mut static_pixels, mut static_marked) = (0, 0, 0, 0);
+    for (kf, frame) in mapper.keyframes.iter().zip(&frames) {
+        for (moved, dynamic) in kf.moved.iter().zip(&frame.dynamic_mask) {
+            if *dynamic {
+                mover_pixels += 1;
+                mover_marked += usize::from(*moved);
+            } else {
+                static_pixels += 1;
+                static_marked += usize::from(*moved);
+            }
+        }
+    }
+    assert!(mover_pixels > 200, "{mover_pixels} mover pixels");
+    assert!(mover_marked as f64 > 0.5 * mover_pixels as f64, "{mover_marked} of {mover_pixels} mover pixels marked");
+    assert!(
+        (static_marked as f64) < 0.01 * static_pixels as f64,
+        "{static_marked} of {static_pixels} static pixels marked"
+    );
+    // Keyframes are marked as later ones arrive; a Gaussian seeded on a pixel marked when its
+    // keyframe came in would sit on a mover. The last keyframe had every earlier one to test;
+    // its Gaussians drift a little in training, so a few may end up over a marked pixel.
+    let last = mapper.keyframes.len() - 1;
+    let pose = mapper.keyframes[last].camera_from_world;
+    let camera = *mapper.mapping_camera();
+    let (width, height) = (camera.width as usize, camera.height as usize);
+    let (mut seeded, mut on_marked) = (0usize, 0usize);
+    for (g, anchor) in mapper.store.gaussians.iter().zip(&mapper.store.anchors) {
+        if *anchor as usize != last {
+            continue;
+        }
+        seeded += 1;
+        let Some(pixel) = camera.project(&mean_in_camera(g, &pose)) else { continue };
+        let (x, y) = (pixel.x.round(), pixel.y.round());
+        if x >= 0.0 && y >= 0.0 && (x as usize) < width && (y as usize) < height {
+            on_marked += usize::from(mapper.keyframes[last].moved[y as usize * width + x as usize]);
+        }
+    }
+    let last_marked = mapper.keyframes[last].moved.iter().filter(|m| **m).count();
+    assert!(last_marked > 20, "{last_marked} pixels of the last keyframe marked");
+    assert!((on_marked as f64) < 0.02 * seeded as f64, "{on_marked} of {seeded} Gaussians on marked pixels");
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("map.ckpt");
+    mapper.save_checkpoint(&path).unwrap();
+    let restored = Mapper::load_checkpoint(&path, config, cpu()).unwrap();
+    for (a, b) in mapper.keyframes.iter().zip(&restored.keyframes) {
+        assert_eq!(a.moved, b.moved);
+    }
+    let none = MapperConfig { free_space_margin: None, ..test_config() };
+    let restored = Mapper::load_checkpoint(&path, none, cpu()).unwrap();
+    assert!(restored.keyframes.iter().all(|k| k.moved.iter().all(|m| !m)));
+}
+
+/// Frames tracked between keyframes that see through the people of the first keyframe remove
+/// the Gaussians seeded on them and mark their pixels; the room's Gaussians stay. A view of the
+/// wrong size is refused with the keyframe.
+#[test]
+fn tracked_frames_carve_the_gaussians_of_movers_they_see_through() {
+    let synth = synth(64, 48, true);
+    let first = synth.frame(0);
+    let config = MapperConfig { warmup_keyframes: 10, ..test_config() };
+    let mut mapper = Mapper::new(synth.camera(), config, cpu()).unwrap();
+    mapper.add_keyframe(keyframe(&first, false)).unwrap();
+    let camera = synth.camera();
+    let pose = first.world_from_camera.inverse();
+    // Gaussians of the first keyframe on its movers and off them.
+    let split = |mapper: &Mapper| {
+        let (mut on_movers, mut off_movers) = (0usize, 0usize);
+        for (g, anchor) in mapper.store.gaussians.iter().zip(&mapper.store.anchors) {
+            let Some(pixel) = camera.project(&mean_in_camera(g, &pose)) else { continue };
+            let (x, y) = (pixel.x.round() as usize, pixel.y.round() as usize);
+            if *anchor != 0 || x >= 64 || y >= 48 {
+                continue;
+            }
+            if first.dynamic_mask[y * 64 + x] { on_movers += 1 } else { off_movers += 1 }
+        }
+        (on_movers, off_movers)
+    };
+    let (movers_before, room_before) = split(&mapper);
+    assert!(movers_before > 20, "{movers_before} Gaussians on the movers");
+    assert!(mapper.keyframes[0].moved.iter().all(|m| !m));
+
+    let view = |index| {
+        let f = synth.frame(index);
+        FreeSpaceView { camera_from_world: f.world_from_camera.inverse(), depth_m: f.depth }
+    };
+    // In this room the people walk loops along the first view's rays: frames 25, 50 and 55
+    // each see behind a part of them (measured: 30, 52 and 85 of 257 pixels), the keyframe
+    // at 58 behind few.
+    let mut next = keyframe(&synth.frame(58), false);
+    next.free_space_views = vec![view(25), view(50), view(55)];
+    mapper.add_keyframe(next).unwrap();
+    let (movers_after, room_after) = split(&mapper);
+    assert!(movers_after * 4 < movers_before * 3, "{movers_after} of {movers_before} Gaussians on the movers left");
+    assert!(room_after as f64 > 0.98 * room_before as f64, "{room_after} of {room_before} room Gaussians left");
+    let marked = mapper.keyframes[0].moved.iter().zip(&first.dynamic_mask).filter(|(m, d)| **m && **d).count();
+    let mover_pixels = first.dynamic_mask.iter().filter(|d| **d).count();
+    assert!(marked * 4 > mover_pixels, "{marked} of {mover_pixels} mover pixels marked");
+    let room_marked = mapper.keyframes[0].moved.iter().zip(&first.dynamic_mask).filter(|(m, d)| **m && !**d).count();
+    assert!(room_marked * 100 < first.dynamic_mask.len() - mover_pixels, "{room_marked} room pixels marked");
+
+    let mut wrong = keyframe(&synth.frame(50), false);
+    wrong.free_space_views = vec![FreeSpaceView {
+        depth_m: crate::image::DepthImage { width: 3, height: 3, data: vec![1.0; 9] },
+        ..view(20)
+    }];
+    let error = mapper.add_keyframe(wrong).unwrap_err();
+    assert!(error.to_string().contains("free-space view depth is 3x3"), "{error}");
 }

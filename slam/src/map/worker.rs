@@ -443,6 +443,7 @@ mod tests {
             depth_m: Some(frame.depth.clone()),
             patch_features: None,
             tua_confidence: None,
+            free_space_views: Vec::new(),
         }
     }
 

@@ -116,17 +116,19 @@ impl Preprocessor {
         let gray = resize_f32(&color.to_gray(), resized_w, resized_h);
         let gray = self.crop(gray);
         let processed_color = with_color.then(|| resize_crop_rgb(color, resized_w, resized_h, self.config.crop_px));
-        let depth = match depth {
-            Some(depth) => {
-                let rectified = match &self.undistorter {
-                    Some(u) => u.undistort_depth(depth)?,
-                    None => depth.clone(),
-                };
-                Some(self.crop(resize_depth(&rectified, resized_w, resized_h)))
-            }
-            None => None,
-        };
+        let depth = depth.map(|depth| self.prepare_depth(depth)).transpose()?;
         Ok(PreparedFrame { gray, depth, color: processed_color })
+    }
+
+    /// Undistorts, resizes and crops a depth image alone.
+    pub fn prepare_depth(&self, depth: &DepthImage) -> Result<DepthImage, EngineError> {
+        let resized_w = self.config.width + 2 * self.config.crop_px;
+        let resized_h = self.config.height + 2 * self.config.crop_px;
+        let rectified = match &self.undistorter {
+            Some(u) => u.undistort_depth(depth)?,
+            None => depth.clone(),
+        };
+        Ok(self.crop(resize_depth(&rectified, resized_w, resized_h)))
     }
 
     fn crop(&self, image: ImageF32) -> ImageF32 {

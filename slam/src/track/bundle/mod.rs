@@ -229,6 +229,15 @@ impl BundleTracker {
         Ok((color, prepared.depth))
     }
 
+    /// A frame's depth at the processing size, for the mapper's free-space test; `None` in
+    /// monocular mode (the tracker uses no sensor depth there).
+    pub fn prepare_depth_for_map(&self, depth: &DepthImage) -> Result<Option<DepthImage>, EngineError> {
+        if self.monocular {
+            return Ok(None);
+        }
+        self.prep.prepare_depth(depth).map(Some)
+    }
+
     /// `camera_from_world` of the window's keyframes (those bundle adjustment still moves), or
     /// of every keyframe with `all`.
     pub fn keyframe_poses(&self, all: bool) -> Vec<(u32, Isometry3<f64>)> {
