@@ -371,6 +371,7 @@ impl ResolvedPipeline {
             inbox: config.mapping.inbox,
             wait_for_mapper: config.mapping.wait_for_mapper,
             rasterizer: config.mapping.rasterizer,
+            ..MappingSettings::default()
         });
         pipeline
     }

@@ -18,7 +18,9 @@ use crate::compute::{SharedGate, inline_gate};
 use crate::features::dinov2::{Dinov2Config, Dinov2Extractor};
 use crate::geom::PinholeCamera;
 use crate::gpu::{Rasterizer, RasterizerChoice};
+use crate::image::resize::resize_depth;
 use crate::image::{DepthImage, ImageF32, RgbImage};
+use crate::map::free_space::{DepthView, seen_through_fraction};
 use crate::map::worker::{DEFAULT_UNIT_ITERATIONS, MapHandle, MapWorker};
 use crate::map::{FreeSpaceView, KeyframeData, Mapper, MapperConfig};
 use crate::onnx::OnnxRuntimeConfig;
@@ -72,11 +74,20 @@ pub struct MappingSettings {
     pub wait_for_mapper: bool,
     /// The rasteriser backend.
     pub rasterizer: RasterizerChoice,
+    /// Tracked frames after which, without a keyframe of the tracker's, one becomes a keyframe
+    /// of the map alone (with MUNet's input); `None`: the map takes the tracker's keyframes only.
+    pub map_keyframe_every: Option<usize>,
 }
 
 impl Default for MappingSettings {
     fn default() -> Self {
-        Self { config: None, inbox: 16, wait_for_mapper: false, rasterizer: RasterizerChoice::Auto }
+        Self {
+            config: None,
+            inbox: 16,
+            wait_for_mapper: false,
+            rasterizer: RasterizerChoice::Auto,
+            map_keyframe_every: Some(DEFAULT_MAP_KEYFRAME_EVERY),
+        }
     }
 }
 
@@ -224,7 +235,55 @@ pub struct Pipeline {
     /// Frames tracked since the last keyframe for the mapper's free-space test: at most
     /// [`FREE_SPACE_VIEWS`], spread evenly over the interval ([`FreeSpaceViews`]).
     free_space_views: FreeSpaceViews,
+    /// Frames tracked since the last keyframe handed to the mapper (the tracker's or the map's).
+    frames_since_map_keyframe: usize,
+    /// The keyframes of the map alone: index, the tracker keyframe each was tracked against and
+    /// its pose relative to it, so they move with it when bundle adjustment moves it.
+    map_only_keyframes: Vec<MapOnlyKeyframe>,
+    /// The last keyframe handed to the mapper: its pose and its depth at the BA grid's size, to
+    /// tell whether anything moved since ([`MAP_KEYFRAME_MIN_SEEN_THROUGH`]).
+    last_map_keyframe_depth: Option<(Isometry3<f64>, DepthImage)>,
 }
+
+/// The fraction of the map's last keyframe that a frame must see through before it becomes a
+/// keyframe of the map alone: only where something moved does the map need more views (on
+/// real static frames extra keyframes at tracked, not bundle-adjusted, poses cost 0.5–1.1 dB;
+/// BENCHMARKS.md session 20).
+const MAP_KEYFRAME_MIN_SEEN_THROUGH: f64 = 0.01;
+
+/// A keyframe of the map alone, tied to the tracker keyframe it was tracked against.
+#[derive(Debug, Clone, Copy)]
+struct MapOnlyKeyframe {
+    index: u32,
+    reference: u32,
+    camera_from_reference: Isometry3<f64>,
+}
+
+/// `poses` (tracker keyframes, camera from world) and, for every keyframe of the map alone
+/// whose reference is among them, its pose moved with its reference.
+fn with_map_only_poses(
+    mut poses: Vec<(u32, Isometry3<f64>)>,
+    map_only: &[MapOnlyKeyframe],
+) -> Vec<(u32, Isometry3<f64>)> {
+    let Some(first) = poses.first().map(|(k, _)| *k) else { return poses };
+    let moved: Vec<(u32, Isometry3<f64>)> = map_only
+        .iter()
+        .filter_map(|m| {
+            let (_, reference) =
+                poses.get(m.reference.checked_sub(first)? as usize).filter(|(k, _)| *k == m.reference)?;
+            Some((m.index, m.camera_from_reference * reference))
+        })
+        .collect();
+    poses.extend(moved);
+    poses
+}
+
+/// Default [`MappingSettings::map_keyframe_every`]: the map sees behind movers from more
+/// places than the tracker needs (measured on big_movers, BENCHMARKS.md session 20).
+pub const DEFAULT_MAP_KEYFRAME_EVERY: usize = 8;
+/// Keyframes of the map alone are named from here up, by frame index (the tracker's count
+/// from 0, so the two never meet).
+const MAP_ONLY_KEYFRAME_BASE: u32 = 1 << 31;
 
 /// Tracked frames between two keyframes that go to the mapper as free-space evidence: enough to
 /// see behind a person who stood still through the keyframes, a bounded cost per keyframe.
@@ -384,6 +443,9 @@ impl Pipeline {
             munet_version: 0,
             munet_warmup_steps,
             free_space_views: FreeSpaceViews::default(),
+            frames_since_map_keyframe: 0,
+            map_only_keyframes: Vec::new(),
+            last_map_keyframe_depth: None,
         })
     }
 
@@ -462,6 +524,7 @@ impl Pipeline {
         let tracked = bundle.track(frame.timestamp_s, &frame.color, depth)?;
         self.keyframe_count = bundle.keyframe_count();
         let mut keyframe_data = None;
+        let mut map_only_keyframe = None;
         if let (Some(k), Some(_)) = (tracked.keyframe, &self.mapper) {
             let (color, depth_m) = bundle.prepare_for_map(&frame.color, depth)?;
             let (patch_features, tua_confidence) = bundle.keyframe_uncertainty_inputs(k);
@@ -475,12 +538,69 @@ impl Pipeline {
                 tua_confidence,
                 free_space_views: self.free_space_views.take(),
             });
-        } else if let (Some(_), Some(depth), TrackingStatus::Ok) = (&self.mapper, depth, tracked.tracking)
-            && self.free_space_views.wants_next()
-            && let Some(depth_m) = bundle.prepare_depth_for_map(depth)?
-        {
+            self.frames_since_map_keyframe = 0;
+        } else if let (Some(_), TrackingStatus::Ok) = (&self.mapper, tracked.tracking) {
+            self.frames_since_map_keyframe += 1;
+            let every = self.config.mapping.as_ref().and_then(|m| m.map_keyframe_every);
+            let features = every
+                .is_some_and(|every| self.frames_since_map_keyframe >= every.max(1))
+                .then(|| bundle.take_newest_patch_features())
+                .flatten();
             let camera_from_world = tracked.world_from_camera.inverse();
-            self.free_space_views.push(FreeSpaceView { camera_from_world, depth_m });
+            let movers_seen = match (features.is_some(), depth, &self.last_map_keyframe_depth) {
+                (true, Some(depth), Some((keyframe_pose, keyframe_depth))) => {
+                    match bundle.prepare_depth_for_map(depth)? {
+                        Some(frame_depth) => {
+                            let grid = bundle.grid_camera();
+                            let frame_depth = resize_depth(&frame_depth, grid.width, grid.height);
+                            let fraction = seen_through_fraction(
+                                &grid,
+                                DepthView { camera_from_world: keyframe_pose, depth_m: &keyframe_depth.data },
+                                DepthView { camera_from_world: &camera_from_world, depth_m: &frame_depth.data },
+                            );
+                            tracing::debug!(fraction, "free space since the map's last keyframe");
+                            fraction >= MAP_KEYFRAME_MIN_SEEN_THROUGH
+                        }
+                        None => false,
+                    }
+                }
+                _ => false,
+            };
+            if features.is_some() && !movers_seen {
+                // Nothing moved: look again a few frames on.
+                self.frames_since_map_keyframe = self.frames_since_map_keyframe.saturating_sub(FREE_SPACE_VIEW_EVERY);
+            }
+            if let Some(features) = features.filter(|_| movers_seen) {
+                // A keyframe of the map alone, with MUNet's input so its movers are weighted
+                // down like the tracker's keyframes'; the tracker's bundle adjustment never moves it.
+                let (color, depth_m) = bundle.prepare_for_map(&frame.color, depth)?;
+                let frame_index = u32::try_from(self.trajectory.len()).unwrap_or(u32::MAX) & !MAP_ONLY_KEYFRAME_BASE;
+                let index = MAP_ONLY_KEYFRAME_BASE | frame_index;
+                let reference = tracked.reference_keyframe;
+                if let Some((_, reference_pose)) = bundle.keyframe_poses(true).get(reference) {
+                    self.map_only_keyframes.push(MapOnlyKeyframe {
+                        index,
+                        reference: reference as u32,
+                        camera_from_reference: camera_from_world * reference_pose.inverse(),
+                    });
+                }
+                map_only_keyframe = Some(KeyframeData {
+                    index,
+                    timestamp_s: frame.timestamp_s,
+                    camera_from_world,
+                    color,
+                    depth_m,
+                    patch_features: Some(features),
+                    tua_confidence: None,
+                    free_space_views: self.free_space_views.take(),
+                });
+                self.frames_since_map_keyframe = 0;
+            } else if let Some(depth) = depth
+                && self.free_space_views.wants_next()
+                && let Some(depth_m) = bundle.prepare_depth_for_map(depth)?
+            {
+                self.free_space_views.push(FreeSpaceView { camera_from_world, depth_m });
+            }
         }
         let window_poses = keyframe_data.is_some().then(|| bundle.keyframe_poses(false));
         // The pose as the trajectory computes it, to the last bit, so an update and a later
@@ -494,10 +614,14 @@ impl Pipeline {
             result.u_map = self.u_map(&data);
             // BA moved the window: the mapper deforms their Gaussians first, then maps the new one.
             if let (Some(handle), Some(poses)) = (self.map_handle(), window_poses) {
-                handle.update_poses(poses.into_iter().filter(|(k, _)| *k != data.index).collect());
+                let poses = poses.into_iter().filter(|(k, _)| *k != data.index).collect();
+                handle.update_poses(with_map_only_poses(poses, &self.map_only_keyframes));
             }
             self.submit_keyframe(data)?;
             self.share_munet()?;
+        }
+        if let Some(data) = map_only_keyframe {
+            self.submit_keyframe(data)?;
         }
         self.trajectory.push(FrameResult { u_track: None, u_map: None, ..result.clone() });
         Ok(result)
@@ -542,7 +666,7 @@ impl Pipeline {
             bundle.finish()?;
         }
         if let (Some(handle), Some(bundle)) = (self.map_handle(), self.bundle()) {
-            handle.update_poses(bundle.keyframe_poses(true));
+            handle.update_poses(with_map_only_poses(bundle.keyframe_poses(true), &self.map_only_keyframes));
         }
         Ok(())
     }
@@ -558,6 +682,10 @@ impl Pipeline {
     }
 
     fn submit_keyframe(&mut self, data: KeyframeData) -> Result<(), EngineError> {
+        if let (Some(depth), Some(bundle)) = (&data.depth_m, self.bundle()) {
+            let grid = bundle.grid_camera();
+            self.last_map_keyframe_depth = Some((data.camera_from_world, resize_depth(depth, grid.width, grid.height)));
+        }
         if let Some(handle) = self.map_handle() {
             handle.submit_keyframe(data, self.wait_for_mapper)?;
         }
@@ -872,10 +1000,14 @@ mod tests {
 
     /// A BA session that maps with uncertainty on, over a tiny synthetic sequence; the mapper
     /// warms MUNet up after 2 training steps and the tracker waits for it.
-    fn mapped_session() -> Result<(crate::synth::Synthesizer, Pipeline), EngineError> {
-        let mut synth_config = crate::synth::SynthConfig::preset("static_xyz")
-            .ok_or_else(|| EngineError::InvalidInput("no static_xyz preset".into()))?;
-        (synth_config.width, synth_config.height, synth_config.frames) = (80, 60, 30);
+    fn mapped_session_with(
+        preset: &str,
+        frames: usize,
+        map_keyframe_every: Option<usize>,
+    ) -> Result<(crate::synth::Synthesizer, Pipeline), EngineError> {
+        let mut synth_config = crate::synth::SynthConfig::preset(preset)
+            .ok_or_else(|| EngineError::InvalidInput(format!("no {preset} preset")))?;
+        (synth_config.width, synth_config.height, synth_config.frames) = (80, 60, frames);
         let synth = crate::synth::Synthesizer::new(synth_config)?;
         let cpu = MapperConfig::cpu();
         let map_config = MapperConfig {
@@ -891,10 +1023,42 @@ mod tests {
             config: Some(map_config),
             inbox: 4,
             wait_for_mapper: true,
+            map_keyframe_every,
             ..MappingSettings::default()
         });
         let pipeline = Pipeline::new(synth.camera(), config)?;
         Ok((synth, pipeline))
+    }
+
+    /// Where people walk, a tracked frame [`DEFAULT_MAP_KEYFRAME_EVERY`] or more frames after
+    /// the map's last keyframe that sees through part of it goes to the map alone, with MUNet's
+    /// input; in the empty room none does. The trajectory's keyframes stay the tracker's.
+    #[test]
+    fn the_map_gets_keyframes_of_its_own_where_something_moved() -> Result<(), EngineError> {
+        for (preset, dynamic) in [("static_xyz", false), ("dynamic_walk", true)] {
+            let (synth, mut pipeline) = mapped_session_with(preset, 60, Some(DEFAULT_MAP_KEYFRAME_EVERY))?;
+            for index in 0..synth.len() {
+                pipeline.process(synth_frame(&synth, index))?;
+            }
+            let tracker_keyframes = pipeline.trajectory().iter().filter(|r| r.is_keyframe).count();
+            let handle = pipeline.map_handle().ok_or_else(|| EngineError::InvalidInput("no mapper".into()))?;
+            handle.refine(0)?;
+            let map_only = handle.status().keyframes - tracker_keyframes;
+            if !dynamic {
+                assert_eq!(map_only, 0, "nothing moved in the empty room");
+                continue;
+            }
+            assert!(map_only >= 1, "{preset}: {tracker_keyframes} tracker keyframes and no keyframe of the map's own");
+            let mut rendered = 0;
+            for index in 0..synth.len() as u32 {
+                if let Ok(view) = handle.render_keyframe(MAP_ONLY_KEYFRAME_BASE | index) {
+                    assert!(view.u_map.is_some(), "a keyframe of the map alone carries MUNet's input");
+                    rendered += 1;
+                }
+            }
+            assert_eq!(rendered, map_only);
+        }
+        Ok(())
     }
 
     fn synth_frame(synth: &crate::synth::Synthesizer, index: usize) -> InputFrame {
@@ -909,7 +1073,8 @@ mod tests {
 
     #[test]
     fn keyframes_after_the_mapper_warm_up_carry_u_map_from_its_munet() -> Result<(), EngineError> {
-        let (synth, mut pipeline) = mapped_session()?;
+        // Without keyframes of the map alone, whose training would change MUNet in between.
+        let (synth, mut pipeline) = mapped_session_with("static_xyz", 30, None)?;
         let handle = pipeline.map_handle().ok_or_else(|| EngineError::InvalidInput("no mapper".into()))?;
         let first = pipeline.process(synth_frame(&synth, 0))?;
         assert!(first.is_keyframe);

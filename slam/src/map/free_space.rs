@@ -73,6 +73,15 @@ pub(crate) fn mark_seen_through(
     newly
 }
 
+/// The fraction of `source`'s pixels with depth that `target` sees through, at the default
+/// margin: how much of a keyframe moved by the time of a frame.
+pub(crate) fn seen_through_fraction(camera: &PinholeCamera, source: DepthView<'_>, target: DepthView<'_>) -> f64 {
+    let mut moved = vec![false; source.depth_m.len()];
+    let seen_through = mark_seen_through(camera, source, target, DEFAULT_FREE_SPACE_MARGIN, &mut moved);
+    let valid = source.depth_m.iter().filter(|d| **d > 0.0 && d.is_finite()).count();
+    if valid == 0 { 0.0 } else { seen_through as f64 / valid as f64 }
+}
+
 /// Whether `target`'s rays pass more than `margin` (a fraction of its depth) behind `point`
 /// (in `target`'s camera frame): even the nearest of its 3 × 3 depth samples around the
 /// point's pixel lies farther, and none of them is a hole.

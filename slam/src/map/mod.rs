@@ -32,7 +32,7 @@ pub mod checkpoint;
 pub mod config;
 mod densify;
 mod dssim;
-mod free_space;
+pub(crate) mod free_space;
 mod init;
 mod keyframe;
 mod loss;

@@ -109,6 +109,9 @@ pub struct BundleTracker {
     /// The first frame whose pose may have changed since the host last asked
     /// ([`BundleTracker::take_moved_from`]).
     moved_from: Option<usize>,
+    /// The newest frame's patch features when it did not become a keyframe, for a keyframe
+    /// of the map alone ([`BundleTracker::take_newest_patch_features`]). Not checkpointed.
+    newest_patch_features: Option<FeatureMap>,
 }
 
 impl BundleTracker {
@@ -138,6 +141,7 @@ impl BundleTracker {
             last_status: TrackingStatus::Ok,
             coasted_run: 0,
             moved_from: None,
+            newest_patch_features: None,
             config,
             prep,
             grid,
@@ -229,6 +233,12 @@ impl BundleTracker {
         Ok((color, prepared.depth))
     }
 
+    /// The newest frame's patch features (MUNet's input), when features are extracted for
+    /// every frame and it did not become a keyframe; taken once.
+    pub fn take_newest_patch_features(&mut self) -> Option<FeatureMap> {
+        self.newest_patch_features.take()
+    }
+
     /// A frame's depth at the processing size, for the mapper's free-space test; `None` in
     /// monocular mode (the tracker uses no sensor depth there).
     pub fn prepare_depth_for_map(&self, depth: &DepthImage) -> Result<Option<DepthImage>, EngineError> {
@@ -281,6 +291,7 @@ impl BundleTracker {
         depth: Option<&DepthImage>,
     ) -> Result<TrackedFrame, EngineError> {
         let depth = if self.monocular { None } else { depth };
+        self.newest_patch_features = None;
         let prepared = self.prep.prepare(color, depth, self.extractor.is_some())?;
         let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
         let dense = self.dense_pyramid(&prepared)?;
@@ -291,7 +302,7 @@ impl BundleTracker {
             return self.first_keyframe(timestamp_s, &prepared, image);
         }
         let predicted = self.motion.predict();
-        let current = self.current_frame_uncertainty(&prepared)?;
+        let mut current = self.current_frame_uncertainty(&prepared)?;
         let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
         let current_depth = match (&self.config.consensus, &prepared.depth) {
             (Some(_), Some(depth)) => Some(grid_inverse_depth(
@@ -341,7 +352,7 @@ impl BundleTracker {
         let mut pose = camera_from_world;
         // An occluded frame's pose is a prediction, not a measurement: no keyframe from it.
         if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
-            let features = current.map(|c| c.patch_features);
+            let features = current.take().map(|c| c.patch_features);
             let CandidateOutcome { kept, camera_from_world: refined, iterations: local_iterations, u_track: map } =
                 self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced, features)?;
             iterations += local_iterations;
@@ -362,6 +373,7 @@ impl BundleTracker {
                 }
             }
         }
+        self.newest_patch_features = current.and_then(|c| c.patch_features);
         let reference = keyframe.unwrap_or(self.graph.len() - 1);
         let reference_pose = self.graph.keyframes[reference].camera_from_world;
         self.frames.push(FrameRecord {
