@@ -577,7 +577,7 @@ impl Pipeline {
                 let frame_index = u32::try_from(self.trajectory.len()).unwrap_or(u32::MAX) & !MAP_ONLY_KEYFRAME_BASE;
                 let index = MAP_ONLY_KEYFRAME_BASE | frame_index;
                 let reference = tracked.reference_keyframe;
-                if let Some((_, reference_pose)) = bundle.keyframe_poses(true).get(reference) {
+                if let Some(reference_pose) = bundle.keyframe_pose(reference) {
                     self.map_only_keyframes.push(MapOnlyKeyframe {
                         index,
                         reference: reference as u32,

@@ -255,6 +255,11 @@ impl BundleTracker {
         (start..self.graph.len()).map(|k| (k as u32, self.graph.keyframes[k].camera_from_world)).collect()
     }
 
+    /// `camera_from_world` of keyframe `index`, if there is one.
+    pub fn keyframe_pose(&self, index: usize) -> Option<Isometry3<f64>> {
+        self.graph.keyframes.get(index).map(|k| k.camera_from_world)
+    }
+
     /// Keyframe `index`'s patch features and the TUA's confidence per patch cell, while it is in
     /// the window and features are extracted.
     pub fn keyframe_uncertainty_inputs(&self, index: usize) -> (Option<FeatureMap>, Option<ImageF32>) {
