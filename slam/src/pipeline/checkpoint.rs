@@ -21,8 +21,8 @@ use crate::image::pyramid::RgbdPyramid;
 use crate::io::codec::{Decoder, Encoder, invalid};
 
 const STATE_MAGIC: [u8; 8] = *b"SCOUTPIP";
-/// Version 2 added the bundle tracker's occlusion counter.
-const STATE_VERSION: u32 = 2;
+/// Version 2 added the bundle tracker's occlusion counter, version 3 its relative-pose factors.
+const STATE_VERSION: u32 = 3;
 const ODOMETRY_KEYFRAME_MAGIC: [u8; 8] = *b"SCOUTOKF";
 const ODOMETRY_KEYFRAME_VERSION: u32 = 1;
 /// Bytes of one trajectory entry in the state: sequence, timestamp, pose (7 × f64), keyframe

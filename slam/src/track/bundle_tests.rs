@@ -52,6 +52,16 @@ fn run_with(preset: &str, frames: usize, monocular: bool, config: BundleConfig) 
     (online, ate(&tracker), tracker.keyframe_count())
 }
 
+/// SE(3)-aligned ATE RMSE (m) of the tracker's trajectory against `truth`.
+fn se3_ate(tracker: &BundleTracker, truth: &[TrajectoryEntry]) -> f64 {
+    let estimate: Vec<TrajectoryEntry> = tracker
+        .trajectory()
+        .into_iter()
+        .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
+        .collect();
+    absolute_trajectory_error(truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap().rmse_m
+}
+
 #[test]
 fn rgbd_static_sequence_is_tracked_to_a_centimetre() {
     let (online, final_ate, keyframes) = run("static_xyz", 40, false, false);
@@ -88,6 +98,61 @@ fn photometric_refinement_tracks_an_rgbd_sequence() {
     let config = BundleConfig { photometric_refinement: Some(Default::default()), ..config(true) };
     let (online, final_ate, _) = run_with("static_xyz", 40, false, config);
     assert!(online < 0.01 && final_ate < 0.01, "ATE online {online:.4} m, final {final_ate:.4} m");
+}
+
+#[test]
+fn keyframe_factors_hold_the_poses_that_flat_textures_leave_to_the_depth() {
+    // Large flat textures: the patch flow finds almost nothing to measure, the dense aligner's
+    // depth term still sees the room's shape. Its keyframe-to-keyframe motions, as factors in
+    // BA, must make the trajectory better, and link consecutive kept keyframes.
+    let frames = 45;
+    // Forced keyframes are kept, so that the 45 frames make several.
+    let with = |weight: f64| {
+        let refinement = super::bundle::PhotometricRefinement { keyframe_factor_weight: weight, ..Default::default() };
+        let config = BundleConfig { photometric_refinement: Some(refinement), redundant_forced: false, ..config(true) };
+        let synth = scene("flat_texture_halfsphere", frames);
+        let mut tracker = BundleTracker::new(&synth.camera(), config, false).unwrap();
+        let mut truth = Vec::new();
+        for i in 0..frames {
+            let frame = synth.frame(i);
+            tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).unwrap();
+            truth.push(TrajectoryEntry { timestamp_s: frame.timestamp_s, world_from_camera: frame.world_from_camera });
+        }
+        tracker.finish().unwrap();
+        (se3_ate(&tracker, &truth), tracker.pose_factor_links(), tracker.keyframe_count())
+    };
+    let (without, no_links, _) = with(0.0);
+    let (ate, links, keyframes) = with(super::bundle::DEFAULT_KEYFRAME_FACTOR_WEIGHT);
+    assert!(no_links.is_empty(), "weight 0 adds no factors: {no_links:?}");
+    assert!(!links.is_empty() && links.iter().all(|&(s, t)| s < t && t < keyframes), "{links:?} of {keyframes}");
+    assert!(ate < 0.6 * without, "ATE with keyframe factors {ate:.4} m, without {without:.4} m");
+}
+
+#[test]
+fn keyframe_factors_are_checkpointed_with_the_window() {
+    use crate::io::codec::{Decoder, Encoder};
+    let synth = scene("flat_texture_halfsphere", 30);
+    let config = || BundleConfig { redundant_forced: false, ..config(true) };
+    let mut tracker = BundleTracker::new(&synth.camera(), config(), false).unwrap();
+    for i in 0..30 {
+        let frame = synth.frame(i);
+        tracker.track(frame.timestamp_s, &frame.color, Some(&frame.depth)).unwrap();
+    }
+    let links = tracker.pose_factor_links();
+    assert!(!links.is_empty(), "the refinement made no factor");
+    let mut e = Encoder::new(b"TESTSTAT", 1);
+    tracker.encode_state(&mut e);
+    let state = e.finish();
+    let mut restored = BundleTracker::new(&synth.camera(), config(), false).unwrap();
+    let mut d = Decoder::new(&state, b"TESTSTAT", 1, "state").unwrap();
+    restored
+        .restore_state(&mut d, &mut |k| {
+            tracker.encode_keyframe(k).ok_or_else(|| crate::EngineError::InvalidInput(format!("no blob {k}")))
+        })
+        .unwrap();
+    let window = tracker.checkpoint_keyframes();
+    let in_window: Vec<_> = links.into_iter().filter(|(s, t)| window.contains(s) && window.contains(t)).collect();
+    assert_eq!(restored.pose_factor_links(), in_window);
 }
 
 #[test]
@@ -177,12 +242,7 @@ fn an_occluded_view_coasts_on_the_prediction_without_making_keyframes() {
     }
     assert_eq!(coasted, (10..20).collect::<Vec<_>>(), "the first ten occluded frames coast, no other");
     tracker.finish().unwrap();
-    let estimate: Vec<TrajectoryEntry> = tracker
-        .trajectory()
-        .into_iter()
-        .map(|(timestamp_s, world_from_camera, _)| TrajectoryEntry { timestamp_s, world_from_camera })
-        .collect();
-    let ate = absolute_trajectory_error(&truth, &estimate, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap().rmse_m;
+    let ate = se3_ate(&tracker, &truth);
     // Once frame 20 is measured, the coasted frames move from the constant-velocity
     // extrapolation onto the geodesic between frames 9 and 20: 8.1 mm, against 26.4 mm with
     // the extrapolated poses kept (this camera accelerates over that third of a second).

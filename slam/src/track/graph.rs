@@ -8,7 +8,7 @@
 
 use nalgebra::Isometry3;
 
-use super::dba::{BaEdge, DepthPrior};
+use super::dba::{BaEdge, DepthPrior, PoseFactor};
 use super::flow::{FlowImage, FlowTargets};
 use crate::features::FeatureMap;
 use crate::image::ImageF32;
@@ -120,6 +120,9 @@ pub struct FrameGraph {
     pub active: Vec<ActiveEdge>,
     /// Temporal edges kept for global BA.
     pub retired: Vec<RetiredEdge>,
+    /// Measured keyframe-to-keyframe motions (the dense aligner's), by keyframe index, kept as
+    /// long as both keyframes keep their BA data.
+    pub pose_factors: Vec<PoseFactor>,
     /// Index of the oldest keyframe in the window.
     pub window_start: usize,
     /// Keyframes before this one keep only their pose and timestamp (their depths, priors and
@@ -155,6 +158,7 @@ impl FrameGraph {
     pub fn pop_keyframe(&mut self) -> Option<KeyframeNode> {
         let last = self.keyframes.len().checked_sub(1)?;
         self.active.retain(|e| e.edge.source != last && e.edge.target != last);
+        self.pose_factors.retain(|f| f.source != last && f.target != last);
         self.keyframes.pop()
     }
 
@@ -211,6 +215,7 @@ impl FrameGraph {
         }
         self.retired.retain(|e| e.source >= keyframe && e.target >= keyframe);
         self.retired.shrink_to_fit();
+        self.pose_factors.retain(|f| f.source >= keyframe && f.target >= keyframe);
         self.history_start = keyframe;
     }
 
@@ -237,7 +242,8 @@ impl FrameGraph {
             .sum();
         let active: usize = self.active.iter().map(|e| e.edge.target_px.len() * 24).sum();
         let retired: usize = self.retired.iter().map(|e| e.target_px.len() * 6).sum();
-        per_keyframe + active + retired
+        let factors = self.pose_factors.len() * std::mem::size_of::<PoseFactor>();
+        per_keyframe + active + retired + factors
     }
 }
 

@@ -164,6 +164,10 @@ pub struct TrackingResult {
     pub mean_flow_px: f64,
     /// Whether the keyframe policy asks for this frame to become the new keyframe.
     pub wants_keyframe: bool,
+    /// Gauss–Newton information `Σ w JᵀJ` of the finest level at the returned pose (residuals
+    /// over their robust scales, in the left perturbation of `camera_from_keyframe`); `None`
+    /// when that level had too few residuals.
+    pub information: Option<Matrix6<f64>>,
 }
 
 /// Residuals and Jacobians of one evaluation, one slot per keyframe point (`NaN` where the
@@ -219,6 +223,19 @@ struct Linearisation {
     gradient: Vector6<f64>,
     /// Robust scales (photometric, depth) the weights were made with.
     scales: (f64, f64),
+}
+
+/// What aligning one pyramid level gave.
+struct LevelFit {
+    pose: Isometry3<f64>,
+    /// Residual evaluations spent.
+    iterations: u32,
+    /// Photometric inliers at `pose`.
+    inliers: usize,
+    /// Robust scales (photometric, depth) at `pose`; `None` with too few residuals.
+    scales: Option<(f64, f64)>,
+    /// Gauss–Newton information at `pose`; `None` with too few residuals.
+    information: Option<Matrix6<f64>>,
 }
 
 /// Dense RGB-D odometry against one reference keyframe.
@@ -368,6 +385,7 @@ impl DirectOdometry {
         let mut pose = *initial;
         let mut iterations = 0;
         let mut finest_inliers = 0;
+        let mut information = None;
         let levels = keyframe.levels.len().min(frame.levels.len());
         self.level_scales.clear();
         self.level_scales.resize(levels, None);
@@ -375,18 +393,17 @@ impl DirectOdometry {
             // The narrow kernel has a narrow basin: on a retry each level first converges with
             // the wide one, then refines with the narrow one.
             if wide_first {
-                let (wide_pose, wide_iterations, _, _) =
-                    self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Wide);
-                iterations += wide_iterations;
-                pose = wide_pose;
+                let wide = self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Wide);
+                iterations += wide.iterations;
+                pose = wide.pose;
             }
-            let (level_pose, level_iterations, inliers, scales) =
-                self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Narrow);
-            self.level_scales[l] = scales;
-            iterations += level_iterations;
-            pose = level_pose;
+            let fit = self.align_level(&keyframe.levels[l], &frame.levels[l], pose, Kernel::Narrow);
+            self.level_scales[l] = fit.scales;
+            iterations += fit.iterations;
+            pose = fit.pose;
             if l == 0 {
-                finest_inliers = inliers;
+                finest_inliers = fit.inliers;
+                information = fit.information;
             }
         }
         let finest_points = keyframe.point_count();
@@ -395,23 +412,29 @@ impl DirectOdometry {
         // NaN flow (a non-finite pose) counts as too much flow: start afresh from this frame.
         let too_much_flow = mean_flow_px.is_nan() || mean_flow_px > self.config.keyframe_flow_px;
         let wants_keyframe = too_much_flow || inlier_ratio < self.config.min_inlier_ratio;
-        TrackingResult { camera_from_keyframe: pose, iterations, inlier_ratio, mean_flow_px, wants_keyframe }
+        TrackingResult {
+            camera_from_keyframe: pose,
+            iterations,
+            inlier_ratio,
+            mean_flow_px,
+            wants_keyframe,
+            information,
+        }
     }
 
-    /// Levenberg–Marquardt on one level. Returns the pose, the evaluations spent, and the
-    /// photometric inlier count at the returned pose.
+    /// Levenberg–Marquardt on one level.
     fn align_level(
         &mut self,
         keyframe: &KeyframeLevel,
         level: &PyramidLevel,
         start: Isometry3<f64>,
         kernel: Kernel,
-    ) -> (Isometry3<f64>, u32, usize, Option<(f64, f64)>) {
+    ) -> LevelFit {
         let mut pose = start;
         evaluate(&self.config, keyframe, level, &pose, &mut self.residuals);
         let mut iterations = 1;
         if self.residuals.valid < MIN_RESIDUALS {
-            return (pose, iterations, self.residuals.inliers, None);
+            return LevelFit { pose, iterations, inliers: self.residuals.inliers, scales: None, information: None };
         }
         let mut current = linearise(&self.config, kernel, &mut self.residuals, &mut self.scratch);
         let mut lambda = LM_INITIAL_LAMBDA;
@@ -441,7 +464,13 @@ impl DirectOdometry {
                 break;
             }
         }
-        (pose, iterations, self.residuals.inliers, Some(current.scales))
+        LevelFit {
+            pose,
+            iterations,
+            inliers: self.residuals.inliers,
+            scales: Some(current.scales),
+            information: Some(current.hessian),
+        }
     }
 
     /// Whether the candidate lowers the IRLS surrogate `Σ wᵢ rᵢ²` with the accepted pose's

@@ -7,8 +7,9 @@
 //!   features are resized again);
 //! - **the state**: every frame record and keyframe pose (the trajectory follows the graph as
 //!   before), the window's inverse depths, confidences and `u_track`, the window's edges with
-//!   their flow targets at full precision, the counters of the keyframe policy and of the
-//!   occlusion test, the constant velocity, and the uncertainty networks with their optimisers.
+//!   their flow targets at full precision, the relative-pose factors between window keyframes,
+//!   the counters of the keyframe policy and of the occlusion test, the constant velocity, and
+//!   the uncertainty networks with their optimisers.
 //!
 //! Restored, the window is exactly as saved, so the next frames are tracked and bundle-adjusted
 //! as they would have been. Not kept: keyframes older than the window keep only their poses (a
@@ -34,6 +35,10 @@ const FRAME_RECORD_BYTES: usize = 8 + 8 + 2 * 7 * 8 + 1 + 8;
 /// The fewest bytes of one keyframe in the state (frame index, timestamp, pose, flag; its
 /// images follow), so a keyframe count is checked against what the input still holds.
 const KEYFRAME_RECORD_MIN_BYTES: usize = 8 + 8 + 7 * 8 + 1;
+
+/// Bytes of one pose factor in the state: two indices, a pose, the information's length and 36
+/// values.
+const POSE_FACTOR_MIN_BYTES: usize = 8 + 8 + 7 * 8 + 8 + 36 * 8;
 
 /// The immutable part of a restored keyframe.
 struct KeyframeBlob {
@@ -174,6 +179,16 @@ impl BundleTracker {
             e.pairs(&edge.edge.target_px);
             e.pairs(&edge.edge.weight);
         }
+        let window = graph.window_start..graph.len();
+        let factors: Vec<&dba::PoseFactor> =
+            graph.pose_factors.iter().filter(|f| window.contains(&f.source) && window.contains(&f.target)).collect();
+        e.size(factors.len());
+        for factor in factors {
+            e.size(factor.source);
+            e.size(factor.target);
+            e.pose(&factor.target_from_source);
+            e.f64s(factor.information.as_slice());
+        }
         e.bool(self.uncertainty.is_some());
         if let Some(u) = &self.uncertainty {
             u.encode(e);
@@ -284,6 +299,22 @@ impl BundleTracker {
             let edge = BaEdge { source, target, target_px, weight };
             active.push(ActiveEdge { edge, measured_from: Vec::new() });
         }
+        let factor_count = d.count(POSE_FACTOR_MIN_BYTES)?;
+        let mut pose_factors = Vec::with_capacity(factor_count);
+        for _ in 0..factor_count {
+            let (source, target) = (d.size()?, d.size()?);
+            let target_from_source = d.pose()?;
+            let information = d.f64s()?;
+            let window = window_start..keyframe_count;
+            if !window.contains(&source) || !window.contains(&target) || source == target {
+                return Err(invalid(format!("pose factor {source} → {target} outside the window")));
+            }
+            if information.len() != 36 || information.iter().any(|x| !x.is_finite()) {
+                return Err(invalid(format!("pose factor {source} → {target}: bad information")));
+            }
+            let information = nalgebra::Matrix6::from_column_slice(&information);
+            pose_factors.push(dba::PoseFactor { source, target, target_from_source, information });
+        }
         let saved_uncertainty = d.bool()?;
         match (&mut self.uncertainty, saved_uncertainty) {
             (Some(u), true) => u.decode(d)?,
@@ -304,6 +335,7 @@ impl BundleTracker {
         self.graph.keyframes = keyframes;
         self.graph.active = active;
         self.graph.retired = Vec::new();
+        self.graph.pose_factors = pose_factors;
         self.graph.window_start = window_start;
         self.graph.history_start = window_start;
         Ok(())

@@ -111,6 +111,16 @@ pub struct BundleConfig {
     pub uncertainty: Option<TrackUncertaintyConfig>,
 }
 
+/// Default [`PhotometricRefinement::keyframe_factor_weight`]. The aligner divides its residuals
+/// by their robust scales and counts each of its 1500 points as an independent measurement, so
+/// its information is about 10⁷ times the flow term's for the same motion (the flow's confidences
+/// carry DROID's 0.001 scale); this weight brings it to the flow's scale, so that the flow
+/// decides where it measures texture and the factor holds the poses where it does not (large
+/// flat surfaces, where the flow's confident fraction falls to 0.1–1 %). Measured in
+/// BENCHMARKS.md (session 21): weights 1e-8 to 1e-4 on nine sequences, 1e-7 better or equal on
+/// every one; from 1e-6 up the factors override good flow on fast rotations.
+pub const DEFAULT_KEYFRAME_FACTOR_WEIGHT: f64 = 1e-7;
+
 /// Settings of the dense pose refinement (see [`BundleConfig::photometric_refinement`]).
 #[derive(Debug, Clone)]
 pub struct PhotometricRefinement {
@@ -123,6 +133,11 @@ pub struct PhotometricRefinement {
     pub max_correction_m: f64,
     /// ... and by less than this rotation (radians).
     pub max_correction_rad: f64,
+    /// A kept keyframe whose refined pose was accepted also gets a relative-pose factor to the
+    /// aligner's keyframe in every later BA ([`crate::track::dba::PoseFactor`]): the aligner's
+    /// information at its solution times this weight. 0 adds no factors. See
+    /// [`DEFAULT_KEYFRAME_FACTOR_WEIGHT`].
+    pub keyframe_factor_weight: f64,
 }
 
 impl Default for PhotometricRefinement {
@@ -142,6 +157,7 @@ impl Default for PhotometricRefinement {
             min_inlier_ratio: 0.5,
             max_correction_m: 0.03,
             max_correction_rad: 0.03,
+            keyframe_factor_weight: DEFAULT_KEYFRAME_FACTOR_WEIGHT,
         }
     }
 }

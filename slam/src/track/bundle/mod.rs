@@ -25,7 +25,7 @@ mod weights;
 mod window;
 
 pub use super::tracked::{TrackedFrame, TrackingStatus};
-pub use config::{BundleConfig, PhotometricRefinement};
+pub use config::{BundleConfig, DEFAULT_KEYFRAME_FACTOR_WEIGHT, PhotometricRefinement};
 pub use weights::{DEFAULT_TUKEY_SIGMAS, MIN_ROBUST_SIGMA_PX};
 
 use nalgebra::Isometry3;
@@ -92,6 +92,8 @@ pub struct BundleTracker {
     monocular: bool,
     /// The dense aligner of the photometric refinement, holding the newest keyframe (RGB-D only).
     refiner: Option<DirectOdometry>,
+    /// The keyframe the refiner aligns to (the newest kept keyframe that had depth).
+    refiner_keyframe: Option<usize>,
     /// Keyframe features (DINOv2 or the classical descriptor), when configured.
     extractor: Option<Box<dyn FeatureExtractor>>,
     /// MUNet and the TUA, when uncertainty weighting is on.
@@ -133,6 +135,7 @@ impl BundleTracker {
         };
         Ok(Self {
             refiner,
+            refiner_keyframe: None,
             extractor,
             uncertainty,
             #[cfg(any(test, feature = "research"))]
@@ -273,6 +276,11 @@ impl BundleTracker {
         (keyframe.patch_features.clone(), confidence)
     }
 
+    /// `(source, target)` keyframes of every relative-pose factor the graph holds.
+    pub fn pose_factor_links(&self) -> Vec<(usize, usize)> {
+        self.graph.pose_factors.iter().map(|f| (f.source, f.target)).collect()
+    }
+
     /// The camera of the BA grid.
     pub fn grid_camera(&self) -> PinholeCamera {
         self.grid
@@ -303,6 +311,7 @@ impl BundleTracker {
         if self.graph.is_empty() {
             if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                 refiner.set_keyframe(pyramid);
+                self.refiner_keyframe = Some(0);
             }
             return self.first_keyframe(timestamp_s, &prepared, image);
         }
@@ -320,7 +329,8 @@ impl BundleTracker {
         };
         let (camera_from_world, inlier_ratio, motion_iterations, occluded) =
             self.track_motion(&image, predicted, target_confidence, current_depth.as_deref())?;
-        let (camera_from_world, camera_from_reference) = self.refine(dense.as_ref(), camera_from_world);
+        let motion::Refined { camera_from_world, camera_from_reference, factor } =
+            self.refine(dense.as_ref(), camera_from_world);
         if occluded {
             self.coasted_run += 1;
         } else {
@@ -359,7 +369,7 @@ impl BundleTracker {
         if !occluded && (mean_flow_px > self.config.keyframe_flow_px || forced) {
             let features = current.take().map(|c| c.patch_features);
             let CandidateOutcome { kept, camera_from_world: refined, iterations: local_iterations, u_track: map } =
-                self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced, features)?;
+                self.add_keyframe(timestamp_s, &prepared, image, camera_from_world, forced, features, factor)?;
             iterations += local_iterations;
             pose = refined;
             u_track = map;
@@ -370,11 +380,12 @@ impl BundleTracker {
             }
             if kept.is_some() {
                 keyframe = kept;
-                if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
+                if let (Some(refiner), Some(pyramid), Some(index)) = (&mut self.refiner, &dense, kept) {
                     match camera_from_reference {
                         Some(tracked) => refiner.set_keyframe_tracked(pyramid, &tracked),
                         None => refiner.set_keyframe(pyramid),
                     }
+                    self.refiner_keyframe = Some(index);
                 }
             }
         }

@@ -148,6 +148,7 @@ impl BundleTracker {
                 inverse_depth: &mut depths,
                 depth_prior: &[],
                 edges: &edges,
+                pose_factors: &[],
                 fixed_poses: fixed,
             };
             // A numerical failure must not fail the frame: keep the prediction and go on.
@@ -166,6 +167,7 @@ impl BundleTracker {
                 inverse_depth: &mut depths,
                 depth_prior: &[],
                 edges: &robust,
+                pose_factors: &[],
                 fixed_poses: fixed,
             };
             match dba::solve(&mut problem, &config) {
@@ -190,34 +192,58 @@ impl BundleTracker {
         Ok((pose, inlier_ratio, iterations, false))
     }
 
-    /// Dense refinement of a motion-only BA pose against the newest keyframe. Returns the pose to
-    /// use and, when the aligner ran, its `camera_from_keyframe` (for the next keyframe's
-    /// static-pixel check).
-    pub(super) fn refine(
-        &mut self,
-        dense: Option<&RgbdPyramid>,
-        camera_from_world: Isometry3<f64>,
-    ) -> (Isometry3<f64>, Option<Isometry3<f64>>) {
-        let (Some(refiner), Some(pyramid), Some(refinement), Some(newest)) =
-            (&mut self.refiner, dense, &self.config.photometric_refinement, self.graph.keyframes.last())
+    /// Dense refinement of a motion-only BA pose against the aligner's keyframe. Returns the pose
+    /// to use, when the aligner ran its `camera_from_keyframe` (for the next keyframe's
+    /// static-pixel check), and when its pose was kept the relative-pose factor it measured
+    /// (its `target` is the frame's future keyframe index, [`FrameGraph::len`]).
+    ///
+    /// [`FrameGraph::len`]: crate::track::graph::FrameGraph::len
+    pub(super) fn refine(&mut self, dense: Option<&RgbdPyramid>, camera_from_world: Isometry3<f64>) -> Refined {
+        let unrefined = Refined { camera_from_world, camera_from_reference: None, factor: None };
+        let (Some(refiner), Some(pyramid), Some(refinement), Some(reference)) =
+            (&mut self.refiner, dense, &self.config.photometric_refinement, self.refiner_keyframe)
         else {
-            return (camera_from_world, None);
+            return unrefined;
         };
-        let keyframe_pose = newest.camera_from_world;
+        let Some(keyframe_pose) = self.graph.keyframes.get(reference).map(|k| k.camera_from_world) else {
+            return unrefined;
+        };
         let initial = camera_from_world * keyframe_pose.inverse();
         let Ok(tracked) = refiner.track(pyramid, &initial) else {
-            return (camera_from_world, None);
+            return unrefined;
         };
         let correction = tracked.camera_from_keyframe * initial.inverse();
         let accepted = tracked.inlier_ratio >= refinement.min_inlier_ratio
             && correction.translation.vector.norm() < refinement.max_correction_m
             && correction.rotation.angle() < refinement.max_correction_rad;
-        if accepted {
-            (renormalized(tracked.camera_from_keyframe * keyframe_pose), Some(tracked.camera_from_keyframe))
-        } else {
-            (camera_from_world, Some(initial))
+        if !accepted {
+            return Refined { camera_from_reference: Some(initial), ..unrefined };
+        }
+        let factor =
+            (refinement.keyframe_factor_weight > 0.0).then_some(tracked.information).flatten().map(|information| {
+                dba::PoseFactor {
+                    source: reference,
+                    target: self.graph.len(),
+                    target_from_source: tracked.camera_from_keyframe,
+                    information: (information + information.transpose()) * (0.5 * refinement.keyframe_factor_weight),
+                }
+            });
+        Refined {
+            camera_from_world: renormalized(tracked.camera_from_keyframe * keyframe_pose),
+            camera_from_reference: Some(tracked.camera_from_keyframe),
+            factor,
         }
     }
+}
+
+/// What [`BundleTracker::refine`] gives a frame.
+pub(super) struct Refined {
+    /// The pose to use.
+    pub(super) camera_from_world: Isometry3<f64>,
+    /// The aligner's `camera_from_keyframe`, when it ran.
+    pub(super) camera_from_reference: Option<Isometry3<f64>>,
+    /// The relative-pose factor to add if the frame becomes a keyframe.
+    pub(super) factor: Option<dba::PoseFactor>,
 }
 
 /// Motion-only tracking keeps a correspondence by Tukey's biweight of its distance to where the

@@ -41,6 +41,7 @@ impl BundleTracker {
         camera_from_world: Isometry3<f64>,
         forced: bool,
         patch_features: Option<Option<FeatureMap>>,
+        factor: Option<dba::PoseFactor>,
     ) -> Result<CandidateOutcome, EngineError> {
         let previous = self.graph.len() - 1;
         // The current frame's extractor map when the occlusion test already made it.
@@ -64,6 +65,7 @@ impl BundleTracker {
             confidence: None,
             u_track: None,
         });
+        self.graph.pose_factors.extend(factor.filter(|f| f.target == index && f.source < index));
         self.mask_prior(index);
         self.connect(index);
         let mut iterations = self.local_ba(self.config.local_iterations.0)?;
@@ -342,6 +344,13 @@ impl BundleTracker {
         if edges.is_empty() {
             return Ok(0);
         }
+        let factors: Vec<dba::PoseFactor> = self
+            .graph
+            .pose_factors
+            .iter()
+            .filter(|f| (start..end).contains(&f.source) && (start..end).contains(&f.target))
+            .map(|f| dba::PoseFactor { source: f.source - start, target: f.target - start, ..f.clone() })
+            .collect();
         let config = BaConfig {
             iterations,
             min_depth_m: if self.monocular { None } else { self.config.ba.min_depth_m },
@@ -354,6 +363,7 @@ impl BundleTracker {
             inverse_depth: &mut depths,
             depth_prior: &priors,
             edges: &edges,
+            pose_factors: &factors,
             fixed_poses: fixed,
         };
         // The estimate is written back only after a successful solve, so a failure leaves the

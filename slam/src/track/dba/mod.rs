@@ -6,6 +6,9 @@
 //!
 //! `Σ_(i,j) Σ_p w_ij(p) ‖f̃_ij(p) − Π(T_j T_i⁻¹ Π⁻¹(p, d_i(p)))‖² + μ Σ_i Σ_p m_i(p) (d_i(p) − d̃_i(p))²`
 //!
+//! plus, for each measured relative motion `Z_ij` ([`PoseFactor`]), `rᵀ Λ r` with
+//! `r = log(T_j T_i⁻¹ Z_ij⁻¹)`
+//!
 //! by damped Gauss–Newton over the non-fixed poses and all inverse depths, eliminating the depths
 //! with the Schur complement (`schur.rs`). Residuals whose point lands closer than
 //! [`BaConfig::min_depth_m`] to the target camera or outside its image count with zero weight in
@@ -13,13 +16,15 @@
 //!
 //! Files: `problem.rs` (the types and their validation), `residual.rs` (the residual, its
 //! analytic Jacobians, [`reproject`], [`mean_flow`]), `schur.rs` (normal equations and the
-//! reduced pose system), `solve.rs` (the iteration), `tests.rs`.
+//! reduced pose system), `pose_factor.rs` (relative-pose factors), `solve.rs` (the iteration), `tests.rs`.
 
+mod pose_factor;
 mod problem;
 mod residual;
 mod schur;
 mod solve;
 
+pub use pose_factor::PoseFactor;
 pub use problem::{
     BaConfig, BaEdge, BaProblem, BaReport, DEFAULT_DEPTH_DAMPING, DEFAULT_ITERATIONS, DEFAULT_LM_LAMBDA,
     DEFAULT_MIN_DEPTH_M, DEFAULT_POSE_DAMPING, DEFAULT_PRIOR_WEIGHT, DepthPrior,

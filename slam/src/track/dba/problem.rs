@@ -4,6 +4,7 @@
 
 use nalgebra::Isometry3;
 
+use super::pose_factor::PoseFactor;
 use crate::EngineError;
 use crate::geom::PinholeCamera;
 
@@ -96,6 +97,8 @@ pub struct BaProblem<'a> {
     pub depth_prior: &'a [Option<DepthPrior>],
     /// The edges of the graph.
     pub edges: &'a [BaEdge],
+    /// Measured relative motions between keyframes (none: flow alone).
+    pub pose_factors: &'a [PoseFactor],
     /// The first `fixed_poses` keyframes keep their poses (the gauge).
     pub fixed_poses: usize,
 }
@@ -105,7 +108,7 @@ pub struct BaProblem<'a> {
 pub struct BaReport {
     /// Gauss–Newton iterations run.
     pub iterations: u32,
-    /// Cost `Σ w r² + μ Σ m (d − d̃)²` at the start.
+    /// Cost `Σ w r² + μ Σ m (d − d̃)² + Σ rᵀ Λ r` at the start.
     pub initial_cost: f64,
     /// The same cost after the last update.
     pub final_cost: f64,
@@ -158,6 +161,21 @@ pub(crate) fn validate(problem: &BaProblem<'_>, config: &BaConfig) -> Result<(),
         }
         if edge.weight.iter().flatten().any(|w| !w.is_finite() || *w < 0.0) {
             return Err(EngineError::InvalidInput(format!("edge {e} has a negative or non-finite weight")));
+        }
+    }
+    for (f, factor) in problem.pose_factors.iter().enumerate() {
+        if factor.source >= keyframes || factor.target >= keyframes || factor.source == factor.target {
+            return Err(EngineError::InvalidInput(format!(
+                "pose factor {f} ({} -> {}) is not between two distinct of {keyframes} keyframes",
+                factor.source, factor.target
+            )));
+        }
+        let symmetric = (factor.information - factor.information.transpose()).abs().max()
+            <= 1e-9 * factor.information.abs().max().max(1.0);
+        if !factor.information.iter().all(|x| x.is_finite()) || !symmetric {
+            return Err(EngineError::InvalidInput(format!(
+                "pose factor {f} has a non-finite or asymmetric information"
+            )));
         }
     }
     let finite_non_negative = [

@@ -36,6 +36,8 @@ pub(crate) struct Estimate<'a> {
     pub(crate) depth_prior: &'a [Option<DepthPrior>],
     /// The graph.
     pub(crate) edges: &'a [BaEdge],
+    /// Relative-pose factors (their cost is counted here; the solver adds their blocks itself).
+    pub(crate) pose_factors: &'a [super::pose_factor::PoseFactor],
     /// μ.
     pub(crate) prior_weight: f64,
 }
@@ -140,6 +142,11 @@ impl Workspace {
         self.pose_vars
     }
 
+    /// Each keyframe's pose variable, `None` for the fixed ones.
+    pub(crate) fn pose_var(&self) -> &[Option<usize>] {
+        &self.pose_var
+    }
+
     /// Linearises every residual at `estimate` and returns the cost there.
     ///
     /// Per source keyframe, first each of its edges in turn over all pixels (so the edge's 6×6
@@ -188,10 +195,10 @@ impl Workspace {
         let evaluations = crate::parallel::map_ordered_mut(&mut sources, |task| {
             task.linearize(estimate, geometry, pixels, with_depths, depth_damping)
         });
-        evaluations.into_iter().fold(Evaluation { cost: 0.0, valid: 0 }, |total, part| Evaluation {
-            cost: total.cost + part.cost,
-            valid: total.valid + part.valid,
-        })
+        let factors = Evaluation { cost: super::pose_factor::total_cost(estimate.pose_factors, poses), valid: 0 };
+        evaluations
+            .into_iter()
+            .fold(factors, |total, part| Evaluation { cost: total.cost + part.cost, valid: total.valid + part.valid })
     }
 
     /// The (undamped) reduced pose system `S δξ = y` of the last [`Self::linearize`]; without
@@ -549,6 +556,7 @@ pub(crate) fn evaluate(estimate: &Estimate<'_>) -> Evaluation {
             }
         }
     }
+    cost += super::pose_factor::total_cost(estimate.pose_factors, poses);
     Evaluation { cost, valid }
 }
 

@@ -13,6 +13,7 @@
 
 use nalgebra::{DMatrix, DVector, Vector6};
 
+use super::pose_factor;
 use super::problem::{BaConfig, BaProblem, BaReport, grid_pixels, validate};
 use super::residual::{Gate, Intrinsics};
 use super::schur::{Estimate, Workspace, evaluate};
@@ -81,7 +82,8 @@ pub(crate) fn step(
     workspace: &mut Workspace,
 ) -> Result<(DVector<f64>, super::schur::Evaluation), EngineError> {
     let evaluation = workspace.linearize(&estimate(problem, config, intrinsics, gate));
-    let (mut s, y) = workspace.reduced_system(problem.edges);
+    let (mut s, mut y) = workspace.reduced_system(problem.edges);
+    pose_factor::accumulate(problem.pose_factors, problem.camera_from_world, workspace.pose_var(), &mut s, &mut y);
     for k in 0..s.nrows() {
         s[(k, k)] += config.pose_damping + config.lm_lambda * s[(k, k)];
     }
@@ -123,6 +125,7 @@ fn estimate<'a>(problem: &'a BaProblem<'_>, config: &BaConfig, intrinsics: Intri
         inverse_depth: problem.inverse_depth,
         depth_prior: problem.depth_prior,
         edges: problem.edges,
+        pose_factors: problem.pose_factors,
         prior_weight: config.prior_weight,
     }
 }

@@ -344,6 +344,7 @@ fn schur_step_equals_dense_normal_equations() {
             inverse_depth: &mut depth,
             depth_prior: &priors,
             edges: &edges,
+            pose_factors: &[],
             fixed_poses: 1,
         };
         let (pose_step, depth_step) = gauss_newton_step(&problem, &config).unwrap();
@@ -376,6 +377,7 @@ fn recovers_poses_and_depths_from_perturbed_start() {
         inverse_depth: &mut depth,
         depth_prior: &[],
         edges: &scene.edges,
+        pose_factors: &[],
         fixed_poses: fixed,
     };
     let report = solve(&mut problem, &config).unwrap();
@@ -413,6 +415,7 @@ fn recovers_scene_with_one_fixed_pose_and_depth_priors() {
             inverse_depth: &mut depth,
             depth_prior: &priors,
             edges: &scene.edges,
+            pose_factors: &[],
             fixed_poses: 1,
         };
         let config = BaConfig { iterations: 15, lm_lambda, ..BaConfig::default() };
@@ -446,6 +449,7 @@ fn depth_prior_decides_depth_without_parallax() {
             inverse_depth: &mut depth,
             depth_prior: &priors,
             edges: &edges,
+            pose_factors: &[],
             fixed_poses: 2,
         };
         solve(&mut problem, &BaConfig { iterations: 10, prior_weight, ..BaConfig::default() }).unwrap();
@@ -493,6 +497,7 @@ fn motion_only_keeps_depths_and_recovers_pose() {
         inverse_depth: &mut depth,
         depth_prior: &priors,
         edges: &scene.edges,
+        pose_factors: &[],
         fixed_poses: 1,
     };
     let report = solve(&mut problem, &config).unwrap();
@@ -516,6 +521,7 @@ fn predicted_centre_sd(scene: &Scene, edges: &[BaEdge], fixed: usize, sigma: f64
         inverse_depth: &scene.depth,
         depth_prior: &[],
         edges,
+        pose_factors: &[],
         prior_weight: 0.0,
     };
     workspace.linearize(&estimate);
@@ -577,6 +583,7 @@ fn noisy_targets_with_zero_weighted_outliers() {
         inverse_depth: &mut depth,
         depth_prior: &[],
         edges: &edges,
+        pose_factors: &[],
         fixed_poses: fixed,
     };
     let report = solve(&mut problem, &BaConfig { iterations: 12, ..BaConfig::default() }).unwrap();
@@ -630,6 +637,7 @@ fn rejects_inconsistent_input() {
         inverse_depth: &mut depth,
         depth_prior: &[],
         edges: &bad,
+        pose_factors: &[],
         fixed_poses: 1,
     };
     assert!(matches!(solve(&mut problem, &BaConfig::default()), Err(EngineError::InvalidInput(_))));
@@ -657,6 +665,7 @@ fn everything_fixed_is_a_no_op() {
         inverse_depth: &mut depth,
         depth_prior: &[],
         edges: &scene.edges,
+        pose_factors: &[],
         fixed_poses: 3,
     };
     let report = solve(&mut problem, &BaConfig { optimize_depths: false, ..BaConfig::default() }).unwrap();
@@ -704,6 +713,7 @@ fn timing_local_ba_25_keyframes_75_edges() {
             inverse_depth: &mut depth,
             depth_prior: &priors,
             edges: &edges,
+            pose_factors: &[],
             fixed_poses: 1,
         };
         let config = BaConfig { iterations, optimize_depths, ..BaConfig::default() };
