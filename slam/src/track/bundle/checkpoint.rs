@@ -309,11 +309,15 @@ impl BundleTracker {
             if !window.contains(&source) || !window.contains(&target) || source == target {
                 return Err(invalid(format!("pose factor {source} → {target} outside the window")));
             }
-            if information.len() != 36 || information.iter().any(|x| !x.is_finite()) {
+            if information.len() != 36 {
                 return Err(invalid(format!("pose factor {source} → {target}: bad information")));
             }
             let information = nalgebra::Matrix6::from_column_slice(&information);
-            pose_factors.push(dba::PoseFactor { source, target, target_from_source, information });
+            let factor = dba::PoseFactor { source, target, target_from_source, information };
+            if !factor.has_valid_information() {
+                return Err(invalid(format!("pose factor {source} → {target}: bad information")));
+            }
+            pose_factors.push(factor);
         }
         let saved_uncertainty = d.bool()?;
         match (&mut self.uncertainty, saved_uncertainty) {

@@ -33,6 +33,12 @@ impl PoseFactor {
         se3::log(&(predicted * self.target_from_source.inverse()))
     }
 
+    /// Whether the information is finite and symmetric (to rounding), as the solver requires.
+    pub fn has_valid_information(&self) -> bool {
+        let m = &self.information;
+        m.iter().all(|x| x.is_finite()) && (m - m.transpose()).abs().max() <= 1e-9 * m.abs().max().max(1.0)
+    }
+
     /// `rᵀ Λ r` at the given poses.
     pub fn cost(&self, camera_from_world: &[Isometry3<f64>]) -> f64 {
         let r = self.residual(camera_from_world);

@@ -170,9 +170,7 @@ pub(crate) fn validate(problem: &BaProblem<'_>, config: &BaConfig) -> Result<(),
                 factor.source, factor.target
             )));
         }
-        let symmetric = (factor.information - factor.information.transpose()).abs().max()
-            <= 1e-9 * factor.information.abs().max().max(1.0);
-        if !factor.information.iter().all(|x| x.is_finite()) || !symmetric {
+        if !factor.has_valid_information() {
             return Err(EngineError::InvalidInput(format!(
                 "pose factor {f} has a non-finite or asymmetric information"
             )));
