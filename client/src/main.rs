@@ -7,7 +7,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use scout_client::connect::{TlsOptions, connect_with, for_session};
 use scout_client::demo::{DemoOptions, run_demo};
-use scout_client::offline::run_offline_then;
+use scout_client::offline::{run_offline_then, stage_breakdown};
 use scout_client::renders::{create_render_dir, finish_and_render, render_file_name, write_render};
 use scout_client::report::{format_ate, frame_progress, seconds_progress};
 use scout_client::source::{CameraChoice, FrameSource, SynthSource, TumSource};
@@ -431,7 +431,7 @@ struct RunArgs {
     camera: CameraArgs,
     #[command(flatten)]
     pipeline: PipelineArgs,
-    /// Write a JSON report (pipeline, frames, keyframes, times, ATE when there is ground truth).
+    /// Write a JSON report (pipeline, frames, keyframes, ms per frame and, for the BA tracker, per stage, ATE when there is ground truth).
     #[arg(long, value_name = "FILE")]
     report: Option<PathBuf>,
     /// Also build the 3DGS map, and after its final refinement write one render per keyframe at
@@ -789,6 +789,9 @@ async fn stream(args: StreamArgs) -> anyhow::Result<()> {
             report.reconnects,
             path.display()
         );
+        if let Some(s) = &report.mean_stage_ms {
+            println!("  tracker {}", stage_breakdown(s, None));
+        }
         if let Some(gt) = source.ground_truth() {
             let alignment = args.pipeline.alignment();
             let ate = absolute_trajectory_error(&gt, &report.trajectory, alignment, DEFAULT_MAX_DT_S)?;
@@ -850,6 +853,10 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         report.lost_frames,
         args.out.display()
     );
+    let stages = report.stage_ms.map(|total| total.per(frames));
+    if let Some(s) = &stages {
+        println!("{}", stage_breakdown(s, Some(per_frame(report.tracking_ms) - s.total_ms())));
+    }
     let ate = match source.ground_truth() {
         Some(gt) => {
             let alignment = args.pipeline.alignment();
@@ -862,9 +869,16 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.report {
         let quote = |text: &str| format!("\"{}\"", text.replace('\\', "\\\\").replace('"', "\\\""));
         let ate_m = ate.map_or("null".to_string(), |a| format!("{}", a.rmse_m));
+        let stage_ms = stages.map_or("null".to_string(), |s| {
+            format!(
+                "{{\"prepare\": {}, \"uncertainty\": {}, \"motion\": {}, \"refinement\": {}, \"keyframe\": {}}}",
+                s.prepare_ms, s.uncertainty_ms, s.motion_ms, s.refinement_ms, s.keyframe_ms
+            )
+        });
         let json = format!(
             "{{\"pipeline\": {}, \"profile\": {}, \"frames\": {frames}, \"keyframes\": {}, \"lost_frames\": {}, \
-             \"elapsed_s\": {}, \"tracking_ms_per_frame\": {}, \"frames_per_s\": {}, \"ate_rmse_m\": {ate_m}}}\n",
+             \"elapsed_s\": {}, \"tracking_ms_per_frame\": {}, \"stage_ms_per_frame\": {stage_ms}, \
+             \"frames_per_s\": {}, \"ate_rmse_m\": {ate_m}}}\n",
             quote(&description),
             quote(resolved.profile.as_str()),
             report.keyframes,

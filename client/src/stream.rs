@@ -14,6 +14,7 @@ use anyhow::Context;
 use nalgebra::Isometry3;
 use scout_proto::v1;
 use scout_slam::io::TrajectoryEntry;
+use scout_slam::pipeline::StageTimes;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
@@ -78,6 +79,9 @@ pub struct StreamReport {
     pub elapsed: Duration,
     /// Mean server-side latency per frame, milliseconds.
     pub mean_latency_ms: f64,
+    /// The BA tracker's mean time per frame by stage, over the updates that carried it;
+    /// `None` from the fast profile.
+    pub mean_stage_ms: Option<StageTimes>,
 }
 
 /// Creates an RGB-D session for `source` with the server's default tracker.
@@ -149,6 +153,8 @@ struct Tally {
     /// Updates received, all streams.
     updates: usize,
     latency_sum_ms: f64,
+    /// Stage times summed over the updates that carried them, and how many did.
+    stage_sum_ms: Option<(StageTimes, usize)>,
 }
 
 /// Streams every frame of `source` into `session_id`; `progress` is called with the number of
@@ -200,6 +206,7 @@ pub async fn stream_session(
         reconnects,
         elapsed: started.elapsed(),
         mean_latency_ms: if updates == 0 { 0.0 } else { tally.latency_sum_ms / updates as f64 },
+        mean_stage_ms: tally.stage_sum_ms.map(|(sum, count)| sum.per(count)),
     })
 }
 
@@ -306,6 +313,17 @@ async fn stream_once(
                 tally.poses.insert(update.sequence, update.is_keyframe);
                 tally.updates += 1;
                 tally.latency_sum_ms += update.stats.as_ref().map_or(0.0, |s| s.latency_ms);
+                if let Some(s) = update.stats.as_ref().and_then(|s| s.stages.as_ref()) {
+                    let (sum, count) = tally.stage_sum_ms.get_or_insert_with(Default::default);
+                    sum.accumulate(&StageTimes {
+                        prepare_ms: s.prepare_ms,
+                        uncertainty_ms: s.uncertainty_ms,
+                        motion_ms: s.motion_ms,
+                        refinement_ms: s.refinement_ms,
+                        keyframe_ms: s.keyframe_ms,
+                    });
+                    *count += 1;
+                }
                 progress(tally.poses.len());
                 received += 1;
                 if received == expected {

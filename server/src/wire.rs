@@ -279,6 +279,13 @@ pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: MapEncoding
             iterations: result.iterations,
             inlier_ratio: result.inlier_ratio,
             mean_flow_px: result.mean_flow_px,
+            stages: result.stages.map(|s| v1::StageTimes {
+                prepare_ms: s.prepare_ms,
+                uncertainty_ms: s.uncertainty_ms,
+                motion_ms: s.motion_ms,
+                refinement_ms: s.refinement_ms,
+                keyframe_ms: s.keyframe_ms,
+            }),
         }),
         u_track: encode(result.u_track.as_ref(), "u_track"),
         u_map: encode(result.u_map.as_ref(), "u_map"),
@@ -531,6 +538,29 @@ mod tests {
         check_table(MAP_ENCODINGS, true);
         check_table(SESSION_STATES, false);
         check_table(TRACKING_STATES, false);
+    }
+
+    #[test]
+    fn a_track_update_carries_the_stage_times_the_tracker_measured() {
+        let stages = scout_slam::pipeline::StageTimes {
+            prepare_ms: 1.0,
+            uncertainty_ms: 2.0,
+            motion_ms: 3.0,
+            refinement_ms: 4.0,
+            keyframe_ms: 5.0,
+        };
+        let timed = FrameResult {
+            stages: Some(stages),
+            ..FrameResult::pose_only(3, 0.1, nalgebra::Isometry3::identity(), false, 0)
+        };
+        let update = track_update(&timed, 9.0, MapEncoding::Png8);
+        let wire = update.stats.and_then(|s| s.stages).expect("stage times");
+        assert_eq!(
+            [wire.prepare_ms, wire.uncertainty_ms, wire.motion_ms, wire.refinement_ms, wire.keyframe_ms],
+            [1.0, 2.0, 3.0, 4.0, 5.0]
+        );
+        let untimed = FrameResult::pose_only(4, 0.2, nalgebra::Isometry3::identity(), false, 0);
+        assert_eq!(track_update(&untimed, 9.0, MapEncoding::Png8).stats.and_then(|s| s.stages), None);
     }
 
     #[test]

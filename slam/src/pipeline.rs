@@ -29,7 +29,7 @@ use crate::track::OdometryConfig;
 use crate::track::bundle::{BundleConfig, BundleTracker};
 use crate::track::odometry_tracker::OdometryTracker;
 use crate::track::tracked::TrackedFrame;
-pub use crate::track::tracked::TrackingStatus;
+pub use crate::track::tracked::{StageTimes, TrackingStatus};
 
 mod checkpoint;
 pub use checkpoint::PipelineCheckpoint;
@@ -152,9 +152,33 @@ pub struct FrameResult {
     /// Whether the frame was tracked reliably (the BA tracker's judgement; the odometry always
     /// reports [`TrackingStatus::Ok`]). Not checkpointed: restored frames read `Ok`.
     pub tracking: TrackingStatus,
+    /// Where the BA tracker's time went ([`StageTimes`]; the rest of `compute_ms` is the
+    /// pipeline's own, e.g. handing a keyframe to the mapper). `None` from the odometry; not
+    /// kept in [`Pipeline::trajectory`].
+    pub stages: Option<StageTimes>,
 }
 
 impl FrameResult {
+    /// The frame as [`Pipeline::trajectory`] keeps it: without its maps and stage times, which
+    /// only the caller of [`Pipeline::process`] sees.
+    pub fn trajectory_record(&self) -> Self {
+        Self {
+            sequence: self.sequence,
+            timestamp_s: self.timestamp_s,
+            world_from_camera: self.world_from_camera,
+            is_keyframe: self.is_keyframe,
+            keyframe_index: self.keyframe_index,
+            iterations: self.iterations,
+            inlier_ratio: self.inlier_ratio,
+            mean_flow_px: self.mean_flow_px,
+            compute_ms: self.compute_ms,
+            u_track: None,
+            u_map: None,
+            tracking: self.tracking,
+            stages: None,
+        }
+    }
+
     /// A frame known only by its pose and keyframe link (a journal record, a restored frame):
     /// no tracking statistics, no uncertainty maps.
     pub fn pose_only(
@@ -177,6 +201,7 @@ impl FrameResult {
             u_track: None,
             u_map: None,
             tracking: TrackingStatus::Ok,
+            stages: None,
         }
     }
 
@@ -195,6 +220,7 @@ impl FrameResult {
             u_track: tracked.u_track,
             u_map: None,
             tracking: tracked.tracking,
+            stages: tracked.stages,
         }
     }
 }
@@ -502,7 +528,7 @@ impl Pipeline {
             compute_ms = result.compute_ms,
             "tracked frame"
         );
-        self.trajectory.push(result.clone());
+        self.trajectory.push(result.trajectory_record());
         Ok(result)
     }
 
@@ -623,7 +649,7 @@ impl Pipeline {
         if let Some(data) = map_only_keyframe {
             self.submit_keyframe(data)?;
         }
-        self.trajectory.push(FrameResult { u_track: None, u_map: None, ..result.clone() });
+        self.trajectory.push(result.trajectory_record());
         Ok(result)
     }
 
@@ -970,6 +996,27 @@ mod tests {
     }
 
     #[test]
+    fn ba_frames_say_where_their_time_went_and_the_trajectory_does_not_keep_it() -> Result<(), EngineError> {
+        let mut pipeline = Pipeline::new(small_camera()?, bundle_config())?;
+        for i in 0..8u64 {
+            let result = pipeline.process(frame(i, &moved(i))?)?;
+            let stages = result.stages.expect("the BA tracker times its stages");
+            let each = [stages.prepare_ms, stages.uncertainty_ms, stages.motion_ms, stages.refinement_ms];
+            assert!(each.iter().chain([&stages.keyframe_ms]).all(|ms| ms.is_finite() && *ms >= 0.0), "{stages:?}");
+            // The stages are laps of one clock inside the pipeline's own measurement.
+            assert!(stages.total_ms() <= result.compute_ms, "{stages:?} vs {} ms", result.compute_ms);
+            if i == 0 {
+                // The first frame is prepared and made a keyframe, nothing else.
+                assert_eq!((stages.uncertainty_ms, stages.motion_ms, stages.refinement_ms), (0.0, 0.0, 0.0));
+            }
+        }
+        assert!(pipeline.trajectory().iter().all(|r| r.stages.is_none()));
+        let mut odometry = Pipeline::new(small_camera()?, PipelineConfig::default())?;
+        assert_eq!(odometry.process(frame(0, &moved(0))?)?.stages, None, "the odometry is one stage");
+        Ok(())
+    }
+
+    #[test]
     fn a_mirror_kept_by_moved_tails_equals_the_trajectory_after_every_frame() -> Result<(), EngineError> {
         // A short window, so local BA soon solves slices that start after the first keyframe.
         let mut config = bundle_config();
@@ -987,7 +1034,7 @@ mod tests {
                     mirror.truncate(first);
                     mirror.extend(pipeline.trajectory_from(first));
                 }
-                None => mirror.push(FrameResult { u_track: None, u_map: None, ..result }),
+                None => mirror.push(result.trajectory_record()),
             }
             assert_eq!(mirror, pipeline.trajectory(), "frame {i}");
         }

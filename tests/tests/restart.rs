@@ -70,6 +70,9 @@ async fn a_restarted_server_resumes_the_session_where_it_stopped() {
     let report =
         stream_session(&second, &straight, Arc::clone(&source), &StreamOptions::default(), &|_| {}).await.unwrap();
     let reference = absolute_trajectory_error(&gt, &report.trajectory, Alignment::Se3, DEFAULT_MAX_DT_S).unwrap();
+    // A BA session's updates say where the tracker's time went.
+    let stages = report.mean_stage_ms.expect("stage times from the BA tracker");
+    assert!(stages.total_ms() > 0.0 && stages.keyframe_ms > 0.0, "{stages:?}");
     eprintln!("ATE: {:.4} m after a restart, {:.4} m uninterrupted", ate.rmse_m, reference.rmse_m);
     assert!(ate.rmse_m <= 2.0 * reference.rmse_m + 0.005, "ATE {:.4} m after the restart", ate.rmse_m);
     assert!(ate.rmse_m < 0.02, "ATE {:.4} m after the restart", ate.rmse_m);

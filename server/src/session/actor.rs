@@ -322,7 +322,7 @@ impl Actor {
                     mirror.trajectory.truncate(first);
                     mirror.trajectory.extend(tail);
                 }
-                None => mirror.trajectory.push(FrameResult { u_track: None, u_map: None, ..result }),
+                None => mirror.trajectory.push(result.trajectory_record()),
             }
         }
         if self.context.events.receiver_count() > 0 {

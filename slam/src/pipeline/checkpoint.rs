@@ -204,6 +204,7 @@ impl Pipeline {
                 u_track: None,
                 u_map: None,
                 tracking: TrackingStatus::Ok,
+                stages: None,
             };
             let result = FrameResult {
                 mean_flow_px: if result.mean_flow_px < 0.0 { f64::INFINITY } else { result.mean_flow_px },

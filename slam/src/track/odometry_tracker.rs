@@ -100,6 +100,7 @@ impl OdometryTracker {
             u_track: None,
             // The odometry has no lost test of its own: its pose is always its best estimate.
             tracking: TrackingStatus::Ok,
+            stages: None,
         };
         Ok((result, if tracked.wants_keyframe { images() } else { None }))
     }

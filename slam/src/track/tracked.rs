@@ -1,5 +1,7 @@
 //! What either tracker gives for one frame: its pose, whether it became a keyframe, the
-//! support behind the pose, and whether it counts as a measurement.
+//! support behind the pose, whether it counts as a measurement, and where the time went.
+
+use std::time::Instant;
 
 use nalgebra::Isometry3;
 
@@ -30,6 +32,9 @@ pub struct TrackedFrame {
     pub u_track: Option<ImageF32>,
     /// Whether the frame was measured with enough support.
     pub tracking: TrackingStatus,
+    /// Where the BA tracker's time for this frame went; `None` from the odometry, which is one
+    /// stage.
+    pub stages: Option<StageTimes>,
 }
 
 impl TrackedFrame {
@@ -44,7 +49,89 @@ impl TrackedFrame {
             iterations: 0,
             u_track: None,
             tracking: TrackingStatus::Ok,
+            stages: None,
         }
+    }
+}
+
+/// Where the BA tracker's time for one frame went, milliseconds of wall time per stage.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageTimes {
+    /// Preparing the frame: undistortion and resizing, grey levels, the flow and dense
+    /// pyramids.
+    pub prepare_ms: f64,
+    /// The frame's own tracking uncertainty (features, MUNet and the adapter), for the
+    /// occlusion test.
+    pub uncertainty_ms: f64,
+    /// Motion-only BA against the newest keyframes: flow, consensus, robust solves.
+    pub motion_ms: f64,
+    /// The dense photometric refinement of the pose.
+    pub refinement_ms: f64,
+    /// A keyframe candidate's work: features, local BA, training the uncertainty, the window's
+    /// upkeep; for a frame that was no candidate only the keyframe decision (microseconds).
+    pub keyframe_ms: f64,
+}
+
+impl StageTimes {
+    /// The sum of the stages.
+    pub fn total_ms(&self) -> f64 {
+        self.prepare_ms + self.uncertainty_ms + self.motion_ms + self.refinement_ms + self.keyframe_ms
+    }
+
+    /// Adds `other` stage by stage (summing a run's frames).
+    pub fn accumulate(&mut self, other: &Self) {
+        self.prepare_ms += other.prepare_ms;
+        self.uncertainty_ms += other.uncertainty_ms;
+        self.motion_ms += other.motion_ms;
+        self.refinement_ms += other.refinement_ms;
+        self.keyframe_ms += other.keyframe_ms;
+    }
+
+    /// Every stage divided by `count` (a run's mean per frame); unchanged for 0.
+    pub fn per(&self, count: usize) -> Self {
+        let n = count.max(1) as f64;
+        Self {
+            prepare_ms: self.prepare_ms / n,
+            uncertainty_ms: self.uncertainty_ms / n,
+            motion_ms: self.motion_ms / n,
+            refinement_ms: self.refinement_ms / n,
+            keyframe_ms: self.keyframe_ms / n,
+        }
+    }
+}
+
+/// A stopwatch that hands out the time since its last lap, milliseconds.
+#[derive(Debug)]
+pub(crate) struct Laps(Instant);
+
+impl Laps {
+    pub(crate) fn start() -> Self {
+        Self(Instant::now())
+    }
+
+    /// Milliseconds since the start or the previous lap.
+    pub(crate) fn lap(&mut self) -> f64 {
+        let now = Instant::now();
+        let ms = (now - self.0).as_secs_f64() * 1e3;
+        self.0 = now;
+        ms
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_times_sum_accumulate_and_average_stage_by_stage() {
+        let frame =
+            StageTimes { prepare_ms: 1.0, uncertainty_ms: 2.0, motion_ms: 3.0, refinement_ms: 4.0, keyframe_ms: 5.0 };
+        assert_eq!(frame.total_ms(), 15.0);
+        let mut run = StageTimes::default();
+        run.accumulate(&frame);
+        run.accumulate(&StageTimes { keyframe_ms: 1.0, ..frame });
+        assert_eq!(run.per(2), StageTimes { keyframe_ms: 3.0, ..frame });
+        assert_eq!(run.per(0), run);
     }
 }
 

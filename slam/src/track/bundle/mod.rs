@@ -24,7 +24,8 @@ mod trajectory;
 mod weights;
 mod window;
 
-pub use super::tracked::{TrackedFrame, TrackingStatus};
+use super::tracked::Laps;
+pub use super::tracked::{StageTimes, TrackedFrame, TrackingStatus};
 pub use config::{BundleConfig, DEFAULT_KEYFRAME_FACTOR_WEIGHT, PhotometricRefinement};
 pub use weights::{DEFAULT_TUKEY_SIGMAS, MIN_ROBUST_SIGMA_PX};
 
@@ -304,19 +305,25 @@ impl BundleTracker {
         depth: Option<&DepthImage>,
     ) -> Result<TrackedFrame, EngineError> {
         let depth = if self.monocular { None } else { depth };
+        let mut laps = Laps::start();
+        let mut stages = StageTimes::default();
         self.newest_patch_features = None;
         let prepared = self.prep.prepare(color, depth, self.extractor.is_some())?;
         let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
         let dense = self.dense_pyramid(&prepared)?;
+        stages.prepare_ms = laps.lap();
         if self.graph.is_empty() {
             if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                 refiner.set_keyframe(pyramid);
                 self.refiner_keyframe = Some(0);
             }
-            return self.first_keyframe(timestamp_s, &prepared, image);
+            let first = self.first_keyframe(timestamp_s, &prepared, image)?;
+            stages.keyframe_ms = laps.lap();
+            return Ok(TrackedFrame { stages: Some(stages), ..first });
         }
         let predicted = self.motion.predict();
         let mut current = self.current_frame_uncertainty(&prepared)?;
+        stages.uncertainty_ms = laps.lap();
         let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
         let current_depth = match (&self.config.consensus, &prepared.depth) {
             (Some(_), Some(depth)) => Some(grid_inverse_depth(
@@ -329,8 +336,10 @@ impl BundleTracker {
         };
         let (camera_from_world, inlier_ratio, motion_iterations, occluded) =
             self.track_motion(&image, predicted, target_confidence, current_depth.as_deref())?;
+        stages.motion_ms = laps.lap();
         let motion::Refined { camera_from_world, camera_from_reference, factor } =
             self.refine(dense.as_ref(), camera_from_world);
+        stages.refinement_ms = laps.lap();
         if occluded {
             self.coasted_run += 1;
         } else {
@@ -390,6 +399,7 @@ impl BundleTracker {
             }
         }
         self.newest_patch_features = current.and_then(|c| c.patch_features);
+        stages.keyframe_ms = laps.lap();
         let reference = keyframe.unwrap_or(self.graph.len() - 1);
         let reference_pose = self.graph.keyframes[reference].camera_from_world;
         self.frames.push(FrameRecord {
@@ -409,6 +419,7 @@ impl BundleTracker {
             iterations,
             u_track,
             tracking,
+            stages: Some(stages),
         })
     }
 
