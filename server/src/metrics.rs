@@ -15,6 +15,9 @@ pub struct Metrics {
     pub frames: IntCounterVec,
     /// Time from a frame's arrival at its session to its pose, seconds.
     pub frame_latency: HistogramVec,
+    /// The BA tracker's time per frame by stage (`prepare`, `uncertainty`, `motion`,
+    /// `refinement`, `keyframe`), seconds; see [`Metrics::observe_stages`].
+    pub tracking_stage: HistogramVec,
     /// Open sessions: with a shared checkpoint directory, the sessions this server owns.
     pub sessions_active: IntGauge,
     /// Sessions resumed from a shared checkpoint directory on the first call naming them.
@@ -66,6 +69,12 @@ impl Metrics {
             HistogramOpts::new("frame_latency_seconds", "Frame arrival to pose").buckets(latency_buckets.clone()),
             &["input"],
         )?;
+        let tracking_stage = HistogramVec::new(
+            HistogramOpts::new("tracking_stage_seconds", "BA tracker time per frame, by stage")
+                .buckets(latency_buckets.clone()),
+            &["stage"],
+        )?;
+        registry.register(Box::new(tracking_stage.clone()))?;
         let sessions_active = IntGauge::new("sessions_active", "Open sessions (shared checkpoints: owned here)")?;
         let sessions_resumed =
             IntCounter::new("sessions_resumed_total", "Sessions resumed from shared checkpoints on first contact")?;
@@ -132,6 +141,7 @@ impl Metrics {
             registry,
             frames,
             frame_latency,
+            tracking_stage,
             sessions_active,
             sessions_resumed,
             sessions_drained,
@@ -151,6 +161,20 @@ impl Metrics {
             resident_memory_bytes,
             quota_refusals,
         })
+    }
+
+    /// Records one frame's stage times (the odometry reports none).
+    pub fn observe_stages(&self, stages: &scout_slam::pipeline::StageTimes) {
+        let by_stage = [
+            ("prepare", stages.prepare_ms),
+            ("uncertainty", stages.uncertainty_ms),
+            ("motion", stages.motion_ms),
+            ("refinement", stages.refinement_ms),
+            ("keyframe", stages.keyframe_ms),
+        ];
+        for (stage, ms) in by_stage {
+            self.tracking_stage.with_label_values(&[stage]).observe(ms / 1e3);
+        }
     }
 
     /// The metrics in Prometheus text exposition format.

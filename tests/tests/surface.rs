@@ -131,6 +131,9 @@ async fn metrics_count_frames_sessions_and_scheduler_work() {
         "scout_frames_total{result=\"tracked\"} 4",
         "scout_sessions_active 1",
         "scout_frame_latency_seconds_count{input=\"rgbd\"} 4",
+        // The default session runs SCOUT-SLAM, whose tracker times its stages.
+        "scout_tracking_stage_seconds_count{stage=\"keyframe\"} 4",
+        "scout_tracking_stage_seconds_count{stage=\"motion\"} 4",
         "scout_scheduler_wait_seconds_count{class=\"track\"} 4",
         "scout_scheduler_queue_depth{class=\"track\"} 0",
         "scout_session_compute_microseconds_total",

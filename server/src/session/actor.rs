@@ -306,6 +306,9 @@ impl Actor {
         let metrics = &self.context.metrics;
         metrics.frames.with_label_values(&["tracked"]).inc();
         metrics.frame_latency.with_label_values(&[self.spec.settings.input_kind.as_str()]).observe(latency_ms / 1e3);
+        if let Some(stages) = &result.stages {
+            metrics.observe_stages(stages);
+        }
         let update = wire::track_update(&result, latency_ms, self.spec.settings.uncertainty_encoding);
         {
             let mut mirror = lock(&self.handle.mirror);
