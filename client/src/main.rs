@@ -870,10 +870,8 @@ fn offline(args: RunArgs) -> anyhow::Result<()> {
         let quote = |text: &str| format!("\"{}\"", text.replace('\\', "\\\\").replace('"', "\\\""));
         let ate_m = ate.map_or("null".to_string(), |a| format!("{}", a.rmse_m));
         let stage_ms = stages.map_or("null".to_string(), |s| {
-            format!(
-                "{{\"prepare\": {}, \"uncertainty\": {}, \"motion\": {}, \"refinement\": {}, \"keyframe\": {}}}",
-                s.prepare_ms, s.uncertainty_ms, s.motion_ms, s.refinement_ms, s.keyframe_ms
-            )
+            let fields: Vec<String> = s.named().iter().map(|(name, ms)| format!("\"{name}\": {ms}")).collect();
+            format!("{{{}}}", fields.join(", "))
         });
         let json = format!(
             "{{\"pipeline\": {}, \"profile\": {}, \"frames\": {frames}, \"keyframes\": {}, \"lost_frames\": {}, \

@@ -315,13 +315,7 @@ async fn stream_once(
                 tally.latency_sum_ms += update.stats.as_ref().map_or(0.0, |s| s.latency_ms);
                 if let Some(s) = update.stats.as_ref().and_then(|s| s.stages.as_ref()) {
                     let (sum, count) = tally.stage_sum_ms.get_or_insert_with(Default::default);
-                    sum.accumulate(&StageTimes {
-                        prepare_ms: s.prepare_ms,
-                        uncertainty_ms: s.uncertainty_ms,
-                        motion_ms: s.motion_ms,
-                        refinement_ms: s.refinement_ms,
-                        keyframe_ms: s.keyframe_ms,
-                    });
+                    sum.accumulate(&scout_server::wire::stage_times_from_proto(s));
                     *count += 1;
                 }
                 progress(tally.poses.len());

@@ -165,14 +165,7 @@ impl Metrics {
 
     /// Records one frame's stage times (the odometry reports none).
     pub fn observe_stages(&self, stages: &scout_slam::pipeline::StageTimes) {
-        let by_stage = [
-            ("prepare", stages.prepare_ms),
-            ("uncertainty", stages.uncertainty_ms),
-            ("motion", stages.motion_ms),
-            ("refinement", stages.refinement_ms),
-            ("keyframe", stages.keyframe_ms),
-        ];
-        for (stage, ms) in by_stage {
+        for (stage, ms) in stages.named() {
             self.tracking_stage.with_label_values(&[stage]).observe(ms / 1e3);
         }
     }

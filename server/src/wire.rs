@@ -14,7 +14,7 @@ use scout_slam::geom::camera::MAX_IMAGE_SIDE;
 use scout_slam::image::resize::resize_crop_rgb;
 use scout_slam::image::{ImageF32, RgbImage, decode_color, decode_depth};
 use scout_slam::map::RenderedView;
-use scout_slam::pipeline::{FrameResult, InputFrame, TrackingStatus};
+use scout_slam::pipeline::{FrameResult, InputFrame, StageTimes, TrackingStatus};
 
 use crate::config::{ConfidenceRule, MapperPresetChoice, Profile};
 use crate::error::ServerError;
@@ -279,17 +279,33 @@ pub fn track_update(result: &FrameResult, latency_ms: f64, encoding: MapEncoding
             iterations: result.iterations,
             inlier_ratio: result.inlier_ratio,
             mean_flow_px: result.mean_flow_px,
-            stages: result.stages.map(|s| v1::StageTimes {
-                prepare_ms: s.prepare_ms,
-                uncertainty_ms: s.uncertainty_ms,
-                motion_ms: s.motion_ms,
-                refinement_ms: s.refinement_ms,
-                keyframe_ms: s.keyframe_ms,
-            }),
+            stages: result.stages.as_ref().map(stage_times_to_proto),
         }),
         u_track: encode(result.u_track.as_ref(), "u_track"),
         u_map: encode(result.u_map.as_ref(), "u_map"),
         tracking: tracking_state(Some(result.tracking)),
+    }
+}
+
+/// The proto of the BA tracker's stage times.
+pub fn stage_times_to_proto(s: &StageTimes) -> v1::StageTimes {
+    v1::StageTimes {
+        prepare_ms: s.prepare_ms,
+        uncertainty_ms: s.uncertainty_ms,
+        motion_ms: s.motion_ms,
+        refinement_ms: s.refinement_ms,
+        keyframe_ms: s.keyframe_ms,
+    }
+}
+
+/// The stage times of a streamed update (what a client reads back).
+pub fn stage_times_from_proto(s: &v1::StageTimes) -> StageTimes {
+    StageTimes {
+        prepare_ms: s.prepare_ms,
+        uncertainty_ms: s.uncertainty_ms,
+        motion_ms: s.motion_ms,
+        refinement_ms: s.refinement_ms,
+        keyframe_ms: s.keyframe_ms,
     }
 }
 
@@ -559,6 +575,7 @@ mod tests {
             [wire.prepare_ms, wire.uncertainty_ms, wire.motion_ms, wire.refinement_ms, wire.keyframe_ms],
             [1.0, 2.0, 3.0, 4.0, 5.0]
         );
+        assert_eq!(stage_times_from_proto(&wire), stages, "what the client reads back");
         let untimed = FrameResult::pose_only(4, 0.2, nalgebra::Isometry3::identity(), false, 0);
         assert_eq!(track_update(&untimed, 9.0, MapEncoding::Png8).stats.and_then(|s| s.stages), None);
     }

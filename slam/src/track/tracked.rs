@@ -73,9 +73,21 @@ pub struct StageTimes {
 }
 
 impl StageTimes {
+    /// Each stage by the name reports and metrics give it: `prepare`, `uncertainty`, `motion`,
+    /// `refinement`, `keyframe`.
+    pub fn named(&self) -> [(&'static str, f64); 5] {
+        [
+            ("prepare", self.prepare_ms),
+            ("uncertainty", self.uncertainty_ms),
+            ("motion", self.motion_ms),
+            ("refinement", self.refinement_ms),
+            ("keyframe", self.keyframe_ms),
+        ]
+    }
+
     /// The sum of the stages.
     pub fn total_ms(&self) -> f64 {
-        self.prepare_ms + self.uncertainty_ms + self.motion_ms + self.refinement_ms + self.keyframe_ms
+        self.named().iter().map(|(_, ms)| ms).sum()
     }
 
     /// Adds `other` stage by stage (summing a run's frames).
@@ -127,6 +139,7 @@ mod tests {
         let frame =
             StageTimes { prepare_ms: 1.0, uncertainty_ms: 2.0, motion_ms: 3.0, refinement_ms: 4.0, keyframe_ms: 5.0 };
         assert_eq!(frame.total_ms(), 15.0);
+        assert_eq!(frame.named().map(|(_, ms)| ms), [1.0, 2.0, 3.0, 4.0, 5.0]);
         let mut run = StageTimes::default();
         run.accumulate(&frame);
         run.accumulate(&StageTimes { keyframe_ms: 1.0, ..frame });
