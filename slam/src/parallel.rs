@@ -1,6 +1,6 @@
 //! Deterministic data parallelism for the engine's independent per-item work (one keyframe's
-//! uncertainty gradient, one edge's MFC): the items are cut into contiguous chunks, one scoped
-//! thread each, and the results come back in item order.
+//! uncertainty gradient, one edge's MFC): scoped threads take the items one at a time from a
+//! shared queue, and the results come back in item order.
 //!
 //! Callers fold the results sequentially in that order, so a parallel run gives bit-identical
 //! numbers to a single-threaded one: no reduction happens across threads. A session's work is
@@ -23,66 +23,71 @@ pub fn threads_for(items: usize) -> usize {
     available_cores().min(MAX_THREADS).min(items).max(1)
 }
 
-/// `items.iter().map(f).collect()`, with contiguous chunks of `items` on up to [`threads_for`]
-/// threads (the first chunk on the calling thread). A panic in `f` is re-raised on the caller.
+/// `items.iter().map(f).collect()`, on up to [`threads_for`] threads (the calling thread among
+/// them), each taking the next item as it finishes one, so items of uneven cost (keyframes with
+/// more edges) balance. A panic in `f` is re-raised on the caller.
 pub fn map_ordered<T, R, F>(items: &[T], f: F) -> Vec<R>
 where
     T: Sync,
     R: Send,
     F: Fn(&T) -> R + Sync,
 {
-    let threads = threads_for(items.len());
-    if threads <= 1 {
+    if threads_for(items.len()) <= 1 {
         return items.iter().map(&f).collect();
     }
-    let chunk = items.len().div_ceil(threads);
-    let mut chunks = items.chunks(chunk);
-    let Some(first) = chunks.next() else { return Vec::new() };
-    let f = &f;
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = chunks.map(|part| scope.spawn(move || part.iter().map(f).collect::<Vec<R>>())).collect();
-        let mut out: Vec<R> = first.iter().map(f).collect();
-        out.reserve(items.len() - out.len());
-        for handle in handles {
-            match handle.join() {
-                Ok(part) => out.extend(part),
-                Err(panic) => std::panic::resume_unwind(panic),
-            }
-        }
-        out
-    })
+    in_item_order(items.iter(), items.len(), &f)
 }
 
-/// [`map_ordered`] over mutable items: each chunk's items are borrowed mutably by its thread
-/// only.
+/// [`map_ordered`] over mutable items: each item is borrowed mutably by the one thread that
+/// takes it.
 pub fn map_ordered_mut<T, R, F>(items: &mut [T], f: F) -> Vec<R>
 where
     T: Send,
     R: Send,
     F: Fn(&mut T) -> R + Sync,
 {
-    let threads = threads_for(items.len());
-    if threads <= 1 {
+    let total = items.len();
+    if threads_for(total) <= 1 {
         return items.iter_mut().map(&f).collect();
     }
-    let total = items.len();
-    let chunk = total.div_ceil(threads);
-    let mut chunks = items.chunks_mut(chunk);
-    let Some(first) = chunks.next() else { return Vec::new() };
-    let f = &f;
-    std::thread::scope(|scope| {
-        let handles: Vec<_> =
-            chunks.map(|part| scope.spawn(move || part.iter_mut().map(f).collect::<Vec<R>>())).collect();
-        let mut out: Vec<R> = first.iter_mut().map(f).collect();
-        out.reserve(total - out.len());
-        for handle in handles {
-            match handle.join() {
-                Ok(part) => out.extend(part),
+    in_item_order(items.iter_mut(), total, &f)
+}
+
+/// Maps the `total` items of `items` with `f` on [`threads_for`] threads taking items from one
+/// queue, and returns the results in item order: every item's result is computed by one
+/// thread alone, so the numbers are those of a sequential map.
+fn in_item_order<I, R, F>(items: I, total: usize, f: &F) -> Vec<R>
+where
+    I: Iterator + Send,
+    I::Item: Send,
+    R: Send,
+    F: Fn(I::Item) -> R + Sync,
+{
+    let queue = std::sync::Mutex::new(items.enumerate());
+    // The lock is held only to take the next item; a poisoned queue means another thread
+    // panicked, which the scope re-raises, so the remaining items are left.
+    let next = || queue.lock().ok().and_then(|mut q| q.next());
+    let work = || {
+        let mut done = Vec::new();
+        while let Some((index, item)) = next() {
+            done.push((index, f(item)));
+        }
+        done
+    };
+    let mut results: Vec<(usize, R)> = std::thread::scope(|scope| {
+        let helpers: Vec<_> = (1..threads_for(total)).map(|_| scope.spawn(work)).collect();
+        let mut results = work();
+        results.reserve(total - results.len());
+        for helper in helpers {
+            match helper.join() {
+                Ok(part) => results.extend(part),
                 Err(panic) => std::panic::resume_unwind(panic),
             }
         }
-        out
-    })
+        results
+    });
+    results.sort_unstable_by_key(|(index, _)| *index);
+    results.into_iter().map(|(_, result)| result).collect()
 }
 
 /// Calls `f` on every item of `items` on up to `threads` threads (the calling thread among

@@ -103,27 +103,42 @@ impl Preprocessor {
         depth: Option<&DepthImage>,
         with_color: bool,
     ) -> Result<PreparedFrame, EngineError> {
-        let rectified_color;
-        let color = match &self.undistorter {
-            Some(u) => {
-                rectified_color = u.undistort_rgb(color)?;
-                &rectified_color
-            }
-            None => color,
-        };
-        let resized_w = self.config.width + 2 * self.config.crop_px;
-        let resized_h = self.config.height + 2 * self.config.crop_px;
-        let gray = resize_f32(&color.to_gray(), resized_w, resized_h);
-        let gray = self.crop(gray);
-        let processed_color = with_color.then(|| resize_crop_rgb(color, resized_w, resized_h, self.config.crop_px));
+        let rectified = self.rectify(color)?;
+        let gray = self.gray(&rectified);
+        let processed_color = with_color.then(|| self.color(&rectified));
         let depth = depth.map(|depth| self.prepare_depth(depth)).transpose()?;
         Ok(PreparedFrame { gray, depth, color: processed_color })
     }
 
+    /// The colour image undistorted (borrowed as it is when the camera has no distortion): what
+    /// [`Self::gray`] and [`Self::color`] take, so a frame is undistorted once.
+    pub fn rectify<'a>(&self, color: &'a RgbImage) -> Result<std::borrow::Cow<'a, RgbImage>, EngineError> {
+        match &self.undistorter {
+            Some(u) => Ok(std::borrow::Cow::Owned(u.undistort_rgb(color)?)),
+            None => Ok(std::borrow::Cow::Borrowed(color)),
+        }
+    }
+
+    /// The intensity of a [`Self::rectify`]d colour image at the processing size.
+    pub fn gray(&self, rectified: &RgbImage) -> ImageF32 {
+        let (resized_w, resized_h) = self.resized_size();
+        self.crop(resize_f32(&rectified.to_gray(), resized_w, resized_h))
+    }
+
+    /// A [`Self::rectify`]d colour image at the processing size.
+    pub fn color(&self, rectified: &RgbImage) -> RgbImage {
+        let (resized_w, resized_h) = self.resized_size();
+        resize_crop_rgb(rectified, resized_w, resized_h, self.config.crop_px)
+    }
+
+    /// The size frames are resized to before cropping.
+    fn resized_size(&self) -> (u32, u32) {
+        (self.config.width + 2 * self.config.crop_px, self.config.height + 2 * self.config.crop_px)
+    }
+
     /// Undistorts, resizes and crops a depth image alone.
     pub fn prepare_depth(&self, depth: &DepthImage) -> Result<DepthImage, EngineError> {
-        let resized_w = self.config.width + 2 * self.config.crop_px;
-        let resized_h = self.config.height + 2 * self.config.crop_px;
+        let (resized_w, resized_h) = self.resized_size();
         let rectified = match &self.undistorter {
             Some(u) => u.undistort_depth(depth)?,
             None => depth.clone(),

@@ -58,10 +58,12 @@ impl TrackedFrame {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageTimes {
     /// Preparing the frame: undistortion and resizing, grey levels, the flow and dense
-    /// pyramids.
+    /// pyramids. The frame's own uncertainty runs on a second thread beside it; this is the
+    /// section's wall time less [`Self::uncertainty_ms`], so the stages still add up to the
+    /// frame's time.
     pub prepare_ms: f64,
     /// The frame's own tracking uncertainty (features, MUNet and the adapter), for the
-    /// occlusion test.
+    /// occlusion test: its own time, beside the preparation.
     pub uncertainty_ms: f64,
     /// Motion-only BA against the newest keyframes: flow, consensus, robust solves.
     pub motion_ms: f64,

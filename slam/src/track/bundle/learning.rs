@@ -7,8 +7,11 @@ use nalgebra::Isometry3;
 
 use super::BundleTracker;
 use crate::EngineError;
-use crate::features::FeatureMap;
+use crate::features::{FeatureExtractor, FeatureMap};
+use crate::geom::PinholeCamera;
+use crate::image::RgbImage;
 use crate::track::input::PreparedFrame;
+use crate::track::uncertainty::TrackUncertainty;
 use crate::track::uncertainty::has_features;
 use crate::uncertainty::tua::TuaInputs;
 
@@ -41,35 +44,14 @@ impl BundleTracker {
         patch.resized(self.grid.width as usize, self.grid.height as usize)
     }
 
-    /// The current frame's features and BA confidence, when edges are weighted at both ends
-    /// ([`TrackUncertaintyConfig::target_confidence`]) or occlusions are detected
-    /// ([`TrackUncertaintyConfig::occluded_below`]); the features are kept for the keyframe
-    /// the frame may become. A confidence that fails to compute leaves the frame unweighted.
+    /// Whether the current frame's own uncertainty is needed: when edges are weighted at both
+    /// ends ([`TrackUncertaintyConfig::target_confidence`]) or occlusions are detected
+    /// ([`TrackUncertaintyConfig::occluded_below`]).
     ///
     /// [`TrackUncertaintyConfig::target_confidence`]: crate::track::uncertainty::TrackUncertaintyConfig::target_confidence
     /// [`TrackUncertaintyConfig::occluded_below`]: crate::track::uncertainty::TrackUncertaintyConfig::occluded_below
-    pub(super) fn current_frame_uncertainty(
-        &mut self,
-        prepared: &PreparedFrame,
-    ) -> Result<Option<CurrentFrame>, EngineError> {
-        match &self.uncertainty {
-            Some(u) if u.config().target_confidence || u.config().occluded_below.is_some() => {}
-            _ => return Ok(None),
-        }
-        let patch_features = self.extract_patch_features(prepared)?;
-        let external = self.external_confidence(self.frames.len());
-        let confidence = match (external, &self.uncertainty, &patch_features) {
-            (Some(external), _, _) => Some(external),
-            (None, Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, &self.grid) {
-                Ok((_, w)) => Some(w),
-                Err(error) => {
-                    tracing::warn!(%error, "u_track of the current frame failed; its pixels stay unweighted");
-                    None
-                }
-            },
-            _ => None,
-        };
-        Ok(Some(CurrentFrame { patch_features, confidence }))
+    pub(super) fn wants_frame_uncertainty(&self) -> bool {
+        self.uncertainty.as_ref().is_some_and(|u| u.config().target_confidence || u.config().occluded_below.is_some())
     }
 
     /// One training call of the uncertainty networks on the window's edges from its newest
@@ -139,4 +121,34 @@ impl BundleTracker {
             }
         });
     }
+}
+
+/// The current frame's features and BA confidence from its processing-size colour: the
+/// extractor's map (kept for the keyframe the frame may become) and the networks' confidence,
+/// or `external` where a research override gives one. A confidence that fails to compute
+/// leaves the frame unweighted. Free of the tracker so that it can run beside the rest of the
+/// frame's preparation.
+pub(super) fn frame_uncertainty(
+    extractor: &mut Option<Box<dyn FeatureExtractor>>,
+    uncertainty: Option<&TrackUncertainty>,
+    grid: &PinholeCamera,
+    color: Option<&RgbImage>,
+    external: Option<Vec<f32>>,
+) -> Result<CurrentFrame, EngineError> {
+    let patch_features = match (extractor, color) {
+        (Some(extractor), Some(color)) => Some(extractor.extract(color)?),
+        _ => None,
+    };
+    let confidence = match (external, uncertainty, &patch_features) {
+        (Some(external), _, _) => Some(external),
+        (None, Some(uncertainty), Some(patch)) => match uncertainty.u_track_and_confidence(patch, grid) {
+            Ok((_, w)) => Some(w),
+            Err(error) => {
+                tracing::warn!(%error, "u_track of the current frame failed; its pixels stay unweighted");
+                None
+            }
+        },
+        _ => None,
+    };
+    Ok(CurrentFrame { patch_features, confidence })
 }

@@ -20,6 +20,7 @@ mod config;
 mod depth;
 mod learning;
 mod motion;
+mod prepare;
 mod trajectory;
 mod weights;
 mod window;
@@ -32,6 +33,7 @@ pub use weights::{DEFAULT_TUKEY_SIGMAS, MIN_ROBUST_SIGMA_PX};
 use nalgebra::Isometry3;
 
 use self::depth::grid_inverse_depth;
+use self::prepare::Prepared;
 use self::trajectory::FrameRecord;
 use self::window::CandidateOutcome;
 use super::dba;
@@ -46,7 +48,6 @@ use crate::features::classical::ClassicalExtractor;
 use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geom::PinholeCamera;
 use crate::geom::se3::renormalized;
-use crate::image::pyramid::{RgbdPyramid, clean_depth};
 use crate::image::{DepthImage, ImageF32, RgbImage};
 
 /// Consecutive frames an occluded view may coast on the constant-velocity prediction
@@ -308,11 +309,15 @@ impl BundleTracker {
         let mut laps = Laps::start();
         let mut stages = StageTimes::default();
         self.newest_patch_features = None;
-        let prepared = self.prep.prepare(color, depth, self.extractor.is_some())?;
-        let image = FlowImage::new(&prepared.gray, self.config.pyramid_levels);
-        let dense = self.dense_pyramid(&prepared)?;
-        stages.prepare_ms = laps.lap();
-        if self.graph.is_empty() {
+        let first = self.graph.is_empty();
+        let with_current = !first && self.wants_frame_uncertainty();
+        let Prepared { prepared, image, dense, mut current, uncertainty_ms } =
+            self.prepare_frame(color, depth, with_current)?;
+        // The uncertainty ran beside the preparation: its own time is its stage, the rest of the
+        // section's wall time is the preparation's.
+        stages.uncertainty_ms = uncertainty_ms;
+        stages.prepare_ms = (laps.lap() - uncertainty_ms).max(0.0);
+        if first {
             if let (Some(refiner), Some(pyramid)) = (&mut self.refiner, &dense) {
                 refiner.set_keyframe(pyramid);
                 self.refiner_keyframe = Some(0);
@@ -322,8 +327,6 @@ impl BundleTracker {
             return Ok(TrackedFrame { stages: Some(stages), ..first });
         }
         let predicted = self.motion.predict();
-        let mut current = self.current_frame_uncertainty(&prepared)?;
-        stages.uncertainty_ms = laps.lap();
         let target_confidence = current.as_ref().and_then(|c| c.confidence.as_deref());
         let current_depth = match (&self.config.consensus, &prepared.depth) {
             (Some(_), Some(depth)) => Some(grid_inverse_depth(
@@ -453,21 +456,6 @@ impl BundleTracker {
         });
         self.motion.restart_at(Isometry3::identity());
         Ok(TrackedFrame::first())
-    }
-
-    /// The frame as the dense aligner needs it, when the photometric refinement is on and the
-    /// frame has depth.
-    fn dense_pyramid(&self, prepared: &PreparedFrame) -> Result<Option<RgbdPyramid>, EngineError> {
-        let (Some(refinement), Some(depth), Some(_)) =
-            (&self.config.photometric_refinement, &prepared.depth, &self.refiner)
-        else {
-            return Ok(None);
-        };
-        let o = &refinement.odometry;
-        let depth = clean_depth(depth, o.min_depth_m as f32, o.max_depth_m as f32);
-        RgbdPyramid::new(&self.prep.processing_camera(), prepared.gray.clone(), depth, o.pyramid_levels)
-            .map(Some)
-            .map_err(EngineError::from)
     }
 
     /// The final optimisation at session close: global BA with, then without, the depth prior.

@@ -132,27 +132,27 @@ pub(super) fn reweight_edges(
     threshold_px: f32,
     tukey_sigmas: Option<f32>,
 ) -> Vec<dba::BaEdge> {
-    let predicted: Vec<Vec<[f32; 2]>> = edges
-        .iter()
-        .map(|edge| dba::reproject(camera, &poses[edge.source], &poses[edge.target], &depths[edge.source]))
-        .collect();
-    let mut reweighted: Vec<dba::BaEdge> =
-        edges.iter().zip(&predicted).map(|(edge, p)| huber_reweighted(edge, p, threshold_px)).collect();
+    // Edges are independent: each step runs over them in parallel, in edge order.
+    let first = crate::parallel::map_ordered(edges, |edge| {
+        let predicted = dba::reproject(camera, &poses[edge.source], &poses[edge.target], &depths[edge.source]);
+        let reweighted = huber_reweighted(edge, &predicted, threshold_px);
+        (predicted, reweighted)
+    });
+    let (predicted, mut reweighted): (Vec<Vec<[f32; 2]>>, Vec<dba::BaEdge>) = first.into_iter().unzip();
     let Some(sigmas) = tukey_sigmas else { return reweighted };
     let distance = |t: &[f32; 2], p: &[f32; 2]| (t[0] - p[0]).hypot(t[1] - p[1]);
-    let mut distances: Vec<f32> = edges
-        .iter()
-        .zip(&predicted)
-        .flat_map(|(edge, p)| {
-            edge.target_px
-                .iter()
-                .zip(p)
-                .zip(&edge.weight)
-                .filter(|(_, w)| w[0] > 0.0 || w[1] > 0.0)
-                .map(|((t, p), _)| distance(t, p))
-        })
-        .filter(|d| d.is_finite())
-        .collect();
+    let pairs: Vec<(&dba::BaEdge, &Vec<[f32; 2]>)> = edges.iter().zip(&predicted).collect();
+    let per_edge = crate::parallel::map_ordered(&pairs, |&(edge, p)| {
+        edge.target_px
+            .iter()
+            .zip(p)
+            .zip(&edge.weight)
+            .filter(|(_, w)| w[0] > 0.0 || w[1] > 0.0)
+            .map(|((t, p), _)| distance(t, p))
+            .filter(|d| d.is_finite())
+            .collect::<Vec<f32>>()
+    });
+    let mut distances: Vec<f32> = per_edge.concat();
     if distances.is_empty() {
         return reweighted;
     }
@@ -160,12 +160,13 @@ pub(super) fn reweight_edges(
     distances.select_nth_unstable_by(mid, f32::total_cmp);
     let sigma = (1.4826 * distances[mid]).max(MIN_ROBUST_SIGMA_PX);
     let cutoff = sigmas * sigma;
-    for ((edge, p), out) in edges.iter().zip(&predicted).zip(&mut reweighted) {
-        for ((t, p), w) in edge.target_px.iter().zip(p).zip(&mut out.weight) {
+    let mut outputs: Vec<(usize, &mut dba::BaEdge)> = reweighted.iter_mut().enumerate().collect();
+    crate::parallel::map_ordered_mut(&mut outputs, |(e, out)| {
+        for ((t, p), w) in edges[*e].target_px.iter().zip(&predicted[*e]).zip(&mut out.weight) {
             let keep = biweight(distance(t, p) / cutoff);
             *w = [w[0] * keep, w[1] * keep];
         }
-    }
+    });
     reweighted
 }
 

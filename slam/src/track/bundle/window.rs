@@ -209,16 +209,20 @@ impl BundleTracker {
 
     /// Re-measures edges whose prediction moved by more than `refresh_px` on average.
     pub(super) fn refresh_edges(&mut self) {
-        for e in 0..self.graph.active.len() {
-            let (source, target) = (self.graph.active[e].edge.source, self.graph.active[e].edge.target);
-            let (s, t) = (&self.graph.keyframes[source], &self.graph.keyframes[target]);
-            let now = dba::reproject(&self.grid, &s.camera_from_world, &t.camera_from_world, &s.inverse_depth);
-            let then = &self.graph.active[e].measured_from;
-            let (sum, count) = now.iter().zip(then).fold((0.0f32, 0usize), |(sum, n), (a, b)| {
+        // The staleness test reprojects every edge: in parallel, as the edges are independent.
+        let (graph, grid, refresh_px) = (&self.graph, &self.grid, self.config.refresh_px);
+        let stale = crate::parallel::map_ordered(&graph.active, |active| {
+            let (s, t) = (&graph.keyframes[active.edge.source], &graph.keyframes[active.edge.target]);
+            let now = dba::reproject(grid, &s.camera_from_world, &t.camera_from_world, &s.inverse_depth);
+            let (sum, count) = now.iter().zip(&active.measured_from).fold((0.0f32, 0usize), |(sum, n), (a, b)| {
                 let d = (a[0] - b[0]).hypot(a[1] - b[1]);
                 if d.is_finite() { (sum + d, n + 1) } else { (sum, n) }
             });
-            if count > 0 && sum / count as f32 > self.config.refresh_px {
+            count > 0 && sum / count as f32 > refresh_px
+        });
+        for (e, stale) in stale.into_iter().enumerate() {
+            if stale {
+                let (source, target) = (self.graph.active[e].edge.source, self.graph.active[e].edge.target);
                 let (initial, targets) = self.measure(source, target);
                 let active = &mut self.graph.active[e];
                 active.edge.target_px = targets.target_px;

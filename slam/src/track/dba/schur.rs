@@ -289,22 +289,35 @@ impl Workspace {
             })
             .collect();
         let pixels = self.pixels;
-        for (source, list) in self.edges_by_source.iter().enumerate() {
-            for p in 0..pixels {
-                let index = source * pixels + p;
-                let mut acc = self.depth_gradient[index];
-                for &e in list {
-                    let slot = self.slot[e] * pixels + p;
-                    if !self.coupled[slot] {
+        if pixels == 0 {
+            return;
+        }
+        let (slot, coupled, coupling) = (&self.slot, &self.coupled, &self.coupling);
+        let (depth_gradient, depth_hessian) = (&self.depth_gradient, &self.depth_hessian);
+        // Each source keyframe writes only its own pixels' steps, so the sources run in parallel.
+        let mut sources: Vec<(usize, &[usize], &mut [f64])> = self
+            .edges_by_source
+            .iter()
+            .zip(self.depth_step.chunks_mut(pixels))
+            .enumerate()
+            .map(|(source, (list, steps))| (source, list.as_slice(), steps))
+            .collect();
+        crate::parallel::map_ordered_mut(&mut sources, |(source, list, steps)| {
+            for (p, step) in steps.iter_mut().enumerate() {
+                let index = *source * pixels + p;
+                let mut acc = depth_gradient[index];
+                for &e in list.iter() {
+                    let at = slot[e] * pixels + p;
+                    if !coupled[at] {
                         continue;
                     }
-                    let u = &self.coupling[slot];
+                    let u = &coupling[at];
                     let r = &relative[e];
                     acc -= u[0] * r[0] + u[1] * r[1] + u[2] * r[2] + u[3] * r[3] + u[4] * r[4] + u[5] * r[5];
                 }
-                self.depth_step[index] = acc / self.depth_hessian[index];
+                *step = acc / depth_hessian[index];
             }
-        }
+        });
     }
 }
 
@@ -530,11 +543,11 @@ pub(crate) fn evaluate(estimate: &Estimate<'_>) -> Evaluation {
     let k = &estimate.intrinsics;
     let gate = &estimate.gate;
     let poses = estimate.camera_from_world;
-    let mut cost = 0.0;
-    let mut valid = 0;
-    for edge in estimate.edges {
+    // Edges are independent: evaluated in parallel, summed in edge order.
+    let per_edge = crate::parallel::map_ordered(estimate.edges, |edge| {
         let geometry = EdgeGeometry::new(&poses[edge.source], &poses[edge.target]);
         let depth = &estimate.inverse_depth[edge.source];
+        let (mut cost, mut valid) = (0.0, 0);
         for (p, (&[wu, wv], &[tu, tv])) in edge.weight.iter().zip(&edge.target_px).enumerate() {
             let (wu, wv, tu, tv) = (f64::from(wu), f64::from(wv), f64::from(tu), f64::from(tv));
             let d = f64::from(depth[p]);
@@ -547,7 +560,9 @@ pub(crate) fn evaluate(estimate: &Estimate<'_>) -> Evaluation {
                 valid += 1;
             }
         }
-    }
+        (cost, valid)
+    });
+    let (mut cost, valid) = per_edge.into_iter().fold((0.0, 0), |(c, n), (ec, en)| (c + ec, n + en));
     for (keyframe, prior) in estimate.depth_prior.iter().enumerate() {
         let Some(prior) = prior else { continue };
         for (p, &d) in estimate.inverse_depth[keyframe].iter().enumerate() {

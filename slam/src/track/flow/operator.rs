@@ -98,6 +98,11 @@ pub struct OperatorStats {
     pub forward_backward: usize,
 }
 
+/// Grid rows a thread of [`ClassicalOperator::update`] takes at a time: small enough that
+/// uneven rows balance across threads, large enough that taking one costs nothing (a row of a
+/// 64-cell grid is tens of microseconds of alignment).
+const ROWS_PER_BAND: u32 = 2;
+
 /// A forward alignment whose last update was longer than this (full-resolution px) ran out of
 /// iterations before converging; its position is not a measurement.
 const MAX_FINAL_STEP_PX: f32 = 0.1;
@@ -318,42 +323,47 @@ impl UpdateOperator for ClassicalOperator {
             template.helpers.clear();
             self.helpers = vec![template; threads - 1];
         }
-        // Contiguous row bands, one per thread, concatenated in order afterwards.
-        let band = grid_height.div_ceil(threads as u32);
-        let bands: Vec<std::ops::Range<u32>> =
-            (0..threads as u32).map(|t| (t * band).min(grid_height)..((t + 1) * band).min(grid_height)).collect();
+        // Rows differ in cost (a textured band aligns every cell, a blank wall rejects them
+        // early), so threads take small bands from a shared counter instead of one fixed share
+        // each; the bands are put back in row order, so the result is that of one thread.
+        let bands = grid_height.div_ceil(ROWS_PER_BAND);
+        let next = std::sync::atomic::AtomicU32::new(0);
+        let work = |operator: &mut ClassicalOperator| {
+            let mut done: Vec<(u32, OperatorStats, FlowTargets)> = Vec::new();
+            loop {
+                let band = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if band >= bands {
+                    return done;
+                }
+                let rows = band * ROWS_PER_BAND..((band + 1) * ROWS_PER_BAND).min(grid_height);
+                let capacity = rows.len() * grid_width as usize;
+                let mut part =
+                    FlowTargets { target_px: Vec::with_capacity(capacity), weight: Vec::with_capacity(capacity) };
+                let stats = operator.measure_rows(source, target, levels, grid_width, rows, initial, &mut part);
+                done.push((band, stats, part));
+            }
+        };
         let mut helpers = std::mem::take(&mut self.helpers);
-        let (mut stats, rest) = std::thread::scope(|scope| {
-            let handles: Vec<_> = helpers
-                .iter_mut()
-                .zip(&bands[1..])
-                .map(|(helper, rows)| {
-                    let rows = rows.clone();
-                    scope.spawn(move || {
-                        let mut part = FlowTargets {
-                            target_px: Vec::with_capacity(rows.len() * grid_width as usize),
-                            weight: Vec::with_capacity(rows.len() * grid_width as usize),
-                        };
-                        let stats = helper.measure_rows(source, target, levels, grid_width, rows, initial, &mut part);
-                        (stats, part)
-                    })
-                })
-                .collect();
-            let stats = self.measure_rows(source, target, levels, grid_width, bands[0].clone(), initial, &mut out);
-            let rest: Vec<_> = handles.into_iter().map(|h| h.join()).collect();
-            (stats, rest)
+        let mut parts = std::thread::scope(|scope| {
+            let work = &work;
+            let handles: Vec<_> = helpers.iter_mut().map(|helper| scope.spawn(move || work(helper))).collect();
+            let mut parts = work(self);
+            for handle in handles {
+                match handle.join() {
+                    Ok(more) => parts.extend(more),
+                    // A panicking helper is a bug; re-raise it on the caller's thread.
+                    Err(panic) => std::panic::resume_unwind(panic),
+                }
+            }
+            parts
         });
         self.helpers = helpers;
-        for part in rest {
-            match part {
-                Ok((part_stats, part)) => {
-                    stats.add(&part_stats);
-                    out.target_px.extend(part.target_px);
-                    out.weight.extend(part.weight);
-                }
-                // A panicking helper is a bug; re-raise it on the caller's thread.
-                Err(panic) => std::panic::resume_unwind(panic),
-            }
+        parts.sort_unstable_by_key(|(band, _, _)| *band);
+        let mut stats = OperatorStats::default();
+        for (_, part_stats, part) in parts {
+            stats.add(&part_stats);
+            out.target_px.extend(part.target_px);
+            out.weight.extend(part.weight);
         }
         self.stats = stats;
         out
