@@ -99,8 +99,8 @@ pub struct OperatorStats {
 }
 
 /// Grid rows a thread of [`ClassicalOperator::update`] takes at a time: small enough that
-/// uneven rows balance across threads, large enough that taking one costs nothing (a row of a
-/// 64-cell grid is tens of microseconds of alignment).
+/// uneven rows balance across threads, large enough that taking them costs nothing beside
+/// their alignment (a row of the default 64-cell grid is about half a millisecond).
 const ROWS_PER_BAND: u32 = 2;
 
 /// A forward alignment whose last update was longer than this (full-resolution px) ran out of
