@@ -53,9 +53,9 @@ where
     in_item_order(items.iter_mut(), total, &f)
 }
 
-/// Maps the `total` items of `items` with `f` on [`threads_for`] threads taking items from one
-/// queue, and returns the results in item order: every item's result is computed by one
-/// thread alone, so the numbers are those of a sequential map.
+/// Maps the `total` items of `items` with `f` through [`for_each_dynamic`], each result into its
+/// item's slot, so they come back in item order and every item's result is computed by one
+/// thread alone: the numbers are those of a sequential map.
 fn in_item_order<I, R, F>(items: I, total: usize, f: &F) -> Vec<R>
 where
     I: Iterator + Send,
@@ -63,31 +63,9 @@ where
     R: Send,
     F: Fn(I::Item) -> R + Sync,
 {
-    let queue = std::sync::Mutex::new(items.enumerate());
-    // The lock is held only to take the next item; a poisoned queue means another thread
-    // panicked, which the scope re-raises, so the remaining items are left.
-    let next = || queue.lock().ok().and_then(|mut q| q.next());
-    let work = || {
-        let mut done = Vec::new();
-        while let Some((index, item)) = next() {
-            done.push((index, f(item)));
-        }
-        done
-    };
-    let mut results: Vec<(usize, R)> = std::thread::scope(|scope| {
-        let helpers: Vec<_> = (1..threads_for(total)).map(|_| scope.spawn(work)).collect();
-        let mut results = work();
-        results.reserve(total - results.len());
-        for helper in helpers {
-            match helper.join() {
-                Ok(part) => results.extend(part),
-                Err(panic) => std::panic::resume_unwind(panic),
-            }
-        }
-        results
-    });
-    results.sort_unstable_by_key(|(index, _)| *index);
-    results.into_iter().map(|(_, result)| result).collect()
+    let mut slots: Vec<Option<R>> = std::iter::repeat_with(|| None).take(total).collect();
+    for_each_dynamic(items.zip(slots.iter_mut()), threads_for(total), |(item, slot)| *slot = Some(f(item)));
+    slots.into_iter().flatten().collect()
 }
 
 /// Calls `f` on every item of `items` on up to `threads` threads (the calling thread among
