@@ -30,9 +30,11 @@
 //!
 //! Everything is deterministic for a given [`ClassicalConfig`].
 
+use std::sync::Arc;
+
 use nalgebra::DMatrix;
 
-use super::{FeatureExtractor, FeatureMap};
+use super::{CompactFeatures, FeatureExtractor, FeatureMap};
 use crate::EngineError;
 use crate::image::resize::resize_f32;
 use crate::image::{ImageF32, RgbImage};
@@ -97,8 +99,9 @@ impl Default for ClassicalConfig {
 #[derive(Debug, Clone)]
 pub struct ClassicalExtractor {
     config: ClassicalConfig,
-    /// `channels × RAW_DIMS` with orthonormal columns.
-    projection: DMatrix<f32>,
+    /// `channels × RAW_DIMS` with orthonormal columns (the basis of every map's
+    /// [`CompactFeatures`]).
+    projection: Arc<DMatrix<f32>>,
 }
 
 impl ClassicalExtractor {
@@ -116,14 +119,14 @@ impl ClassicalExtractor {
                 config.channels
             )));
         }
-        let projection = orthonormal_projection(config.channels, RAW_DIMS, config.seed);
+        let projection = Arc::new(orthonormal_projection(config.channels, RAW_DIMS, config.seed));
         Ok(Self { config, projection })
     }
 
     /// The extractor with [`ClassicalConfig::default`].
     pub fn with_defaults() -> Self {
         let config = ClassicalConfig::default();
-        let projection = orthonormal_projection(config.channels, RAW_DIMS, config.seed);
+        let projection = Arc::new(orthonormal_projection(config.channels, RAW_DIMS, config.seed));
         Self { config, projection }
     }
 
@@ -178,11 +181,12 @@ impl FeatureExtractor for ClassicalExtractor {
     fn extract(&mut self, image: &RgbImage) -> Result<FeatureMap, EngineError> {
         let (gw, gh, raw) = self.raw_descriptors(image)?;
         // `channels × cells`, column-major: each column is one cell's vector, i.e. HWC order.
-        let projected = &self.projection * raw;
-        let mut map =
-            FeatureMap { width: gw, height: gh, channels: self.config.channels, data: projected.as_slice().to_vec() };
+        let projected = &*self.projection * &raw;
+        let mut map = FeatureMap::new(gw, gh, self.config.channels, projected.as_slice().to_vec());
         map.normalize();
-        Ok(map)
+        // The raw descriptors are unit vectors (or zero) and the projection keeps lengths, so
+        // they are the map's vectors in the projection's basis.
+        map.with_compact(CompactFeatures { basis: Arc::clone(&self.projection), coefficients: raw })
     }
 }
 
@@ -360,6 +364,12 @@ mod tests {
                 assert!((norm - 1.0).abs() < 1e-4);
             }
         }
+        // The map carries its raw descriptors as coefficients in the projection's basis.
+        let compact = map.compact().expect("classical maps carry their raw descriptors");
+        assert_eq!(compact.coefficients.shape(), (RAW_DIMS, 36 * 27));
+        let rebuilt = &*compact.basis * &compact.coefficients;
+        let worst = rebuilt.iter().zip(&map.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-6, "basis · coefficients differs from the map by {worst}");
     }
 
     #[test]

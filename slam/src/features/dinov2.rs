@@ -140,7 +140,7 @@ pub(crate) fn tokens_to_feature_map(tokens: &TensorF32, grid: (usize, usize)) ->
     let mut map = match *tokens.shape.as_slice() {
         [1, n, channels] if channels > 0 && n >= patches && PREFIX_TOKEN_COUNTS.contains(&(n - patches)) => {
             let skip = (n - patches) * channels;
-            FeatureMap { width: w, height: h, channels, data: tokens.data[skip..].to_vec() }
+            FeatureMap::new(w, h, channels, tokens.data[skip..].to_vec())
         }
         [1, channels, fh, fw] if channels > 0 && (fh, fw) == (h, w) => {
             // CHW → HWC.
@@ -150,7 +150,7 @@ pub(crate) fn tokens_to_feature_map(tokens: &TensorF32, grid: (usize, usize)) ->
                     data[p * channels + c] = value;
                 }
             }
-            FeatureMap { width: w, height: h, channels, data }
+            FeatureMap::new(w, h, channels, data)
         }
         _ => {
             return Err(format!(

@@ -7,11 +7,51 @@
 pub mod classical;
 pub mod dinov2;
 
+use std::sync::Arc;
+
+use nalgebra::DMatrix;
+
 use crate::EngineError;
 use crate::image::RgbImage;
 
-/// A dense map of L2-normalised feature vectors, row-major, channels innermost (`HWC`).
+/// A feature map's vectors as coefficients in a fixed basis with orthonormal columns: cell `i`'s
+/// vector is `basis · coefficients[:, i]`. An extractor whose descriptor is shorter than its
+/// output (the classical one: 178 dimensions spread over 384 channels) attaches it, so that
+/// MUNet's first layer can run on the short vectors, `(W·basis)·c`, for under half the work of
+/// `W·x` and the same numbers up to rounding.
 #[derive(Debug, Clone, PartialEq)]
+pub struct CompactFeatures {
+    /// `channels × k`, orthonormal columns; shared by every map of one extractor.
+    pub basis: Arc<DMatrix<f32>>,
+    /// `k × cells`: one column per cell, in the map's cell order.
+    pub coefficients: DMatrix<f32>,
+}
+
+impl CompactFeatures {
+    /// Fails unless the basis has `channels` rows and there is one coefficient column per cell.
+    fn check(&self, channels: usize, cells: usize) -> Result<(), EngineError> {
+        let (rows, k) = self.basis.shape();
+        if rows != channels || self.coefficients.shape() != (k, cells) {
+            return Err(EngineError::InvalidInput(format!(
+                "compact features: a {rows}x{k} basis and {:?} coefficients for {cells} cells of {channels} channels",
+                self.coefficients.shape()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The same cells, columns `cells` only, in that order.
+    pub fn select(&self, cells: &[usize]) -> CompactFeatures {
+        CompactFeatures { basis: Arc::clone(&self.basis), coefficients: self.coefficients.select_columns(cells) }
+    }
+}
+
+/// A dense map of L2-normalised feature vectors, row-major, channels innermost (`HWC`).
+///
+/// It may also carry the same vectors in a shorter basis ([`CompactFeatures`]), which the
+/// networks use when present. That is a cache of `data`: the methods that change `data` drop
+/// it, and code that writes `data` directly must only do so on maps built without it.
+#[derive(Debug, Clone)]
 pub struct FeatureMap {
     /// Width of the map in cells.
     pub width: usize,
@@ -22,12 +62,41 @@ pub struct FeatureMap {
     /// `width * height * channels` values; each cell's vector has unit length, or is all zero
     /// where the extractor had nothing to describe.
     pub data: Vec<f32>,
+    /// The same vectors in a shorter basis, when the extractor gave them.
+    compact: Option<Arc<CompactFeatures>>,
+}
+
+/// Equal maps hold the same vectors; whether they also carry them in a shorter basis does not
+/// matter (a map read back from a checkpoint has no basis).
+impl PartialEq for FeatureMap {
+    fn eq(&self, other: &Self) -> bool {
+        (self.width, self.height, self.channels) == (other.width, other.height, other.channels)
+            && self.data == other.data
+    }
 }
 
 impl FeatureMap {
+    /// A map of `width × height` cells of `channels` values each, from `data` in `HWC` order.
+    pub fn new(width: usize, height: usize, channels: usize, data: Vec<f32>) -> Self {
+        Self { width, height, channels, data, compact: None }
+    }
+
     /// A map of zero vectors.
     pub fn zeros(width: usize, height: usize, channels: usize) -> Self {
-        Self { width, height, channels, data: vec![0.0; width * height * channels] }
+        Self::new(width, height, channels, vec![0.0; width * height * channels])
+    }
+
+    /// Attaches the same vectors in a shorter basis; fails unless its shape fits the map. The
+    /// caller guarantees that `basis · coefficients` is `data` (up to rounding).
+    pub fn with_compact(mut self, compact: CompactFeatures) -> Result<Self, EngineError> {
+        compact.check(self.channels, self.width * self.height)?;
+        self.compact = Some(Arc::new(compact));
+        Ok(self)
+    }
+
+    /// The vectors in a shorter basis, when the map carries them.
+    pub fn compact(&self) -> Option<&Arc<CompactFeatures>> {
+        self.compact.as_ref()
     }
 
     /// The feature vector of cell `(x, y)`.
@@ -38,12 +107,14 @@ impl FeatureMap {
 
     /// Mutable access to the feature vector of cell `(x, y)`.
     pub fn cell_mut(&mut self, x: usize, y: usize) -> &mut [f32] {
+        self.compact = None;
         let start = (y * self.width + x) * self.channels;
         &mut self.data[start..start + self.channels]
     }
 
     /// Scales every cell's vector to unit length; all-zero (or non-finite) cells become zero.
     pub fn normalize(&mut self) {
+        self.compact = None;
         for cell in self.data.chunks_mut(self.channels.max(1)) {
             let norm = cell.iter().map(|v| v * v).sum::<f32>().sqrt();
             if norm.is_finite() && norm > 1e-12 {
@@ -155,15 +226,35 @@ mod tests {
     }
 
     #[test]
+    fn compact_coefficients_are_checked_compared_by_value_and_dropped_on_change() {
+        let basis = Arc::new(DMatrix::from_column_slice(3, 1, &[0.6, 0.8, 0.0]));
+        let map = FeatureMap::new(2, 1, 3, vec![0.6, 0.8, 0.0, -0.6, -0.8, 0.0]);
+        let compact =
+            CompactFeatures { basis: Arc::clone(&basis), coefficients: DMatrix::from_row_slice(1, 2, &[1.0, -1.0]) };
+        let with = map.clone().with_compact(compact).unwrap();
+        assert!(with.compact().is_some());
+        // Equality is about the vectors, not the cache.
+        assert_eq!(with, map);
+        let wrong = CompactFeatures { basis, coefficients: DMatrix::zeros(1, 3) };
+        assert!(map.clone().with_compact(wrong).is_err());
+        let mut changed = with.clone();
+        changed.cell_mut(0, 0)[2] = 1.0;
+        assert!(changed.compact().is_none());
+        let mut normalized = with;
+        normalized.normalize();
+        assert!(normalized.compact().is_none());
+    }
+
+    #[test]
     fn normalize_zeroes_degenerate_cells() {
-        let mut map = FeatureMap { width: 2, height: 1, channels: 2, data: vec![3.0, 4.0, 0.0, 0.0] };
+        let mut map = FeatureMap::new(2, 1, 2, vec![3.0, 4.0, 0.0, 0.0]);
         map.normalize();
         assert_eq!(map.data, vec![0.6, 0.8, 0.0, 0.0]);
     }
 
     #[test]
     fn sample_interpolates_between_cells() {
-        let map = FeatureMap { width: 2, height: 1, channels: 1, data: vec![0.0, 1.0] };
+        let map = FeatureMap::new(2, 1, 1, vec![0.0, 1.0]);
         let mut out = [0.0];
         assert!(map.sample(0.25, 0.0, &mut out).is_some());
         assert!((out[0] - 0.25).abs() < 1e-6);

@@ -348,7 +348,7 @@ impl<'a> Decoder<'a> {
         let cells = width.checked_mul(height).and_then(|c| c.checked_mul(channels));
         let cells = cells.ok_or_else(|| corrupt("feature map size overflows"))?;
         let data = self.finite_f32s(cells, "features")?;
-        Ok(Some(FeatureMap { width, height, channels, data }))
+        Ok(Some(FeatureMap::new(width, height, channels, data)))
     }
 }
 

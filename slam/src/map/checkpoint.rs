@@ -418,7 +418,7 @@ fn read_keyframe<R: Read>(r: &mut Reading<R>, pixels: usize, channels: usize) ->
                 return Err(corrupt(format!("keyframe {index} features have {fc} channels, MUNet takes {channels}")));
             }
             let (fw, fh, fc) = (fw as usize, fh as usize, fc as usize);
-            Some(FeatureMap { width: fw, height: fh, channels: fc, data: r.finite_f32s(fw * fh * fc, "features")? })
+            Some(FeatureMap::new(fw, fh, fc, r.finite_f32s(fw * fh * fc, "features")?))
         }
     };
     let confidence = match r.u8()? {

@@ -296,7 +296,7 @@ fn munet_nll_gradient(
     let per_source = crate::parallel::map_ordered(&sources, |&source| -> Result<_, EngineError> {
         let features = inputs.patch_features[source];
         let resample = Resample::new(features.width, features.height, gw, gh)?;
-        let forward = munet.forward_cached(&features.data)?;
+        let forward = munet.forward_features(features)?;
         let u_grid = resample.apply(&forward.u)?;
         let of_source: Vec<&MfcEdge> = edges.iter().filter(|e| e.source == source).collect();
         let nll = source_nll(&of_source, &u_grid)?;

@@ -14,6 +14,7 @@ use nalgebra::DMatrix;
 
 use super::mlp::{Mlp, MlpForward};
 use crate::EngineError;
+use crate::features::FeatureMap;
 use crate::rng::SplitMix64;
 
 /// The TUA's rank (SCOUT code and paper).
@@ -134,6 +135,14 @@ impl Lora {
         Ok(LoraForward { effective, forward })
     }
 
+    /// [`Self::forward_cached`] on every cell of a feature map, through its shorter basis when
+    /// it carries one ([`Mlp::forward_features`]).
+    pub fn forward_features(&self, base: &Mlp, features: &FeatureMap) -> Result<LoraForward, EngineError> {
+        let effective = self.effective(base)?;
+        let forward = effective.forward_features(features)?;
+        Ok(LoraForward { effective, forward })
+    }
+
     /// Gradients with respect to every `A_l` and `B_l` (in [`Self::parameters`] order), given
     /// `∂L/∂u` per cell of the batch of `forward`.
     ///
@@ -147,8 +156,8 @@ impl Lora {
         for l in 0..3 {
             let x = forward.forward.layer_input(l);
             let q = self.b[l].transpose() * &dz[l];
-            let da = (x * q.transpose()).transpose();
-            let ax = &self.a[l] * x;
+            let da = x.mul_transpose(&q).transpose();
+            let ax = x.left_mul(&self.a[l]);
             let db = &dz[l] * ax.transpose();
             out.extend_from_slice(da.as_slice());
             out.extend_from_slice(db.as_slice());
@@ -161,7 +170,7 @@ impl Lora {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use crate::uncertainty::mlp::tests::{linear_loss, random_batch};
+    use crate::uncertainty::mlp::tests::{compact_map, linear_loss, random_batch};
 
     #[test]
     fn munet_adapter_has_5128_parameters() {
@@ -175,12 +184,39 @@ mod tests {
         assert!(lora.b.iter().all(|b| b.iter().all(|v| *v == 0.0)));
     }
 
+    /// The adapter with its zero `B` factors replaced by `U(±0.5)` values from `seed`, so that
+    /// every gradient is non-trivial.
+    fn with_random_b(mut lora: Lora, seed: u64) -> Lora {
+        let mut rng = SplitMix64::new(seed);
+        let with_b: Vec<f32> =
+            lora.parameters().iter().map(|&v| if v == 0.0 { rng.uniform(-0.5, 0.5) as f32 } else { v }).collect();
+        lora.set_parameters(&with_b).unwrap();
+        lora
+    }
+
     #[test]
     fn zero_b_reproduces_the_base_exactly() {
         let base = Mlp::munet(5);
         let lora = Lora::new(&base, DEFAULT_RANK, 6).unwrap();
         let inputs = random_batch(50, 384, 7);
         assert_eq!(lora.forward_cached(&base, &inputs).unwrap().u(), base.forward(&inputs).unwrap().as_slice());
+    }
+
+    #[test]
+    fn the_compact_basis_gives_the_dense_gradients() {
+        let base = Mlp::new([24, 16, 8, 1], 31).unwrap();
+        let lora = with_random_b(Lora::new(&base, 3, 32).unwrap(), 33);
+        let map = compact_map(30, 24, 7, 34);
+        let g = random_batch(30, 1, 35);
+        let dense = lora.forward_cached(&base, &map.data).unwrap();
+        let compact = lora.forward_features(&base, &map).unwrap();
+        for (a, b) in dense.u().iter().zip(compact.u()) {
+            assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "u {a} against {b}");
+        }
+        let (gd, gc) = (lora.backward(&dense, &g).unwrap(), lora.backward(&compact, &g).unwrap());
+        for (k, (a, b)) in gd.iter().zip(&gc).enumerate() {
+            assert!((a - b).abs() < 1e-4 * a.abs().max(1.0), "parameter {k}: {a} against {b}");
+        }
     }
 
     #[test]
@@ -200,11 +236,7 @@ mod tests {
         // Non-zero B so every gradient is non-trivial; same tolerance reasoning as the MLP test:
         // f32 parameters, f64 loss, step 1e-2, tolerance 1e-3 absolute + 1e-3 relative.
         let base = Mlp::new([6, 5, 4, 1], 21).unwrap();
-        let mut lora = Lora::new(&base, 2, 22).unwrap();
-        let mut rng = SplitMix64::new(23);
-        let with_b: Vec<f32> =
-            lora.parameters().iter().map(|&v| if v == 0.0 { rng.uniform(-0.5, 0.5) as f32 } else { v }).collect();
-        lora.set_parameters(&with_b).unwrap();
+        let lora = with_random_b(Lora::new(&base, 2, 22).unwrap(), 23);
         let inputs = random_batch(7, 6, 24);
         let g = random_batch(7, 1, 25);
         let analytic = lora.backward(&lora.forward_cached(&base, &inputs).unwrap(), &g).unwrap();

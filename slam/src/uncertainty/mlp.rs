@@ -8,15 +8,22 @@
 //! every weight and bias. The same code serves the tracking adapter ([`super::lora`]), which runs
 //! it on the effective weights `W0 + B·A`.
 //!
+//! A feature map that carries its vectors in a shorter basis ([`CompactFeatures`]: the classical
+//! descriptor's 178 dimensions, `x = basis · c`) goes through the first layer as `(W·basis)·c`
+//! and comes back as `∂L/∂W = basis·(C Δᵀ)` transposed ([`Mlp::forward_features`]): the same
+//! numbers up to rounding for about three quarters of the work (`bench_munet`).
+//!
 //! Initialisation follows the SCOUT / WildGS-SLAM code: weights Kaiming-uniform for ReLU
 //! (`U(±√(6/fan_in))`), biases PyTorch's `nn.Linear` default `U(±1/√fan_in)`, from a seed.
 //! WildGS-SLAM also applies dropout 0.2 to the hidden layers during training; this network has
 //! none (the mapper may add it).
 
+use std::sync::Arc;
+
 use nalgebra::{DMatrix, DVector};
 
 use crate::EngineError;
-use crate::features::FeatureMap;
+use crate::features::{CompactFeatures, FeatureMap};
 use crate::image::ImageF32;
 use crate::rng::SplitMix64;
 
@@ -46,8 +53,8 @@ impl Dense {
     }
 
     /// `W X + b 1ᵀ` for a batch `X` (`in × N`).
-    fn apply(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
-        let mut z = &self.weight * x;
+    fn apply(&self, x: LayerInput<'_>) -> DMatrix<f32> {
+        let mut z = x.left_mul(&self.weight);
         for mut column in z.column_iter_mut() {
             column += &self.bias;
         }
@@ -78,11 +85,56 @@ pub struct MlpGradients {
     pub layers: [DenseGradients; 3],
 }
 
+/// A batch as the first layer takes it.
+#[derive(Debug, Clone)]
+enum Batch {
+    /// The vectors, `in × N`.
+    Dense(DMatrix<f32>),
+    /// The vectors in a shorter basis ([`CompactFeatures`]).
+    Compact(Arc<CompactFeatures>),
+}
+
+impl Batch {
+    fn as_layer_input(&self) -> LayerInput<'_> {
+        match self {
+            Batch::Dense(x) => LayerInput::Dense(x),
+            Batch::Compact(c) => LayerInput::Compact(c),
+        }
+    }
+}
+
+/// The input of one layer, for the products that forward and backward passes need.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum LayerInput<'a> {
+    /// `in × N` vectors.
+    Dense(&'a DMatrix<f32>),
+    /// `X = basis · C`: every product goes through the `k`-dimensional coefficients.
+    Compact(&'a CompactFeatures),
+}
+
+impl LayerInput<'_> {
+    /// `M X` for an `r × in` matrix `M`; compact, `(M basis) C`.
+    pub(crate) fn left_mul(&self, m: &DMatrix<f32>) -> DMatrix<f32> {
+        match self {
+            LayerInput::Dense(x) => m * *x,
+            LayerInput::Compact(c) => (m * &*c.basis) * &c.coefficients,
+        }
+    }
+
+    /// `X Gᵀ` (`in × r`) for an `r × N` matrix `G`; compact, `basis (C Gᵀ)`.
+    pub(crate) fn mul_transpose(&self, g: &DMatrix<f32>) -> DMatrix<f32> {
+        match self {
+            LayerInput::Dense(x) => *x * g.transpose(),
+            LayerInput::Compact(c) => &*c.basis * (&c.coefficients * g.transpose()),
+        }
+    }
+}
+
 /// The activations of one batch, kept for [`Mlp::backward`].
 #[derive(Debug, Clone)]
 pub struct MlpForward {
-    /// The input batch, `in × N`.
-    input: DMatrix<f32>,
+    /// The input batch.
+    input: Batch,
     /// Pre-activations of the two hidden layers and the output, `out_l × N`.
     pre: [DMatrix<f32>; 3],
     /// Hidden activations after ReLU, `out_l × N`.
@@ -93,11 +145,11 @@ pub struct MlpForward {
 
 impl MlpForward {
     /// The input of layer `l` (`in_l × N`): the batch, then the hidden activations.
-    pub(crate) fn layer_input(&self, l: usize) -> &DMatrix<f32> {
+    pub(crate) fn layer_input(&self, l: usize) -> LayerInput<'_> {
         match l {
-            0 => &self.input,
-            1 => &self.hidden[0],
-            _ => &self.hidden[1],
+            0 => self.input.as_layer_input(),
+            1 => LayerInput::Dense(&self.hidden[0]),
+            _ => LayerInput::Dense(&self.hidden[1]),
         }
     }
 
@@ -106,8 +158,12 @@ impl MlpForward {
     /// cells.
     pub fn select(&self, cells: &[usize]) -> MlpForward {
         let pick = |m: &DMatrix<f32>| m.select_columns(cells);
+        let input = match &self.input {
+            Batch::Dense(x) => Batch::Dense(pick(x)),
+            Batch::Compact(c) => Batch::Compact(Arc::new(c.select(cells))),
+        };
         MlpForward {
-            input: pick(&self.input),
+            input,
             pre: self.pre.each_ref().map(pick),
             hidden: self.hidden.each_ref().map(pick),
             u: cells.iter().map(|&c| self.u[c]).collect(),
@@ -245,23 +301,23 @@ impl Mlp {
     /// [`Self::backward`].
     pub fn forward_cached(&self, inputs: &[f32]) -> Result<MlpForward, EngineError> {
         self.validate()?;
-        let input = self.batch(inputs)?;
-        let z0 = self.layers[0].apply(&input);
-        let h0 = z0.map(|v| v.max(0.0));
-        let z1 = self.layers[1].apply(&h0);
-        let h1 = z1.map(|v| v.max(0.0));
-        let z2 = self.layers[2].apply(&h1);
-        let u = z2.iter().map(|&z| softplus(z)).collect();
-        Ok(MlpForward { input, pre: [z0, z1, z2], hidden: [h0, h1], u })
+        let input = Batch::Dense(self.batch(inputs)?);
+        Ok(self.run(input))
     }
 
-    /// `u` per cell of the batch `inputs` (`N × in`, row-major).
-    pub fn forward(&self, inputs: &[f32]) -> Result<Vec<f32>, EngineError> {
-        Ok(self.forward_cached(inputs)?.u)
+    /// [`Self::forward_cached`] on every cell of a feature map, through its shorter basis when
+    /// it carries one ([`FeatureMap::compact`]; the same numbers up to rounding).
+    pub fn forward_features(&self, features: &FeatureMap) -> Result<MlpForward, EngineError> {
+        self.check_channels(features)?;
+        self.validate()?;
+        let input = match features.compact() {
+            Some(compact) => Batch::Compact(Arc::clone(compact)),
+            None => Batch::Dense(self.batch(&features.data)?),
+        };
+        Ok(self.run(input))
     }
 
-    /// The uncertainty map of a feature map, at the map's resolution.
-    pub fn predict(&self, features: &FeatureMap) -> Result<ImageF32, EngineError> {
+    fn check_channels(&self, features: &FeatureMap) -> Result<(), EngineError> {
         if features.channels != self.inputs() {
             return Err(EngineError::InvalidInput(format!(
                 "feature map has {} channels, the MLP takes {}",
@@ -269,6 +325,31 @@ impl Mlp {
                 self.inputs()
             )));
         }
+        Ok(())
+    }
+
+    /// The forward pass of a checked batch.
+    fn run(&self, input: Batch) -> MlpForward {
+        let z0 = self.layers[0].apply(input.as_layer_input());
+        let h0 = z0.map(|v| v.max(0.0));
+        let z1 = self.layers[1].apply(LayerInput::Dense(&h0));
+        let h1 = z1.map(|v| v.max(0.0));
+        let z2 = self.layers[2].apply(LayerInput::Dense(&h1));
+        let u = z2.iter().map(|&z| softplus(z)).collect();
+        MlpForward { input, pre: [z0, z1, z2], hidden: [h0, h1], u }
+    }
+
+    /// `u` per cell of the batch `inputs` (`N × in`, row-major).
+    pub fn forward(&self, inputs: &[f32]) -> Result<Vec<f32>, EngineError> {
+        Ok(self.forward_cached(inputs)?.u)
+    }
+
+    /// The uncertainty map of a feature map, at the map's resolution, from its vectors as stored
+    /// and never through its shorter basis: a map read back from a checkpoint (which keeps no
+    /// basis) then predicts exactly what the original did, as the mapper's resumed sessions
+    /// need. The tracker's training takes [`Self::forward_features`].
+    pub fn predict(&self, features: &FeatureMap) -> Result<ImageF32, EngineError> {
+        self.check_channels(features)?;
         let u = self.forward(&features.data)?;
         Ok(ImageF32 { width: features.width as u32, height: features.height as u32, data: u })
     }
@@ -306,8 +387,8 @@ impl Mlp {
 
 /// `∂L/∂W = Δ Xᵀ` and `∂L/∂b = Δ 1` for a layer with pre-activation gradient `Δ` (`out × N`) and
 /// input `X` (`in × N`). Computed as `(X Δᵀ)ᵀ` so only the small `Δ` is transposed.
-fn layer_gradients(dz: &DMatrix<f32>, input: &DMatrix<f32>) -> DenseGradients {
-    let weight = (input * dz.transpose()).transpose();
+fn layer_gradients(dz: &DMatrix<f32>, input: LayerInput<'_>) -> DenseGradients {
+    let weight = input.mul_transpose(dz).transpose();
     let bias = dz.column_sum();
     DenseGradients { weight, bias }
 }
@@ -362,6 +443,51 @@ pub(crate) mod tests {
         assert!(net.layers[0].weight.iter().all(|w| w.abs() <= bound));
         let u = net.forward(&random_batch(10, 384, 1)).unwrap();
         assert!(u.iter().all(|&u| u > 0.0 && u.is_finite()));
+    }
+
+    /// A `width`-channel map of `cells` unit-or-zero vectors given as coefficients in a random
+    /// `k`-column orthonormal basis, with the basis attached.
+    pub(crate) fn compact_map(cells: usize, width: usize, k: usize, seed: u64) -> FeatureMap {
+        let random = DMatrix::from_column_slice(width, k, &random_batch(k, width, seed));
+        let basis = random.qr().q();
+        let mut coefficients = DMatrix::from_column_slice(k, cells, &random_batch(cells, k, seed + 1));
+        for mut column in coefficients.column_iter_mut() {
+            let norm = column.norm();
+            column /= norm;
+        }
+        let data = (&basis * &coefficients).as_slice().to_vec();
+        let compact = CompactFeatures { basis: Arc::new(basis), coefficients };
+        FeatureMap::new(cells, 1, width, data).with_compact(compact).unwrap()
+    }
+
+    #[test]
+    fn the_compact_basis_gives_the_dense_forward_and_backward() {
+        let net = Mlp::new([24, 16, 8, 1], 5).unwrap();
+        let map = compact_map(40, 24, 9, 6);
+        let dense = net.forward_cached(&map.data).unwrap();
+        let compact = net.forward_features(&map).unwrap();
+        assert!(matches!(compact.input, Batch::Compact(_)));
+        for (a, b) in dense.u.iter().zip(&compact.u) {
+            assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "u {a} against {b}");
+        }
+        let g = random_batch(40, 1, 7);
+        let (gd, gc) = (net.backward(&dense, &g).unwrap().flatten(), net.backward(&compact, &g).unwrap().flatten());
+        for (k, (a, b)) in gd.iter().zip(&gc).enumerate() {
+            assert!((a - b).abs() < 1e-4 * a.abs().max(1.0), "parameter {k}: {a} against {b}");
+        }
+        // A selection keeps the basis and picks the same cells.
+        let picked = compact.select(&[3, 0]);
+        assert!(matches!(picked.input, Batch::Compact(_)));
+        assert_eq!(picked.u, vec![compact.u[3], compact.u[0]]);
+        let (gp, gs) = (
+            net.backward(&picked, &[0.5, -1.0]).unwrap().flatten(),
+            net.backward(&dense.select(&[3, 0]), &[0.5, -1.0]).unwrap().flatten(),
+        );
+        assert!(gp.iter().zip(&gs).all(|(a, b)| (a - b).abs() < 1e-4 * a.abs().max(1.0)));
+        // Without a basis the map's vectors are used as they are.
+        let plain = FeatureMap::new(40, 1, 24, map.data.clone());
+        assert_eq!(net.forward_features(&plain).unwrap().u, dense.u);
+        assert!(net.forward_features(&FeatureMap::zeros(2, 1, 5)).is_err());
     }
 
     #[test]

@@ -159,7 +159,7 @@ impl TrackingAdapter {
     /// `u_track` at the patch resolution of `patch_features`.
     pub fn u_track(&self, patch_features: &FeatureMap) -> Result<ImageF32, EngineError> {
         self.check_features(patch_features, "patch features")?;
-        let u = self.lora.forward_cached(&self.base, &patch_features.data)?.forward.u;
+        let u = self.lora.forward_features(&self.base, patch_features)?.forward.u;
         Ok(ImageF32 { width: patch_features.width as u32, height: patch_features.height as u32, data: u })
     }
 
@@ -231,7 +231,7 @@ impl TrackingAdapter {
             let features = inputs.patch_features[source];
             self.check_features(features, "patch features")?;
             let resample = Resample::new(features.width, features.height, gw, gh)?;
-            let forward = self.lora.forward_cached(&self.base, &features.data)?;
+            let forward = self.lora.forward_features(&self.base, features)?;
             let u_grid = resample.apply(forward.u())?;
             let of_source: Vec<&MfcEdge> = edges.iter().filter(|e| e.source == source).collect();
             let nll = source_nll(&of_source, &u_grid)?;
@@ -315,11 +315,11 @@ mod tests {
         let adapter = TrackingAdapter::new(&munet, TuaConfig::default()).unwrap();
         assert_eq!(adapter.lora().parameter_count(), 5128);
         assert!(!adapter.is_trained());
-        let map = FeatureMap { width: 6, height: 4, channels: 384, data: random_batch(24, 384, 2) };
+        let map = FeatureMap::new(6, 4, 384, random_batch(24, 384, 2));
         assert_eq!(adapter.u_track(&map).unwrap(), munet.predict(&map).unwrap());
         let grid = adapter.u_track_grid(&map, 12, 8).unwrap();
         assert_eq!((grid.width, grid.height), (12, 8));
-        let bad = FeatureMap { width: 2, height: 1, channels: 3, data: vec![0.0; 6] };
+        let bad = FeatureMap::new(2, 1, 3, vec![0.0; 6]);
         assert!(adapter.u_track(&bad).is_err());
     }
 
@@ -346,7 +346,7 @@ mod tests {
         let depth = (0..2).map(|_| (0..48).map(|_| rng.uniform(0.4, 0.6) as f32).collect()).collect();
         let patch: Vec<FeatureMap> = (0..2)
             .map(|k| {
-                let mut map = FeatureMap { width: 4, height: 3, channels: 8, data: random_batch(12, 8, 100 + k) };
+                let mut map = FeatureMap::new(4, 3, 8, random_batch(12, 8, 100 + k));
                 map.normalize();
                 map
             })
@@ -501,7 +501,7 @@ mod tests {
         let keyframes = 5;
         let patch: Vec<FeatureMap> = (0..keyframes)
             .map(|k| {
-                let mut map = FeatureMap { width: 36, height: 27, channels: 384, data: random_batch(972, 384, 10 + k) };
+                let mut map = FeatureMap::new(36, 27, 384, random_batch(972, 384, 10 + k));
                 map.normalize();
                 map
             })

@@ -111,7 +111,7 @@ mod tests {
         let src: Vec<f32> = (0..sw * sh).map(|i| 1.0 + ((i * 37) % 11) as f32).collect();
         let resample = Resample::new(sw, sh, dw, dh).unwrap();
         let out = resample.apply(&src).unwrap();
-        let map = FeatureMap { width: sw, height: sh, channels: 1, data: src.clone() };
+        let map = FeatureMap::new(sw, sh, 1, src.clone());
         let mut sample = [0.0f32];
         for y in [0usize, 5, 47] {
             for x in [0usize, 13, 63] {
