@@ -117,6 +117,7 @@ async function select(id: string): Promise<void> {
   $("session-panel").hidden = false;
   $("session-title").textContent = row?.session.name || id;
   $("session-pipeline").textContent = row?.session.pipelineDescription ?? "";
+  showStages(id);
   try {
     const trajectory = await client.getTrajectory({ sessionId: id, keyframesOnly: false });
     const track = trackOf(id);
@@ -164,10 +165,19 @@ function scheduleSessionView(keyframe: boolean): void {
   }
 }
 
+/** The selected session's time per frame by stage (the fast profile has none: the line hides). */
+function showStages(id: string): void {
+  const line = $("session-stages");
+  const summary = rows.get(id)?.stages.summary();
+  line.hidden = summary === undefined;
+  line.textContent = summary ?? "";
+}
+
 function drawSessionView(keyframeChanged: boolean): void {
   if (!selected) {
     return;
   }
+  showStages(selected);
   const track = trackOf(selected);
   drawTopDown($("trajectory-top"), track);
   draw3d($("trajectory-3d"), track);

@@ -3,6 +3,7 @@
 
 import { SessionState, PipelineProfile, TrackingState, type PixelMap, type Pose as ProtoPose, type Session, type TrackUpdate } from "./gen/scout/v1/scout_pb";
 import type { Pose } from "./camera";
+import { StageMeans } from "./stages";
 
 export interface SessionRow {
   session: Session;
@@ -10,6 +11,8 @@ export interface SessionRow {
   arrivals: number[];
   latencyMs?: number;
   computeMs?: number;
+  /** The BA tracker's time per frame by stage, over the last frames. */
+  stages: StageMeans;
 }
 
 export interface Point {
@@ -84,7 +87,7 @@ export function upsertSession(session: Session): void {
   if (row) {
     row.session = session;
   } else {
-    rows.set(session.id, { session, arrivals: [] });
+    rows.set(session.id, { session, arrivals: [], stages: new StageMeans() });
   }
 }
 
@@ -100,6 +103,7 @@ export function recordFrame(id: string, update: TrackUpdate, keyframeColor: Uint
     row.arrivals.push(performance.now());
     row.latencyMs = update.stats?.latencyMs;
     row.computeMs = update.stats?.computeMs;
+    row.stages.push(update.stats?.stages);
   }
   const track = trackOf(id);
   const pose = poseOf(update.worldFromCamera);

@@ -174,6 +174,10 @@ def exercise(page: Page, browser, url: str, args: argparse.Namespace, work: Path
         f"() => Number(document.querySelector('#trajectory-top').dataset.points) > {points}",
         timeout=WAIT_MS)
     passed("the trajectory grows")
+    page.wait_for_function(
+        "() => (document.querySelector('#session-stages')?.textContent || '').includes('motion-only BA')",
+        timeout=WAIT_MS)
+    passed("the session view shows the BA tracker's time per frame by stage")
 
     page.wait_for_selector("#viewer-panel:not([hidden])", timeout=10_000)
     page.wait_for_function("() => Number(document.querySelector('#viewer').dataset.renders) >= 1",
